@@ -217,3 +217,27 @@ def test_normalizer(tmp_path, camera, rng):
 def test_bad_boxes(camera, box, match):
     with pytest.raises(ValueError, match=match):
         metadata_vectors(camera, np.array([box], dtype=float))
+
+
+def test_fused_views_match_reference_functions(rng):
+    from direg3d.geometry.views import prepare_views, warp_crops
+
+    rig = default_rig()
+    cams = [rig[n].camera for n in rig.names]
+    n = 40
+    idx = rng.integers(0, 2, n)
+    boxes = random_boxes(rng, n, cams[0])
+    boxes[:, 2] += rng.uniform(-20, 20, n)  # not square: prepare_views squares them
+    mirror = rng.random(n) < 0.5
+    views = prepare_views(cams, idx, boxes, mirror, box_scale=1.1)
+    images = [rng.integers(0, 255, (480, 640), dtype=np.uint8) for _ in cams]
+    crops = warp_crops(images, idx, views.affines, np.zeros((n, 128, 128), np.uint8))
+    for i in range(n):
+        cam = cams[idx[i]]
+        sq = square_boxes(boxes[i : i + 1], 1.1)
+        if mirror[i]:
+            sq = mirror_boxes(sq, cam.cx)
+        np.testing.assert_allclose(views.boxes[i], sq[0], atol=1e-9)
+        np.testing.assert_allclose(views.metadata[i], metadata_vectors(cam, sq)[0], atol=1e-9)
+        ref = crop_images(images[idx[i]], sq, cam.cx, mirror[i : i + 1])
+        np.testing.assert_array_equal(crops[i], ref[0])

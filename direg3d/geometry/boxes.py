@@ -26,24 +26,34 @@ def check_boxes(boxes: np.ndarray, name: str = "boxes", square: bool = False) ->
         boxes = boxes[None]
     if boxes.ndim != 2:
         raise ValueError(f"{name}: expected shape (N, 4) or (4,), got {boxes.shape}")
-    if not np.isfinite(boxes).all():
-        bad = int(np.nonzero(~np.isfinite(boxes).all(axis=1))[0][0])
-        raise ValueError(f"{name}[{bad}]: expected finite x0, y0, x1, y1, got {boxes[bad]}")
     w = boxes[:, 2] - boxes[:, 0]
     h = boxes[:, 3] - boxes[:, 1]
-    if (w <= 0).any() or (h <= 0).any():
-        bad = int(np.nonzero((w <= 0) | (h <= 0))[0][0])
+    # One combined test on the hot path (NaN fails every comparison); details only on failure.
+    ok = bool(np.all((w > 0) & (h > 0) & (w < np.inf) & (h < np.inf)))
+    if ok and square:
+        ok = bool(np.all(np.abs(w - h) <= 1e-6 * w))
+    if not ok:
+        _raise_box_error(boxes, w, h, name, square)
+    return boxes
+
+
+def _raise_box_error(boxes: np.ndarray, w: np.ndarray, h: np.ndarray, name: str, square: bool):
+    finite = np.isfinite(boxes).all(axis=1)
+    if not finite.all():
+        bad = int(np.nonzero(~finite)[0][0])
+        raise ValueError(f"{name}[{bad}]: expected finite x0, y0, x1, y1, got {boxes[bad]}")
+    degenerate = (w <= 0) | (h <= 0)
+    if degenerate.any():
+        bad = int(np.nonzero(degenerate)[0][0])
         raise ValueError(
             f"{name}[{bad}]: expected x1 > x0 and y1 > y0 (a non-degenerate box), got "
             f"{boxes[bad].tolist()}"
         )
-    if square and (np.abs(w - h) > 1e-6 * np.maximum(w, h)).any():
-        bad = int(np.nonzero(np.abs(w - h) > 1e-6 * np.maximum(w, h))[0][0])
-        raise ValueError(
-            f"{name}[{bad}]: expected a square box (use square_boxes), got width {w[bad]} "
-            f"and height {h[bad]}"
-        )
-    return boxes
+    bad = int(np.nonzero(np.abs(w - h) > 1e-6 * np.maximum(w, h))[0][0])
+    raise ValueError(
+        f"{name}[{bad}]: expected a square box (use square_boxes), got width {w[bad]} "
+        f"and height {h[bad]}"
+    )
 
 
 def square_boxes(boxes: np.ndarray, scale: float = 1.0) -> np.ndarray:

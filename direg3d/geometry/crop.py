@@ -32,7 +32,10 @@ def crop_affines(
     mirror : np.ndarray of bool, shape (N,), optional
         Which crops are of mirrored (left) hands.
     """
-    boxes = check_boxes(boxes, square=True)
+    return _crop_affines(check_boxes(boxes, square=True), cx, mirror, size)
+
+
+def _crop_affines(boxes: np.ndarray, cx: float, mirror: np.ndarray | None, size: int) -> np.ndarray:
     n = boxes.shape[0]
     s = crop_scales(boxes, size)
     mirror = np.zeros(n, bool) if mirror is None else np.asarray(mirror, bool).reshape(n)
@@ -86,7 +89,10 @@ def crop_images(
 
 def crop_intrinsics(camera: FisheyeCamera, boxes: np.ndarray, size: int = CROP_SIZE) -> np.ndarray:
     """K' (N, 3, 3) of each crop: K shifted by the box origin and divided by the scale."""
-    boxes = check_boxes(boxes, square=True)
+    return _crop_intrinsics(camera, check_boxes(boxes, square=True), size)
+
+
+def _crop_intrinsics(camera: FisheyeCamera, boxes: np.ndarray, size: int) -> np.ndarray:
     s = crop_scales(boxes, size)
     out = np.zeros((boxes.shape[0], 3, 3))
     out[:, 0, 0] = camera.fx / s

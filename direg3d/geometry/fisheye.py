@@ -136,12 +136,15 @@ def unproject_pixels_kannala_brandt(
     cy: float,
     k: np.ndarray,
     max_theta: float,
+    table: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Unit rays through fisheye pixels (the inverse of :func:`project_points_kannala_brandt`).
 
-    theta is solved from theta_d by Newton's method started at theta = theta_d and clamped to
-    [0, max_theta]; on the valid range theta_d is strictly increasing (see
-    :func:`monotonic_theta_limit`), so the root is unique and Newton converges from that start.
+    theta is solved from theta_d by Newton's method, clamped to [0, max_theta]; on the valid
+    range theta_d is strictly increasing with slope >= ``MIN_SLOPE`` (see
+    :func:`monotonic_theta_limit`), so the root is unique. Newton starts at theta = theta_d, or,
+    with ``table`` (see :func:`inverse_table`), at a linear interpolation that is already within
+    1e-6 rad, so that two or three steps reach 1e-15 rad.
 
     Parameters
     ----------
@@ -161,20 +164,52 @@ def unproject_pixels_kannala_brandt(
     pixels = np.asarray(pixels, dtype=np.float64)
     a = (pixels[..., 0] - cx) / fx
     b = (pixels[..., 1] - cy) / fy
-    theta_d = np.hypot(a, b)
-    theta_d_max = float(distort_theta(np.float64(max_theta), k))
-    valid = np.isfinite(theta_d) & (theta_d <= theta_d_max)
-    target = np.where(valid, theta_d, 0.0)
-    theta = np.minimum(target, max_theta)
-    for _ in range(_NEWTON_ITERS):
-        f = distort_theta(theta, k) - target
-        theta = np.clip(theta - f / _distort_theta_derivative(theta, k), 0.0, max_theta)
+    theta_d = np.sqrt(a * a + b * b)
+    theta = _solve_theta(theta_d, k, max_theta, table)
+    valid = theta >= 0.0
+    theta = np.maximum(theta, 0.0)
     sin_t = np.sin(theta)
     with np.errstate(divide="ignore", invalid="ignore"):
-        inv = np.where(theta_d > 1e-300, 1.0 / np.where(theta_d > 1e-300, theta_d, 1.0), 0.0)
-    rays = np.stack([sin_t * a * inv, sin_t * b * inv, np.cos(theta)], axis=-1)
-    rays = np.where(valid[..., None], rays, np.nan)
+        ratio = np.where(theta_d > 1e-300, sin_t / theta_d, 1.0)
+    rays = np.stack([ratio * a, ratio * b, np.cos(theta)], axis=-1)
+    if not valid.all():
+        rays[~valid] = np.nan
     return rays, valid
+
+
+def inverse_table(
+    k: np.ndarray, max_theta: float, size: int = 4097
+) -> tuple[np.ndarray, np.ndarray]:
+    """(theta_d, theta) samples, shape (size,) each, for starting Newton by interpolation."""
+    theta = np.linspace(0.0, max_theta, size)
+    return distort_theta(theta, np.asarray(k, dtype=np.float64)), theta
+
+
+def _solve_theta(
+    theta_d: np.ndarray,
+    k: np.ndarray,
+    max_theta: float,
+    table: tuple[np.ndarray, np.ndarray] | None = None,
+) -> np.ndarray:
+    """theta with theta_d(theta) = theta_d by Newton's method; -1 where no valid theta exists.
+
+    Runs on the runtime's hot path, so it stops as soon as every step is below 1e-15 rad.
+    """
+    k0, k1, k2, k3 = (float(v) for v in k)
+    t2 = max_theta * max_theta
+    theta_d_max = max_theta * (1.0 + t2 * (k0 + t2 * (k1 + t2 * (k2 + t2 * k3))))
+    valid = theta_d <= theta_d_max  # False for NaN too
+    target = np.where(valid, theta_d, 0.0)
+    theta = np.minimum(target, max_theta) if table is None else np.interp(target, *table)
+    d0, d1, d2, d3 = 3.0 * k0, 5.0 * k1, 7.0 * k2, 9.0 * k3
+    for _ in range(_NEWTON_ITERS):
+        t2 = theta * theta
+        f = theta * (1.0 + t2 * (k0 + t2 * (k1 + t2 * (k2 + t2 * k3)))) - target
+        step = f / (1.0 + t2 * (d0 + t2 * (d1 + t2 * (d2 + t2 * d3))))
+        theta = np.minimum(np.maximum(theta - step, 0.0), max_theta)
+        if np.abs(step).max(initial=0.0) < 1e-15:
+            break
+    return np.where(valid, theta, -1.0)
 
 
 @dataclass(frozen=True)
@@ -205,6 +240,7 @@ class FisheyeCamera:
     max_theta: float = math.pi / 2
     _k_array: np.ndarray = field(init=False, repr=False, compare=False)
     valid_theta: float = field(init=False, repr=False, compare=False)
+    _table: tuple[np.ndarray, np.ndarray] = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         k = tuple(float(v) for v in self.k)
@@ -232,6 +268,7 @@ class FisheyeCamera:
         object.__setattr__(
             self, "valid_theta", min(self.max_theta, monotonic_theta_limit(karr), math.pi)
         )
+        object.__setattr__(self, "_table", inverse_table(karr, self.valid_theta))
 
     @property
     def K(self) -> np.ndarray:  # noqa: N802 - the standard name of the intrinsic matrix
@@ -263,7 +300,7 @@ class FisheyeCamera:
         """Unit rays (N, 3) in the camera frame through pixels (N, 2), and a mask (N,)."""
         pixels = check_last_dim(pixels, 2, "pixels")
         return unproject_pixels_kannala_brandt(
-            pixels, self.fx, self.fy, self.cx, self.cy, self._k_array, self.valid_theta
+            pixels, self.fx, self.fy, self.cx, self.cy, self._k_array, self.valid_theta, self._table
         )
 
     def in_image(self, pixels: np.ndarray) -> np.ndarray:

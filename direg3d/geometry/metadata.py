@@ -21,9 +21,9 @@ from pathlib import Path
 import numpy as np
 
 from direg3d.geometry.boxes import CROP_SIZE, box_centres, check_boxes, crop_scales
-from direg3d.geometry.crop import crop_intrinsics
+from direg3d.geometry.crop import _crop_intrinsics
 from direg3d.geometry.fisheye import FisheyeCamera
-from direg3d.geometry.virtual_camera import virtual_camera_rotations
+from direg3d.geometry.virtual_camera import _virtual_camera_rotations
 
 METADATA_DIM = 28
 #: Stereo extrinsics between two virtual cameras: R_ab row-major, then t_ab in metres.
@@ -50,14 +50,14 @@ def metadata_vectors(
     boxes = check_boxes(boxes, square=True)
     n = boxes.shape[0]
     if rotations is None:
-        rotations = virtual_camera_rotations(camera, boxes)
+        rotations = _virtual_camera_rotations(camera, boxes)
     out = np.empty((n, METADATA_DIM))
     centre = box_centres(boxes)
     out[:, 0] = np.hypot(centre[:, 0] - camera.cx, centre[:, 1] - camera.cy)
     out[:, SLICE_BOX] = boxes
     out[:, 5] = crop_scales(boxes, size)
     out[:, SLICE_R_VC] = rotations.reshape(n, 9)
-    out[:, SLICE_K_CROP] = crop_intrinsics(camera, boxes, size).reshape(n, 9)
+    out[:, SLICE_K_CROP] = _crop_intrinsics(camera, boxes, size).reshape(n, 9)
     out[:, SLICE_DISTORTION] = camera.distortion
     return out
 

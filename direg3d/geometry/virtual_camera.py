@@ -21,16 +21,25 @@ def rotations_to_optical_axis(rays: np.ndarray) -> np.ndarray:
     With v = ray x z and c = ray . z, R = I + [v]x + [v]x^2 / (1 + c) (Rodrigues' formula for
     the rotation about v by acos(c)). Rays must make less than 180 degrees with the axis.
     """
-    rays = check_last_dim(rays, 3, "rays")
+    return _rotations_to_optical_axis(check_last_dim(rays, 3, "rays"))
+
+
+def _rotations_to_optical_axis(rays: np.ndarray) -> np.ndarray:
     rays = rays / np.linalg.norm(rays, axis=-1, keepdims=True)
     x, y, z = rays[..., 0], rays[..., 1], rays[..., 2]
-    # v = ray x (0, 0, 1) = (y, -x, 0)
-    vx, vy = y, -x
-    zero = np.zeros_like(x)
-    vhat = np.stack([zero, zero, vy, zero, zero, -vx, -vy, vx, zero], axis=-1)
-    vhat = vhat.reshape(*x.shape, 3, 3)
-    inv = 1.0 / (1.0 + z)
-    return np.eye(3) + vhat + (vhat @ vhat) * inv[..., None, None]
+    # R = I + [v]x + [v]x^2 / (1 + c), v = ray x z = (y, -x, 0), c = z, written out entry by entry
+    xi, yi = x / (1.0 + z), y / (1.0 + z)
+    out = np.empty((*x.shape, 3, 3))
+    out[..., 0, 0] = 1.0 - x * xi
+    out[..., 0, 1] = -x * yi
+    out[..., 0, 2] = -x
+    out[..., 1, 0] = out[..., 0, 1]
+    out[..., 1, 1] = 1.0 - y * yi
+    out[..., 1, 2] = -y
+    out[..., 2, 0] = x
+    out[..., 2, 1] = y
+    out[..., 2, 2] = z
+    return out
 
 
 def virtual_camera_rotations(camera: FisheyeCamera, boxes: np.ndarray) -> np.ndarray:
@@ -38,7 +47,10 @@ def virtual_camera_rotations(camera: FisheyeCamera, boxes: np.ndarray) -> np.nda
 
     Raises ``ValueError`` when a box centre lies outside the lens' valid angle.
     """
-    boxes = check_boxes(boxes)
+    return _virtual_camera_rotations(camera, check_boxes(boxes))
+
+
+def _virtual_camera_rotations(camera: FisheyeCamera, boxes: np.ndarray) -> np.ndarray:
     rays, valid = camera.unproject(box_centres(boxes))
     if not valid.all():
         bad = int(np.nonzero(~valid)[0][0])
@@ -46,7 +58,7 @@ def virtual_camera_rotations(camera: FisheyeCamera, boxes: np.ndarray) -> np.nda
             f"boxes[{bad}]: centre {box_centres(boxes)[bad].tolist()} lies outside the lens' "
             f"valid angle ({np.degrees(camera.valid_theta):.1f} deg)"
         )
-    return rotations_to_optical_axis(rays)
+    return _rotations_to_optical_axis(rays)
 
 
 def camera_to_virtual(rotations: np.ndarray, points: np.ndarray) -> np.ndarray:
