@@ -1,0 +1,132 @@
+"""``HandLayer``: the torch twin of ``HandModel.forward`` (stateless, differentiable, exportable).
+
+Every model constant is a registered buffer, so ``.to()``, ``state_dict`` and ONNX export carry
+them; all parameters go to ``forward``. Only operators that onnxruntime runs (MatMul, Sin, Cos,
+Gather, Concat...) appear in the exported graph; the kinematic chain is unrolled (16 joints).
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from direg3d.handmodel.model import HandModel
+from direg3d.handmodel.skeleton import JOINT_PARENTS, KEYPOINT_SOURCE, NUM_JOINTS
+
+
+def batch_rodrigues(rotvec: torch.Tensor) -> torch.Tensor:
+    """Axis-angle (N, 3) -> rotation matrices (N, 3, 3) (Rodrigues' formula)."""
+    angle = torch.sqrt((rotvec * rotvec).sum(-1, keepdim=True) + 1e-16)  # (N, 1)
+    axis = rotvec / angle
+    x, y, z = axis[:, 0], axis[:, 1], axis[:, 2]
+    zero = torch.zeros_like(x)
+    k = torch.stack([zero, -z, y, z, zero, -x, -y, x, zero], dim=1).reshape(-1, 3, 3)
+    s = torch.sin(angle).unsqueeze(-1)
+    c = torch.cos(angle).unsqueeze(-1)
+    eye = torch.eye(3, dtype=rotvec.dtype, device=rotvec.device).unsqueeze(0)
+    return eye + s * k + (1.0 - c) * torch.bmm(k, k)
+
+
+class HandLayer(nn.Module):
+    """MANO-style skinning layer for a ``HandModel``.
+
+    Parameters
+    ----------
+    hand_model : HandModel
+    use_pca : bool
+        If True, ``forward``'s ``pose`` holds ``num_pca`` PCA coefficients instead of 45
+        axis-angle values.
+    num_pca : int
+    dtype : torch.dtype
+    """
+
+    def __init__(
+        self,
+        hand_model: HandModel,
+        use_pca: bool = False,
+        num_pca: int = 45,
+        dtype: torch.dtype = torch.float32,
+    ) -> None:
+        super().__init__()
+        if not 1 <= num_pca <= 45:
+            raise ValueError(f"num_pca: expected 1..45, got {num_pca}")
+        self.use_pca = use_pca
+        self.num_pca = num_pca
+        self.template_id = hand_model.template_id
+        self.num_shape = hand_model.num_shape
+        self.num_vertices = hand_model.num_vertices
+        self.parents = [int(p) for p in JOINT_PARENTS]
+        t = lambda a: torch.as_tensor(a, dtype=dtype)  # noqa: E731
+        self.register_buffer("v_template", t(hand_model.v_template))
+        # (V*3, B) so that shape blending is one matmul
+        self.register_buffer("shapedirs", t(hand_model.shapedirs.reshape(-1, hand_model.num_shape)))
+        if hand_model.posedirs is not None:
+            self.register_buffer("posedirs", t(hand_model.posedirs.reshape(-1, 135)))
+        else:
+            self.posedirs = None
+        self.register_buffer("j_regressor", t(hand_model.j_regressor))
+        self.register_buffer("lbs_weights", t(hand_model.weights))
+        self.register_buffer("hands_components", t(hand_model.hands_components[:num_pca]))
+        self.register_buffer("hands_mean", t(hand_model.hands_mean))
+        self.register_buffer(
+            "tip_vertices", torch.as_tensor(hand_model.tip_vertices, dtype=torch.long)
+        )
+        self.register_buffer("keypoint_source", torch.as_tensor(KEYPOINT_SOURCE, dtype=torch.long))
+
+    def forward(
+        self,
+        global_orient: torch.Tensor,
+        pose: torch.Tensor,
+        shape: torch.Tensor,
+        transl: torch.Tensor,
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Posed hands.
+
+        Parameters
+        ----------
+        global_orient : (N, 3) wrist axis-angle, radians
+        pose : (N, 45) axis-angle of joints 1..15, or (N, num_pca) PCA coefficients
+        shape : (N, B) shape coefficients
+        transl : (N, 3) metres
+
+        Returns
+        -------
+        vertices : (N, V, 3), keypoints : (N, 21, 3), metres, DESIGN.md keypoint order.
+        """
+        n = global_orient.shape[0]
+        want = self.num_pca if self.use_pca else 45
+        if pose.dim() != 2 or pose.shape[1] != want:
+            raise ValueError(f"pose: expected shape (N, {want}), got {tuple(pose.shape)}")
+        if shape.dim() != 2 or shape.shape[1] != self.num_shape:
+            raise ValueError(f"shape: expected (N, {self.num_shape}), got {tuple(shape.shape)}")
+        if self.use_pca:
+            pose = pose @ self.hands_components + self.hands_mean
+        # (N, V*3) -> (N, V, 3)
+        v_shaped = self.v_template + (shape @ self.shapedirs.T).reshape(n, -1, 3)
+        joints = torch.einsum("jv,nvc->njc", self.j_regressor, v_shaped)
+        full = torch.cat([global_orient, pose], dim=1).reshape(n * NUM_JOINTS, 3)
+        rot = batch_rodrigues(full).reshape(n, NUM_JOINTS, 3, 3)
+        v_posed = v_shaped
+        if self.posedirs is not None:
+            eye = torch.eye(3, dtype=rot.dtype, device=rot.device)
+            feat = (rot[:, 1:] - eye).reshape(n, -1)
+            v_posed = v_shaped + (feat @ self.posedirs.T).reshape(n, -1, 3)
+        # kinematic chain: world rotation and position of every joint
+        g_rot = [rot[:, 0]]
+        g_pos = [joints[:, 0]]
+        for j in range(1, NUM_JOINTS):
+            p = self.parents[j]
+            rel = (joints[:, j] - joints[:, p]).unsqueeze(-1)
+            g_rot.append(g_rot[p] @ rot[:, j])
+            g_pos.append(g_pos[p] + (g_rot[p] @ rel).squeeze(-1))
+        world_rot = torch.stack(g_rot, dim=1)  # (N, 16, 3, 3)
+        world_pos = torch.stack(g_pos, dim=1)  # (N, 16, 3)
+        # A_j = G_j [I | -J_j]: translation of the skinning transform
+        a_t = world_pos - (world_rot @ joints.unsqueeze(-1)).squeeze(-1)
+        t_rot = torch.einsum("vj,njab->nvab", self.lbs_weights, world_rot)
+        t_pos = torch.einsum("vj,nja->nva", self.lbs_weights, a_t)
+        verts = (t_rot @ v_posed.unsqueeze(-1)).squeeze(-1) + t_pos
+        verts = verts + transl.unsqueeze(1)
+        world_pos = world_pos + transl.unsqueeze(1)
+        stacked = torch.cat([world_pos, verts[:, self.tip_vertices]], dim=1)
+        return verts, stacked[:, self.keypoint_source]
