@@ -1,28 +1,22 @@
 """``direg3d-demo``: the README's main job.
 
-Until the tracker exists it shows the geometry every later stage is built on: a hand-sized point
-set in front of the default rig, projected into both fisheye views, each view's square box and
-the virtual camera's axes drawn on the image, and the crops with their metadata.
+Renders a synthetic stereo sequence of two moving hands with the default rig, tracks it with
+``HandTracker`` (the shipped int8 model by default; the detector simulation runs only where the
+tracker has no hand: detection-free tracking does the rest), prints MKPE and latency, and
+writes a PNG strip of both views with predicted (red) and true (green) skeletons.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
 import numpy as np
 
-from direg3d.geometry import (
-    boxes_from_points,
-    crop_images,
-    default_rig,
-    metadata_vectors,
-    square_boxes,
-    virtual_camera_rotations,
-)
+from direg3d.geometry import default_rig
 
 
 @dataclass(frozen=True)
@@ -30,93 +24,148 @@ class DemoConfig:
     """Options of ``direg3d-demo``."""
 
     out: Path = Path("out/demo")
-    seed: int = 0
+    frames: int = 60
+    seed: int = 3
+    model: Path | None = None
+    fps: float = 30.0
+    strip: int = 4
 
 
-def hand_point_cloud(rng: np.random.Generator) -> np.ndarray:
-    """A rough right hand, 21 points, rig frame, metres: wrist 0.35 m ahead, 0.15 m down."""
-    wrist = np.array([0.05, 0.15, 0.35])
-    pts = [wrist]
-    for finger, (spread, length) in enumerate(
-        [(-0.6, 0.11), (-0.2, 0.17), (0.0, 0.18), (0.2, 0.17), (0.4, 0.15)]
-    ):
-        direction = np.array([np.sin(spread), -0.4, np.cos(spread)])
-        direction /= np.linalg.norm(direction)
-        base = 0.45 if finger else 0.25
-        for t in np.linspace(base, 1.0, 4):
-            pts.append(wrist + direction * length * t + rng.normal(0, 0.002, 3))
-    return np.array(pts)
+def _sequence(rng, model, n: int):
+    """Per-frame right-hand parameters of two hands moving between two sampled poses."""
+    from direg3d.handmodel import PoseSampler
+    from direg3d.handmodel.kinematics import matrix_to_rotvec, rodrigues
 
-
-def draw_view(image, camera, box, rotation, pixels, valid):
-    """BGR image with the points, the square box and the virtual camera's x/y/z axes."""
-    out = cv2.cvtColor(image, cv2.COLOR_GRAY2BGR)
-    for p, ok in zip(pixels, valid, strict=True):
-        if ok:
-            cv2.circle(out, (int(round(p[0])), int(round(p[1]))), 3, (0, 255, 255), -1)
-    x0, y0, x1, y1 = (int(round(v)) for v in box)
-    cv2.rectangle(out, (x0, y0), (x1, y1), (0, 255, 0), 1)
-    centre = 0.5 * (box[:2] + box[2:])
-    # axes of the virtual camera (rows of R_vc are its axes in camera coordinates), 5 cm long
-    ray = rotation[2]
-    origin = ray * 0.3
-    for axis, colour in zip(rotation, [(0, 0, 255), (0, 255, 0), (255, 0, 0)], strict=True):
-        tip, ok = camera.project((origin + 0.05 * axis)[None])
-        start, _ = camera.project(origin[None])
-        if ok[0]:
-            a = tuple(int(round(v)) for v in start[0])
-            b = tuple(int(round(v)) for v in tip[0])
-            cv2.arrowedLine(out, a, b, colour, 2, tipLength=0.2)
-    cv2.drawMarker(out, tuple(int(round(v)) for v in centre), (255, 0, 255), cv2.MARKER_CROSS, 12)
+    sampler = PoseSampler(model, int(rng.integers(1 << 30)))
+    out = []
+    for _ in range(2):
+        a, b = sampler.sample_hands(1), sampler.sample_hands(1)
+        for h in (a, b):  # keep the sequence in front, where both views see it often
+            h["transl"][0, 2] = np.clip(h["transl"][0, 2], 0.25, 0.5)
+            h["transl"][0, 0] = np.clip(h["transl"][0, 0], -0.05, 0.2)
+        b["shape"] = a["shape"]
+        ra, rb = rodrigues(a["global_orient"][0]), rodrigues(b["global_orient"][0])
+        rel = matrix_to_rotvec(ra.T @ rb)
+        seq = []
+        for t in np.linspace(0, 1, n):
+            s = 0.5 - 0.5 * np.cos(np.pi * t)
+            seq.append(
+                {
+                    "global_orient": matrix_to_rotvec(ra @ rodrigues(s * rel)),
+                    "pose": (1 - s) * a["pose"][0] + s * b["pose"][0],
+                    "shape": a["shape"][0],
+                    "transl": (1 - s) * a["transl"][0] + s * b["transl"][0],
+                }
+            )
+        out.append(seq)
     return out
 
 
 def run(config: DemoConfig) -> dict:
+    from direg3d.handmodel import BONES, HandModel
+    from direg3d.runtime import Detection, HandTracker, HandTrackerOptions
+    from direg3d.synth.dataset import render_scene
+    from direg3d.synth.scene import RIG_MIRROR, DetectorSimulation, Scene, SceneHand
+
     rng = np.random.default_rng(config.seed)
     rig = default_rig()
-    hand = hand_point_cloud(rng)
-    panels, crops, report = [], [], {}
-    for cam in rig:
-        # a synthetic frame: vignetted noise, so the crop has something to show
-        v, u = np.mgrid[0 : cam.camera.height, 0 : cam.camera.width]
-        r = np.hypot(u - cam.camera.cx, v - cam.camera.cy) / 400.0
-        frame = np.clip(60 * (1 - r**2) + rng.normal(0, 8, r.shape), 0, 255).astype(np.uint8)
-        pixels, valid = cam.camera.project(cam.rig_to_camera(hand))
-        for p, ok in zip(pixels, valid, strict=True):
-            if ok:
-                cv2.circle(frame, (int(round(p[0])), int(round(p[1]))), 6, 220, -1)
-        box = square_boxes(boxes_from_points(pixels[None], valid[None]), 1.3)
-        rot = virtual_camera_rotations(cam.camera, box)
-        meta = metadata_vectors(cam.camera, box, rot)[0]
-        panels.append(draw_view(frame, cam.camera, box[0], rot[0], pixels, valid))
-        crop = crop_images(frame, box, cam.camera.cx)[0]
-        crops.append(cv2.cvtColor(cv2.resize(crop, (240, 240)), cv2.COLOR_GRAY2BGR))
-        report[cam.name] = {
-            "box": box[0].round(2).tolist(),
-            "centre_distance_px": round(float(meta[0]), 2),
-            "scale": round(float(meta[5]), 4),
-            "virtual_camera_angle_deg": round(float(np.degrees(np.arccos(rot[0, 2, 2]))), 2),
-        }
-    top = np.concatenate(panels, axis=1)
-    bottom = np.zeros((240, top.shape[1], 3), np.uint8)
-    bottom[:, :240] = crops[0]
-    bottom[:, 640 : 640 + 240] = crops[1]
-    sheet = np.concatenate([top, bottom], axis=0)
+    model = HandModel.default()
+    seqs = _sequence(rng, model, config.frames)
+    detector = DetectorSimulation(miss_p=0.0, truncate_p=0.0)
+    opts = (
+        HandTrackerOptions(rig=rig)
+        if config.model is None
+        else HandTrackerOptions(model_path=config.model, rig=rig)
+    )
+    errors, stereo_errors, latency, pre_post = [], [], [], []
+    shots = []
+    keep = set(np.linspace(0, config.frames - 1, config.strip).round().astype(int))
+    with HandTracker.create(opts) as tracker:
+        for f in range(config.frames):
+            hands = []
+            for side, seq in zip(("right", "left"), seqs, strict=True):
+                verts, kps = model.forward(**seq[f])
+                if side == "left":
+                    verts, kps = verts @ RIG_MIRROR, kps @ RIG_MIRROR
+                hands.append(SceneHand(side, seq[f], verts, kps))
+            scene = Scene(rig, hands)
+            views = render_scene(scene, model, rng)
+            frames = {rc.name: v.image for rc, v in zip(rig, views, strict=True)}
+            dets = []
+            for _k, (rc, view) in enumerate(zip(rig, views, strict=True)):
+                for h, hand in enumerate(hands):
+                    if hand.side in tracker.tracked_sides and tracker.options.detection_free:
+                        continue  # detection-free: the tracker predicts this box itself
+                    box = detector.detect(rng, view.hand_id == h)
+                    if box is not None:
+                        dets.append(Detection(rc.name, hand.side, tuple(box), 0.9))
+            res = tracker.track(frames, dets, f / config.fps)
+            latency.append(res.timings.total_ms)
+            pre_post.append(res.timings.preprocess_ms + res.timings.postprocess_ms)
+            for hr in res.hands:
+                gt = next(h for h in hands if h.side == hr.side).keypoints
+                e = 1000 * np.linalg.norm(hr.keypoints - gt, axis=1).mean()
+                (stereo_errors if hr.stereo else errors).append(e)
+            if f in keep:
+                panels = []
+                for rc, view in zip(rig, views, strict=True):
+                    img = cv2.cvtColor(view.image, cv2.COLOR_GRAY2BGR)
+                    for hand in hands:
+                        _draw(img, rc, hand.keypoints, (60, 220, 60), BONES)
+                    for hr in res.hands:
+                        _draw(img, rc, hr.keypoints, (40, 40, 255), BONES)
+                    cv2.putText(img, f"frame {f} {rc.name}", (8, 22), 0, 0.6, (255, 255, 255), 1)
+                    panels.append(img)
+                shots.append(np.concatenate(panels, axis=1))
     config.out.mkdir(parents=True, exist_ok=True)
-    path = config.out / "geometry.png"
-    cv2.imwrite(str(path), sheet)
-    report["picture"] = str(path)
-    return report
+    path = config.out / "demo.png"
+    strip = np.concatenate(shots, axis=0)
+    cv2.imwrite(
+        str(path),
+        cv2.resize(strip, (strip.shape[1] // 2, strip.shape[0] // 2), interpolation=cv2.INTER_AREA),
+    )
+    lat = np.array(latency[5:] or latency)
+    all_err = errors + stereo_errors
+    return {
+        "frames": config.frames,
+        "model": str(tracker.options.model_path),
+        "hands_tracked": len(all_err),
+        "mkpe_mm": round(float(np.mean(all_err)), 2) if all_err else None,
+        "mkpe_mono_mm": round(float(np.mean(errors)), 2) if errors else None,
+        "mkpe_stereo_mm": round(float(np.mean(stereo_errors)), 2) if stereo_errors else None,
+        "latency_ms": {
+            "p50": round(float(np.median(lat)), 2),
+            "p99": round(float(np.percentile(lat, 99)), 2),
+        },
+        "pre_plus_post_ms_p50": round(float(np.median(pre_post)), 3),
+        "picture": str(path),
+    }
+
+
+def _draw(img, rc, kps_rig, colour, bones) -> None:
+    pix, valid = rc.camera.project(rc.rig_to_camera(kps_rig))
+    for b in bones:
+        if valid[b.parent] and valid[b.child]:
+            a = tuple(np.round(pix[b.parent]).astype(int))
+            c = tuple(np.round(pix[b.child]).astype(int))
+            cv2.line(img, a, c, colour, 2, cv2.LINE_AA)
 
 
 def main(argv: list[str] | None = None) -> None:
-    defaults = DemoConfig()
-    parser = argparse.ArgumentParser(prog="direg3d-demo", description=__doc__.splitlines()[0])
-    parser.add_argument("--out", type=Path, default=defaults.out)
-    parser.add_argument("--seed", type=int, default=defaults.seed)
-    config = DemoConfig(**vars(parser.parse_args(argv)))
-    print(json.dumps({"config": {k: str(v) for k, v in asdict(config).items()}}, indent=1))
-    print(json.dumps(run(config), indent=1))
+    d = DemoConfig()
+    p = argparse.ArgumentParser(prog="direg3d-demo", description=__doc__.splitlines()[0])
+    p.add_argument("--out", type=Path, default=d.out)
+    p.add_argument("--frames", type=int, default=d.frames)
+    p.add_argument("--seed", type=int, default=d.seed)
+    p.add_argument("--model", type=Path, default=None, help="ONNX model (default: shipped int8)")
+    a = p.parse_args(argv)
+    if a.frames < 2:
+        p.error(f"--frames: expected >= 2, got {a.frames}")
+    print(
+        json.dumps(
+            run(DemoConfig(out=a.out, frames=a.frames, seed=a.seed, model=a.model)), indent=1
+        )
+    )
 
 
 if __name__ == "__main__":

@@ -7,6 +7,7 @@ Gather, Concat...) appear in the exported graph; the kinematic chain is unrolled
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 from torch import nn
 
@@ -20,11 +21,21 @@ def batch_rodrigues(rotvec: torch.Tensor) -> torch.Tensor:
     axis = rotvec / angle
     x, y, z = axis[:, 0], axis[:, 1], axis[:, 2]
     zero = torch.zeros_like(x)
-    k = torch.stack([zero, -z, y, z, zero, -x, -y, x, zero], dim=1).reshape(-1, 3, 3)
+    k = torch.stack([zero, -z, y, z, zero, -x, -y, x, zero], dim=1).reshape(rotvec.shape[0], 3, 3)
     s = torch.sin(angle).unsqueeze(-1)
     c = torch.cos(angle).unsqueeze(-1)
     eye = torch.eye(3, dtype=rotvec.dtype, device=rotvec.device).unsqueeze(0)
     return eye + s * k + (1.0 - c) * torch.bmm(k, k)
+
+
+def _tree_levels(parents: np.ndarray) -> list[list[int]]:
+    """Joints grouped by depth, each level ordered like its parents (MANO: 1, 5, 5, 5)."""
+    levels = [[0]]
+    while True:
+        nxt = [int(j) for p in levels[-1] for j in np.nonzero(parents == p)[0] if j != 0]
+        if not nxt:
+            return levels
+        levels.append(nxt)
 
 
 class HandLayer(nn.Module):
@@ -56,6 +67,15 @@ class HandLayer(nn.Module):
         self.num_shape = hand_model.num_shape
         self.num_vertices = hand_model.num_vertices
         self.parents = [int(p) for p in JOINT_PARENTS]
+        levels = _tree_levels(JOINT_PARENTS)
+        for a, b in zip(levels[:-1], levels[1:], strict=True):
+            if [self.parents[j] for j in b] != list(a) and len(a) > 1:
+                raise ValueError("kinematic tree: each level's joints must follow their parents")
+        self.levels = [torch.as_tensor(lv, dtype=torch.long) for lv in levels[1:]]
+        flat = [j for lv in levels for j in lv]
+        self.register_buffer("level_order", torch.as_tensor(np.argsort(flat), dtype=torch.long))
+        parent_index = np.array([max(p, 0) for p in JOINT_PARENTS])
+        self.register_buffer("parent_index", torch.as_tensor(parent_index, dtype=torch.long))
         t = lambda a: torch.as_tensor(a, dtype=dtype)  # noqa: E731
         self.register_buffer("v_template", t(hand_model.v_template))
         # (V*3, B) so that shape blending is one matmul
@@ -102,25 +122,28 @@ class HandLayer(nn.Module):
         if self.use_pca:
             pose = pose @ self.hands_components + self.hands_mean
         # (N, V*3) -> (N, V, 3)
-        v_shaped = self.v_template + (shape @ self.shapedirs.T).reshape(n, -1, 3)
+        v_shaped = self.v_template + (shape @ self.shapedirs.T).reshape(n, self.num_vertices, 3)
         joints = torch.einsum("jv,nvc->njc", self.j_regressor, v_shaped)
         full = torch.cat([global_orient, pose], dim=1).reshape(n * NUM_JOINTS, 3)
         rot = batch_rodrigues(full).reshape(n, NUM_JOINTS, 3, 3)
         v_posed = v_shaped
         if self.posedirs is not None:
             eye = torch.eye(3, dtype=rot.dtype, device=rot.device)
-            feat = (rot[:, 1:] - eye).reshape(n, -1)
-            v_posed = v_shaped + (feat @ self.posedirs.T).reshape(n, -1, 3)
-        # kinematic chain: world rotation and position of every joint
-        g_rot = [rot[:, 0]]
-        g_pos = [joints[:, 0]]
-        for j in range(1, NUM_JOINTS):
-            p = self.parents[j]
-            rel = (joints[:, j] - joints[:, p]).unsqueeze(-1)
-            g_rot.append(g_rot[p] @ rot[:, j])
-            g_pos.append(g_pos[p] + (g_rot[p] @ rel).squeeze(-1))
-        world_rot = torch.stack(g_rot, dim=1)  # (N, 16, 3, 3)
-        world_pos = torch.stack(g_pos, dim=1)  # (N, 16, 3)
+            feat = (rot[:, 1:] - eye).reshape(n, 135)
+            v_posed = v_shaped + (feat @ self.posedirs.T).reshape(n, self.num_vertices, 3)
+        # kinematic chain, one batched step per tree level (wrist -> 5 proximal -> 5 middle ->
+        # 5 distal joints): 3 matmuls instead of 15 keeps the exported graph small
+        rel = joints - joints[:, self.parent_index]
+        g_rot = [rot[:, :1]]
+        g_pos = [joints[:, :1]]
+        for level in self.levels:
+            prev_rot, prev_pos = g_rot[-1], g_pos[-1]
+            lv_rot = rot[:, level]
+            lv_rel = rel[:, level].unsqueeze(-1)
+            g_pos.append(prev_pos + (prev_rot @ lv_rel).squeeze(-1))
+            g_rot.append(prev_rot @ lv_rot)
+        world_rot = torch.cat(g_rot, dim=1)[:, self.level_order]  # (N, 16, 3, 3)
+        world_pos = torch.cat(g_pos, dim=1)[:, self.level_order]  # (N, 16, 3)
         # A_j = G_j [I | -J_j]: translation of the skinning transform
         a_t = world_pos - (world_rot @ joints.unsqueeze(-1)).squeeze(-1)
         t_rot = torch.einsum("vj,njab->nvab", self.lbs_weights, world_rot)

@@ -1,0 +1,289 @@
+"""``direg3d-bench --crops 4 [--model int8|fp32|PATH] [--threads N] [--frames N] [--json FILE]``.
+
+End-to-end ``HandTracker.track`` latency on synthetic frames with ``--crops`` detections (two
+hands x two cameras for 4), per stage p50/p90/p99/max, the share of frames within the budget,
+fp32 and int8 (and torch eager where torch is installed) side by side in one run, RSS and model
+size, and a latency histogram PNG. ``--soak N`` instead runs N frames and reports memory and p99
+over time.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import resource
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from direg3d.geometry import default_rig
+from direg3d.runtime.budget import BudgetSettings
+from direg3d.runtime.results import Detection
+from direg3d.runtime.tracker import HandTracker, HandTrackerOptions
+
+
+@dataclass(frozen=True)
+class BenchConfig:
+    crops: int = 4
+    models: tuple[str, ...] = ("int8", "fp32")
+    threads: int = 2
+    frames: int = 500
+    warmup: int = 30
+    json: Path | None = None
+    png: Path | None = Path("benchmarks/results/latency_hist.png")
+    budget_ms: float = 9.0
+    soak: int = 0
+    torch_eager: bool = True
+
+
+def _resolve(model: str) -> Path:
+    from direg3d.assets import DEFAULT_FP32, DEFAULT_INT8
+
+    return {"int8": DEFAULT_INT8, "fp32": DEFAULT_FP32}.get(model, Path(model))
+
+
+def _rss_mb() -> float:
+    try:
+        with open("/proc/self/status") as fh:
+            for line in fh:
+                if line.startswith("VmRSS"):
+                    return int(line.split()[1]) / 1024
+    except OSError:
+        pass
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+
+
+def _inputs(crops: int, seed: int = 0):
+    """Frames and ``crops`` detections of plausible hands (boxes around the image centre)."""
+    rig = default_rig()
+    rng = np.random.default_rng(seed)
+    frames = {n: rng.integers(0, 255, (480, 640), dtype=np.uint8) for n in rig.names}
+    boxes = {
+        ("left", "right"): (300.0, 230.0, 420.0, 350.0),
+        ("left", "left"): (140.0, 220.0, 270.0, 350.0),
+        ("right", "right"): (370.0, 220.0, 500.0, 350.0),
+        ("right", "left"): (210.0, 230.0, 330.0, 350.0),
+    }
+    order = [("left", "right"), ("right", "right"), ("left", "left"), ("right", "left")]
+    dets = [
+        Detection(cam, side, boxes[(cam, side)], 0.9 - 0.1 * i)
+        for i, (cam, side) in enumerate(order[:crops])
+    ]
+    return rig, frames, dets
+
+
+def _stats(ms: np.ndarray) -> dict:
+    return {
+        "p50": float(np.percentile(ms, 50)),
+        "p90": float(np.percentile(ms, 90)),
+        "p99": float(np.percentile(ms, 99)),
+        "max": float(ms.max()),
+        "mean": float(ms.mean()),
+    }
+
+
+def bench_model(model: str, cfg: BenchConfig) -> dict:
+    rig, frames, dets = _inputs(cfg.crops)
+    path = _resolve(model)
+    opts = HandTrackerOptions(
+        model_path=path,
+        rig=rig,
+        threads=cfg.threads,
+        budget=BudgetSettings(budget_ms=cfg.budget_ms, enabled=False),
+        detection_free=False,
+        min_confidence=0.0,
+    )
+    rss0 = _rss_mb()
+    with HandTracker.create(opts) as tracker:
+        for i in range(cfg.warmup):
+            tracker.track(frames, dets, i / 30)
+        rows = []
+        for i in range(cfg.frames):
+            r = tracker.track(frames, dets, (cfg.warmup + i) / 30).timings
+            rows.append((r.total_ms, r.preprocess_ms, r.inference_ms, r.postprocess_ms))
+        rss = _rss_mb()
+    t = np.array(rows)
+    return {
+        "model": model,
+        "path": str(path),
+        "size_bytes": path.stat().st_size,
+        "end_to_end_ms": _stats(t[:, 0]),
+        "stages_ms": {
+            "preprocess": _stats(t[:, 1]),
+            "inference": _stats(t[:, 2]),
+            "postprocess": _stats(t[:, 3]),
+            "pre_plus_post": _stats(t[:, 1] + t[:, 3]),
+        },
+        "within_budget": float((t[:, 0] <= cfg.budget_ms).mean()),
+        "rss_mb": rss,
+        "rss_growth_mb": rss - rss0,
+        "_samples": t[:, 0],
+    }
+
+
+def bench_torch(cfg: BenchConfig) -> dict | None:
+    """Eager torch forward pass on the same 4 crops (inference only), where torch exists."""
+    try:
+        import torch
+
+        from direg3d.assets import DEFAULT_CHECKPOINT
+        from direg3d.export.graph import InferenceGraph
+        from direg3d.export.onnx_export import INPUTS, example_inputs
+        from direg3d.train.checkpoint import load_checkpoint
+    except ImportError:
+        return None
+    if not DEFAULT_CHECKPOINT.is_file():
+        return None
+    net, norm, _ = load_checkpoint(DEFAULT_CHECKPOINT)
+    torch.set_num_threads(cfg.threads)
+    graph = InferenceGraph(net, norm).eval()
+    ex = example_inputs(cfg.crops, 2 if cfg.crops == 4 else 0)
+    args = [torch.as_tensor(ex[k]) for k in INPUTS]
+    times = []
+    with torch.no_grad():
+        for i in range(cfg.warmup + min(cfg.frames, 200)):
+            t0 = time.perf_counter()
+            graph(*args)
+            if i >= cfg.warmup:
+                times.append((time.perf_counter() - t0) * 1e3)
+    return {"model": "torch-eager", "inference_ms": _stats(np.array(times))}
+
+
+def soak(cfg: BenchConfig, model: str) -> dict:
+    rig, frames, dets = _inputs(cfg.crops)
+    opts = HandTrackerOptions(
+        model_path=_resolve(model),
+        rig=rig,
+        threads=cfg.threads,
+        detection_free=False,
+        min_confidence=0.0,
+    )
+    marks = []
+    with HandTracker.create(opts) as tracker:
+        chunk = max(cfg.soak // 10, 1)
+        ms = []
+        for i in range(cfg.soak):
+            ms.append(tracker.track(frames, dets, i / 30).timings.total_ms)
+            if (i + 1) % chunk == 0:
+                marks.append(
+                    {
+                        "frame": i + 1,
+                        "rss_mb": round(_rss_mb(), 1),
+                        "p99_ms": round(float(np.percentile(ms, 99)), 3),
+                        "p50_ms": round(float(np.median(ms)), 3),
+                    }
+                )
+                ms = []
+    return {
+        "soak_frames": cfg.soak,
+        "model": model,
+        "marks": marks,
+        "rss_growth_mb": marks[-1]["rss_mb"] - marks[0]["rss_mb"],
+    }
+
+
+def _histogram(results: list[dict], path: Path, budget: float) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 3.5))
+    hi = max(float(np.percentile(r["_samples"], 99.5)) for r in results) * 1.1
+    for r in results:
+        ax.hist(
+            r["_samples"],
+            bins=80,
+            range=(0, hi),
+            alpha=0.6,
+            label=f"{r['model']}: p50 {r['end_to_end_ms']['p50']:.2f} ms, p99 {r['end_to_end_ms']['p99']:.2f} ms",
+        )
+    ax.axvline(budget, color="k", ls="--", lw=1, label=f"budget {budget:g} ms")
+    ax.set_xlabel("end-to-end track() latency (ms)")
+    ax.set_ylabel("frames")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def run(cfg: BenchConfig) -> dict:
+    if cfg.soak:
+        out = soak(cfg, cfg.models[0])
+    else:
+        results = [bench_model(m, cfg) for m in cfg.models]
+        torch_res = bench_torch(cfg) if cfg.torch_eager else None
+        if cfg.png:
+            _histogram(results, cfg.png, cfg.budget_ms)
+        first = results[0]
+        out = {
+            "crops": cfg.crops,
+            "model": first["model"],
+            "end_to_end_ms": first["end_to_end_ms"],
+            "stages_ms": first["stages_ms"],
+            "within_budget": first["within_budget"],
+            "budget_ms": cfg.budget_ms,
+            "threads": cfg.threads,
+            "frames": cfg.frames,
+            "models": [{k: v for k, v in r.items() if k != "_samples"} for r in results],
+            "torch_eager": torch_res,
+            "machine": {"cpu": platform.processor() or platform.machine(), "cores": os.cpu_count()},
+            "histogram": str(cfg.png) if cfg.png else None,
+        }
+        if len(results) > 1:
+            out["ratio_p50"] = {
+                f"{r['model']}/{results[-1]['model']}": r["end_to_end_ms"]["p50"]
+                / results[-1]["end_to_end_ms"]["p50"]
+                for r in results[:-1]
+            }
+    if cfg.json:
+        cfg.json.parent.mkdir(parents=True, exist_ok=True)
+        cfg.json.write_text(json.dumps(out, indent=1))
+    return out
+
+
+def main(argv: list[str] | None = None) -> None:
+    d = BenchConfig()
+    p = argparse.ArgumentParser(prog="direg3d-bench", description=__doc__.splitlines()[0])
+    p.add_argument("--crops", type=int, default=d.crops, choices=[1, 2, 3, 4])
+    p.add_argument(
+        "--model",
+        action="append",
+        default=None,
+        help="int8, fp32 or a path (repeatable); default: int8 and fp32",
+    )
+    p.add_argument("--threads", type=int, default=d.threads)
+    p.add_argument("--frames", type=int, default=d.frames)
+    p.add_argument("--json", type=Path, default=None)
+    p.add_argument("--png", type=Path, default=d.png)
+    p.add_argument("--budget-ms", type=float, default=d.budget_ms)
+    p.add_argument(
+        "--soak", type=int, default=0, help="frames of a soak run (memory and p99 over time)"
+    )
+    p.add_argument("--no-torch", action="store_true")
+    a = p.parse_args(argv)
+    cfg = BenchConfig(
+        crops=a.crops,
+        models=tuple(a.model or d.models),
+        threads=a.threads,
+        frames=a.frames,
+        json=a.json,
+        png=a.png,
+        budget_ms=a.budget_ms,
+        soak=a.soak,
+        torch_eager=not a.no_torch,
+    )
+    try:
+        out = run(cfg)
+    except ValueError as exc:
+        raise SystemExit(f"direg3d-bench: {exc}") from None
+    print(json.dumps(out, indent=1))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,174 @@
+"""``direg3d-export [--int8] [--checkpoint PATH] [--calibration DATA] [--method M] [--out DIR]``.
+
+Exports the fp32 inference graph (and with ``--fixed`` the static 4-crop/2-pair variant),
+verifies it (``onnx.checker`` full check; onnxruntime vs torch on the same inputs), quantizes it
+to int8 with calibration crops from a ``direg3d-synth`` data set, and prints one report: file
+sizes, fp32 vs int8 latency for 4 crops, MKPE fp32 vs int8 on a test set, node counts.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from direg3d.assets import DEFAULT_CHECKPOINT
+from direg3d.calibration.readers import CalibrationMethod, SynthCalibrationReader
+from direg3d.export.onnx_export import INPUTS, example_inputs, export_onnx, torch_reference
+from direg3d.export.predictor import OnnxPredictor, make_session
+from direg3d.export.quantize import QuantizationSettings, node_counts, quantize_int8
+
+
+@dataclass(frozen=True)
+class ExportConfig:
+    checkpoint: Path = DEFAULT_CHECKPOINT
+    out: Path = Path("out/export")
+    int8: bool = False
+    calibration: Path | None = None
+    test_data: Path | None = None
+    method: CalibrationMethod = CalibrationMethod.MINMAX
+    reduce_range: bool = True
+    calibration_count: int = 256
+    fixed: bool = False
+    with_decoder: bool = False
+    threads: int = 2
+    test_crops: int = 2000
+    name: str = "direg3d"
+
+
+def latency_ms(path: Path, threads: int, repeats: int = 200) -> dict:
+    sess = make_session(path, threads)
+    ex = example_inputs(4, 2)
+    names = {i.name for i in sess.get_inputs()}
+    feed = {k: ex[k] for k in INPUTS}
+    if "crop_valid" in names:
+        feed.update(crop_valid=np.ones(4, np.float32), pair_valid=np.ones(2, np.float32))
+    for _ in range(20):
+        sess.run(None, feed)
+    t = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        sess.run(None, feed)
+        t.append((time.perf_counter() - t0) * 1e3)
+    return {"p50": float(np.median(t)), "p90": float(np.percentile(t, 90)), "min": float(np.min(t))}
+
+
+def run(cfg: ExportConfig) -> dict:
+    from direg3d.synth.dataset import SynthDataset
+    from direg3d.train.checkpoint import load_checkpoint
+    from direg3d.train.evaluate import evaluate
+
+    net, norm, ck = load_checkpoint(cfg.checkpoint)
+    cfg.out.mkdir(parents=True, exist_ok=True)
+    report: dict = {"checkpoint": str(cfg.checkpoint)}
+    steps = tqdm(total=4 if cfg.int8 else 2, desc="direg3d-export")
+    fp32 = export_onnx(net, norm, cfg.out / f"{cfg.name}_fp32.onnx", with_decoder=cfg.with_decoder)
+    steps.update()
+    sess = make_session(fp32, cfg.threads)
+    diffs = []
+    for n, p in ((4, 2), (1, 0), (2, 1), (3, 0)):
+        ex = example_inputs(n, p, seed=n)
+        out = sess.run(None, {k: ex[k] for k in INPUTS})
+        ref = torch_reference(net, norm, ex)
+        diffs.append(
+            max(float(np.abs(a - b).max()) for a, b in zip(out, ref, strict=False) if a.size)
+        )
+    report["fp32_vs_torch_max_abs_m"] = max(diffs)
+    report["files"] = {"fp32": fp32.name}
+    report["size_bytes"] = {"fp32": fp32.stat().st_size}
+    if cfg.fixed:
+        fixed = export_onnx(net, norm, cfg.out / f"{cfg.name}_fp32_fixed.onnx", fixed=True)
+        report["files"]["fp32_fixed"] = fixed.name
+    report["latency_4crops_ms"] = {"fp32": latency_ms(fp32, cfg.threads)}
+    steps.update()
+    if cfg.int8:
+        if cfg.calibration is None:
+            raise ValueError(
+                "calibration: --int8 needs --calibration DIR (a direg3d-synth data set)"
+            )
+        settings = QuantizationSettings(
+            method=cfg.method,
+            reduce_range=cfg.reduce_range,
+            calibration_count=cfg.calibration_count,
+        )
+        reader = SynthCalibrationReader(SynthDataset(cfg.calibration), cfg.calibration_count)
+        int8 = quantize_int8(fp32, cfg.out / f"{cfg.name}_int8.onnx", reader, settings)
+        steps.update()
+        report["files"]["int8"] = int8.name
+        report["size_bytes"]["int8"] = int8.stat().st_size
+        report["size_ratio_int8_fp32"] = int8.stat().st_size / fp32.stat().st_size
+        report["latency_4crops_ms"]["int8"] = latency_ms(int8, cfg.threads)
+        report["latency_ratio_int8_fp32"] = (
+            report["latency_4crops_ms"]["int8"]["p50"] / report["latency_4crops_ms"]["fp32"]["p50"]
+        )
+        report["node_counts"] = {"int8": node_counts(int8), "fp32": node_counts(fp32)}
+        report["quantization"] = json.loads(settings.to_json())
+        steps.update()
+    if cfg.test_data is not None:
+        test = SynthDataset(cfg.test_data)
+        crops = np.arange(min(cfg.test_crops, test.num_crops))
+        report["mkpe_mm"] = {}
+        for key in ("fp32", "int8"):
+            if key in report["files"]:
+                rep = evaluate(
+                    OnnxPredictor(cfg.out / report["files"][key], cfg.threads), test, crops
+                )
+                report["mkpe_mm"][key] = {
+                    "mono": rep["mono"]["mkpe_mm"],
+                    "stereo": rep.get("stereo", {}).get("mkpe_mm"),
+                }
+        if "int8" in report["mkpe_mm"]:
+            report["mkpe_int8_minus_fp32_mm"] = {
+                k: report["mkpe_mm"]["int8"][k] - report["mkpe_mm"]["fp32"][k]
+                for k in ("mono", "stereo")
+                if report["mkpe_mm"]["int8"][k] is not None
+            }
+    steps.close()
+    (cfg.out / "export_report.json").write_text(json.dumps(report, indent=1))
+    return report
+
+
+def main(argv: list[str] | None = None) -> None:
+    d = ExportConfig()
+    p = argparse.ArgumentParser(prog="direg3d-export", description=__doc__.splitlines()[0])
+    p.add_argument("--checkpoint", type=Path, default=d.checkpoint)
+    p.add_argument("--out", type=Path, default=d.out)
+    p.add_argument("--int8", action="store_true")
+    p.add_argument("--calibration", type=Path, default=None, help="direg3d-synth data set")
+    p.add_argument("--test-data", type=Path, default=None, help="data set for MKPE fp32 vs int8")
+    p.add_argument("--method", choices=[m.value for m in CalibrationMethod], default=d.method.value)
+    p.add_argument("--no-reduce-range", action="store_true", help="8-bit weights (VNNI CPUs)")
+    p.add_argument("--calibration-count", type=int, default=d.calibration_count)
+    p.add_argument("--fixed", action="store_true", help="also export the static 4/2 variant")
+    p.add_argument("--with-decoder", action="store_true", help="keep the mesh decoder output")
+    p.add_argument("--threads", type=int, default=d.threads)
+    p.add_argument("--name", default=d.name)
+    a = p.parse_args(argv)
+    cfg = ExportConfig(
+        checkpoint=a.checkpoint,
+        out=a.out,
+        int8=a.int8,
+        calibration=a.calibration,
+        test_data=a.test_data,
+        method=CalibrationMethod(a.method),
+        reduce_range=not a.no_reduce_range,
+        calibration_count=a.calibration_count,
+        fixed=a.fixed,
+        with_decoder=a.with_decoder,
+        threads=a.threads,
+        name=a.name,
+    )
+    try:
+        report = run(cfg)
+    except ValueError as exc:
+        raise SystemExit(f"direg3d-export: {exc}") from None
+    print(json.dumps(report, indent=1))
+
+
+if __name__ == "__main__":
+    main()

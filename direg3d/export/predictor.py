@@ -1,0 +1,60 @@
+"""The eval ``Predictor`` protocol over an exported ONNX model (fp32 or int8)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import onnxruntime as ort
+
+from direg3d.export.onnx_export import read_metadata
+
+
+def make_session(path: Path, threads: int = 2) -> ort.InferenceSession:
+    opts = ort.SessionOptions()
+    opts.intra_op_num_threads = threads
+    opts.inter_op_num_threads = 1
+    opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    return ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
+
+
+class OnnxPredictor:
+    """Runs batches of at most 4 crops / 2 pairs (the model's limits) through onnxruntime."""
+
+    def __init__(self, path: Path, threads: int = 2) -> None:
+        self.meta = read_metadata(path)
+        self.session = make_session(path, threads)
+        self.outputs = [o.name for o in self.session.get_outputs()]
+
+    def __call__(self, crops, meta_raw, pairs, stereo_raw):
+        n = crops.shape[0]
+        kps = np.zeros((n, 21, 3))
+        pk = np.zeros((len(pairs), 21, 3))
+        if len(pairs):
+            # each pair runs with its own two crops (up to two pairs per call)
+            for s in range(0, len(pairs), 2):
+                rows = np.arange(s, min(s + 2, len(pairs)))
+                idx = pairs[rows].reshape(-1)
+                local = np.arange(len(idx)).reshape(-1, 2)
+                out = self._run(crops[idx], meta_raw[idx], local, stereo_raw[rows])
+                pk[rows] = out["pair_keypoints"]
+                kps[idx] = out["keypoints"]
+            return kps, pk
+        for s in range(0, n, 4):
+            out = self._run(
+                crops[s : s + 4],
+                meta_raw[s : s + 4],
+                np.zeros((0, 2), np.int64),
+                np.zeros((0, 12), np.float32),
+            )
+            kps[s : s + 4] = out["keypoints"]
+        return kps, pk
+
+    def _run(self, crops, meta, pairs, stereo) -> dict:
+        feed = {
+            "crops": np.ascontiguousarray(crops, np.uint8),
+            "meta": np.ascontiguousarray(meta, np.float32),
+            "pairs": np.ascontiguousarray(pairs, np.int64),
+            "stereo": np.ascontiguousarray(stereo, np.float32),
+        }
+        return dict(zip(self.outputs, self.session.run(None, feed), strict=True))

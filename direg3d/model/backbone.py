@@ -1,0 +1,99 @@
+"""Residual CNN backbones on the 128x128 grayscale crop, registered by name.
+
+A cheap stem (3x3 stride-2 convolutions instead of a 7x7 on one channel, which int8 runs badly
+on CPUs without VNNI) then four stages of basic residual blocks; global average pooling gives
+the image feature. ``resnet10_w16`` is 16-32-64-128 channels with one block per stage.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import torch
+from torch import nn
+
+BACKBONES: dict[str, Callable[[], nn.Module]] = {}
+
+
+def register(name: str):
+    def deco(fn):
+        BACKBONES[name] = fn
+        return fn
+
+    return deco
+
+
+class BasicBlock(nn.Module):
+    def __init__(self, cin: int, cout: int, stride: int) -> None:
+        super().__init__()
+        self.conv1 = nn.Conv2d(cin, cout, 3, stride, 1, bias=False)
+        self.bn1 = nn.BatchNorm2d(cout)
+        self.conv2 = nn.Conv2d(cout, cout, 3, 1, 1, bias=False)
+        self.bn2 = nn.BatchNorm2d(cout)
+        self.relu = nn.ReLU(inplace=True)
+        self.down = None
+        if stride != 1 or cin != cout:
+            self.down = nn.Sequential(
+                nn.Conv2d(cin, cout, 1, stride, bias=False), nn.BatchNorm2d(cout)
+            )
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        identity = x if self.down is None else self.down(x)
+        out = self.relu(self.bn1(self.conv1(x)))
+        out = self.bn2(self.conv2(out))
+        return self.relu(out + identity)
+
+
+class ResNet(nn.Module):
+    """Input (N, 1, 128, 128) float in [0, 1]; output (N, widths[-1])."""
+
+    def __init__(self, widths: tuple[int, ...], depths: tuple[int, ...], stem: int) -> None:
+        super().__init__()
+        self.stem = nn.Sequential(
+            nn.Conv2d(1, stem, 3, 2, 1, bias=False),
+            nn.BatchNorm2d(stem),
+            nn.ReLU(inplace=True),
+            nn.Conv2d(stem, widths[0], 3, 2, 1, bias=False),
+            nn.BatchNorm2d(widths[0]),
+            nn.ReLU(inplace=True),
+        )  # 128 -> 32
+        stages = []
+        cin = widths[0]
+        for i, (w, d) in enumerate(zip(widths, depths, strict=True)):
+            blocks = [BasicBlock(cin, w, 1 if i == 0 else 2)]
+            blocks += [BasicBlock(w, w, 1) for _ in range(d - 1)]
+            stages.append(nn.Sequential(*blocks))
+            cin = w
+        self.stages = nn.Sequential(*stages)  # 32 -> 4
+        self.pool = nn.AdaptiveAvgPool2d(1)
+        self.out_dim = widths[-1]
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.pool(self.stages(self.stem(x))).flatten(1)
+
+
+@register("resnet10_w16")
+def resnet10_w16() -> ResNet:
+    return ResNet((16, 32, 64, 128), (1, 1, 1, 1), stem=8)
+
+
+@register("resnet10_w24")
+def resnet10_w24() -> ResNet:
+    return ResNet((24, 48, 96, 192), (1, 1, 1, 1), stem=12)
+
+
+@register("resnet10_w32")
+def resnet10_w32() -> ResNet:
+    return ResNet((32, 64, 128, 256), (1, 1, 1, 1), stem=16)
+
+
+@register("resnet6_w8")
+def resnet6_w8() -> ResNet:
+    """A tiny variant for tests."""
+    return ResNet((8, 16, 16, 32), (1, 1, 1, 1), stem=4)
+
+
+def create_backbone(name: str) -> ResNet:
+    if name not in BACKBONES:
+        raise ValueError(f"backbone: expected one of {sorted(BACKBONES)}, got {name!r}")
+    return BACKBONES[name]()

@@ -1,0 +1,21 @@
+"""The on-device runtime: NumPy, OpenCV and onnxruntime only (never torch)."""
+
+from direg3d.runtime.budget import BudgetSettings, LatencyBudget
+from direg3d.runtime.filters import OneEuroFilter, OneEuroSettings
+from direg3d.runtime.results import Detection, FrameTimings, HandResult, HandTrackerResult
+from direg3d.runtime.session import ModelSession
+from direg3d.runtime.tracker import HandTracker, HandTrackerOptions
+
+__all__ = [
+    "BudgetSettings",
+    "Detection",
+    "FrameTimings",
+    "HandResult",
+    "HandTracker",
+    "HandTrackerOptions",
+    "HandTrackerResult",
+    "LatencyBudget",
+    "ModelSession",
+    "OneEuroFilter",
+    "OneEuroSettings",
+]

@@ -1,0 +1,74 @@
+"""Latency budgeting: rolling percentiles of the frame time and what to shed when over budget.
+
+Policy (documented in docs/ARCHITECTURE.md). Shed levels, each cheaper than the last:
+
+0. everything: up to four crops, stereo fusion where both cameras see a hand;
+1. no stereo head: each hand from its single best view (higher detector score), at most two
+   crops;
+2. one hand: only the best-scoring hand.
+
+The level rises by one when the rolling p99 over the last ``window`` frames exceeds the budget
+and falls by one when the p99 is below ``recover_fraction`` of the budget, each at most once per
+``hold`` frames so that the level does not flap. The window restarts on every change, because
+the old timings describe another workload.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from dataclasses import dataclass
+
+import numpy as np
+
+MAX_SHED_LEVEL = 2
+
+
+@dataclass(frozen=True)
+class BudgetSettings:
+    budget_ms: float = 9.0
+    window: int = 120
+    hold: int = 60
+    recover_fraction: float = 0.7
+    enabled: bool = True
+
+    def __post_init__(self) -> None:
+        if not self.budget_ms > 0:
+            raise ValueError(f"budget_ms: expected > 0, got {self.budget_ms!r}")
+        if self.window < 10:
+            raise ValueError(f"window: expected >= 10 frames, got {self.window!r}")
+        if not 0 < self.recover_fraction < 1:
+            raise ValueError(f"recover_fraction: expected in (0, 1), got {self.recover_fraction!r}")
+
+
+class LatencyBudget:
+    def __init__(self, settings: BudgetSettings) -> None:
+        self.settings = settings
+        self.times: deque[float] = deque(maxlen=settings.window)
+        self.level = 0
+        self._since_change = 0
+
+    def percentiles(self) -> tuple[float, float]:
+        if not self.times:
+            return 0.0, 0.0
+        arr = np.fromiter(self.times, float)
+        return float(np.percentile(arr, 50)), float(np.percentile(arr, 99))
+
+    def update(self, total_ms: float, worked: bool) -> None:
+        """Record a frame that ran inference (``worked``); frames without hands say nothing."""
+        if not worked:
+            return
+        s = self.settings
+        self.times.append(total_ms)
+        self._since_change += 1
+        if not s.enabled or len(self.times) < min(s.window, 30) or self._since_change < s.hold:
+            return
+        _, p99 = self.percentiles()
+        if p99 > s.budget_ms and self.level < MAX_SHED_LEVEL:
+            self._change(self.level + 1)
+        elif p99 < s.recover_fraction * s.budget_ms and self.level > 0:
+            self._change(self.level - 1)
+
+    def _change(self, level: int) -> None:
+        self.level = level
+        self._since_change = 0
+        self.times.clear()

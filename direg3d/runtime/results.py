@@ -1,0 +1,74 @@
+"""Typed inputs and outputs of the runtime (frozen dataclasses)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class Detection:
+    """A hand detector's box in one camera's raw image.
+
+    camera: rig camera name; side: "left" or "right"; box: (x0, y0, x1, y1) pixels; score in
+    [0, 1] (higher is better: with more than four detections the four best are used).
+    """
+
+    camera: str
+    side: str
+    box: tuple[float, float, float, float]
+    score: float = 1.0
+
+
+@dataclass(frozen=True)
+class FrameTimings:
+    """Milliseconds per stage of one ``track`` call."""
+
+    preprocess_ms: float = 0.0
+    inference_ms: float = 0.0
+    postprocess_ms: float = 0.0
+    total_ms: float = 0.0
+    rolling_p50_ms: float = 0.0
+    rolling_p99_ms: float = 0.0
+    budget_ms: float = 0.0
+    shed_level: int = 0
+
+
+@dataclass(frozen=True, eq=False)
+class HandResult:
+    """One tracked hand, rig frame, metres.
+
+    keypoints (21, 3) in DESIGN.md's order; vertices (V, 3); confidence (21,) in (0, 1] from
+    the predicted variance; pose (45,) and shape (10,) of the hand model (a left hand's are
+    those of the right hand it mirrors); global_rotation (3, 3) the hand frame in the rig frame
+    (for a left hand, of the mirrored right hand, with the mirror applied: det = -1);
+    views: camera names whose crops were used (two: fused by the stereo head).
+    """
+
+    side: str
+    keypoints: np.ndarray
+    vertices: np.ndarray
+    confidence: np.ndarray
+    pose: np.ndarray
+    shape: np.ndarray
+    global_rotation: np.ndarray
+    views: tuple[str, ...]
+    stereo: bool
+    from_detection: bool = True
+
+
+@dataclass(frozen=True, eq=False)
+class HandTrackerResult:
+    """All hands of one frame, the frame's timings, and what was skipped and why."""
+
+    timestamp: float
+    hands: tuple[HandResult, ...]
+    timings: FrameTimings
+    skipped: tuple[str, ...] = field(default_factory=tuple)
+
+    def hand(self, side: str) -> HandResult | None:
+        for h in self.hands:
+            if h.side == side:
+                return h
+        return None

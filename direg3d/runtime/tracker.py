@@ -1,0 +1,365 @@
+"""``HandTracker``: frames + detections in, 3D hands in the rig frame out, one forward pass.
+
+Data flow of one frame: validate -> (detection-free) predicted boxes for hands without a
+detection -> choose <= 4 crops by score, drop what the latency budget sheds -> square, mirror
+left hands, R_vc, metadata, crop affines for all boxes in one vectorised pass -> crops into the
+preallocated batch -> one ``session.run`` -> virtual camera -> camera -> rig, un-mirror -> One
+Euro filter -> confidence gating -> results.
+
+Bad input: a frame of the wrong dtype, shape or size, or an unknown camera, raises
+``ValueError`` naming the argument before any state changes. A detection with NaN, a degenerate
+box or a box entirely off the image is skipped (listed in ``result.skipped``); of duplicate
+detections of one hand in one camera the higher score is kept. The tracker stays usable after
+any of these.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from direg3d.geometry import Rig, default_rig
+from direg3d.geometry.mirror import MIRROR_CAMERA
+from direg3d.geometry.stereo import stereo_extrinsics
+from direg3d.geometry.views import prepare_views, warp_crops
+from direg3d.runtime.budget import BudgetSettings, LatencyBudget
+from direg3d.runtime.filters import OneEuroFilter, OneEuroSettings
+from direg3d.runtime.results import Detection, FrameTimings, HandResult, HandTrackerResult
+from direg3d.runtime.session import ModelSession
+
+SIDES = ("right", "left")
+#: keypoint confidence = exp(-sigma / CONFIDENCE_SCALE_M), sigma the predicted error scale
+CONFIDENCE_SCALE_M = 0.03
+
+
+def _default_model() -> Path:
+    from direg3d.assets import DEFAULT_INT8
+
+    return DEFAULT_INT8
+
+
+@dataclass(frozen=True)
+class HandTrackerOptions:
+    """Options of a ``HandTracker``; invalid or conflicting values fail at creation.
+
+    model_path: ONNX model (default: the shipped int8 model); rig: the headset (default:
+    ``default_rig()``); threads: onnxruntime intra-op threads; budget: latency budget and shed
+    policy; filter: One Euro settings; detection_free: predict next boxes from the tracked 3D
+    hand; min_confidence: hands whose mean keypoint confidence falls below are dropped;
+    box_scale: detector boxes are squared and scaled by this; warmup_runs at creation.
+    """
+
+    model_path: Path = field(default_factory=_default_model)
+    rig: Rig = field(default_factory=default_rig)
+    threads: int = 2
+    budget: BudgetSettings = field(default_factory=BudgetSettings)
+    filter: OneEuroSettings = field(default_factory=OneEuroSettings)
+    detection_free: bool = True
+    min_confidence: float = 0.2
+    box_scale: float = 1.0
+    tracking_padding: float = 1.25
+    warmup_runs: int = 10
+
+    def __post_init__(self) -> None:
+        if self.threads < 1:
+            raise ValueError(f"threads: expected >= 1, got {self.threads}")
+        if not 0 <= self.min_confidence < 1:
+            raise ValueError(f"min_confidence: expected in [0, 1), got {self.min_confidence}")
+        if not 0.5 <= self.box_scale <= 3:
+            raise ValueError(f"box_scale: expected in [0.5, 3], got {self.box_scale}")
+        if len(self.rig) > 2:
+            raise ValueError(
+                f"rig: the network fuses at most two views; got {len(self.rig)} cameras "
+                f"({list(self.rig.names)}): pass a two-camera rig"
+            )
+
+
+@dataclass
+class _Crop:
+    camera: int
+    side: str
+    box: np.ndarray
+    score: float
+    from_detection: bool
+
+
+class HandTracker:
+    """Create with :meth:`create` (or the constructor); use as a context manager."""
+
+    def __init__(self, options: HandTrackerOptions | None = None, session=None) -> None:
+        self.options = options or HandTrackerOptions()
+        o = self.options
+        self.model = ModelSession(o.model_path, o.threads, session)
+        self.rig = o.rig
+        self.cameras = [rc.camera for rc in self.rig]
+        self._t_rig_cam = np.stack([rc.T_rig_cam for rc in self.rig])
+        # T_rig_cam of the mirrored world a left hand's stereo pair lives in (see synth.dataset)
+        self._t_mirror = self._t_rig_cam.copy()
+        for t, m in zip(self._t_rig_cam, self._t_mirror, strict=True):
+            m[:3, :3] = MIRROR_CAMERA @ t[:3, :3] @ MIRROR_CAMERA
+            m[:3, 3] = MIRROR_CAMERA @ t[:3, 3]
+        self._crops = np.zeros((4, 1, 128, 128), np.uint8)
+        self._meta = np.zeros((4, 28), np.float32)
+        self.budget = LatencyBudget(o.budget)
+        self._filters = {s: OneEuroFilter(o.filter) for s in SIDES}
+        self._last: dict[str, HandResult] = {}
+        if o.warmup_runs:
+            self.model.warm_up(o.warmup_runs)
+
+    @classmethod
+    def create(cls, options: HandTrackerOptions | None = None, **kwargs) -> HandTracker:
+        """``HandTracker.create(model_path=..., rig=...)`` or with an options object."""
+        if options is not None and kwargs:
+            raise ValueError("create: pass either an options object or keyword options, not both")
+        return cls(options or HandTrackerOptions(**kwargs))
+
+    def __enter__(self) -> HandTracker:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def close(self) -> None:
+        self.model.session = None  # releases onnxruntime's memory
+
+    @property
+    def tracked_sides(self) -> tuple[str, ...]:
+        """Sides tracked from the last frame (their next boxes come from the 3D hand)."""
+        return tuple(self._last)
+
+    def reset(self) -> None:
+        self._last.clear()
+        for f in self._filters.values():
+            f.reset()
+
+    # ------------------------------------------------------------------ validation
+    def _check_frames(self, frames: Mapping[str, np.ndarray]) -> list[np.ndarray]:
+        if not isinstance(frames, Mapping):
+            raise ValueError(
+                f"frames: expected a mapping camera name -> image, got {type(frames).__name__}"
+            )
+        unknown = set(frames) - set(self.rig.names)
+        if unknown:
+            raise ValueError(
+                f"frames: unknown camera {sorted(unknown)[0]!r} (rig cameras: {list(self.rig.names)})"
+            )
+        out = []
+        for name, cam in zip(self.rig.names, self.cameras, strict=True):
+            img = frames.get(name)
+            if img is None:
+                out.append(None)
+                continue
+            if not isinstance(img, np.ndarray) or img.dtype != np.uint8:
+                raise ValueError(
+                    f"frames[{name!r}]: expected a uint8 array, got {getattr(img, 'dtype', type(img).__name__)}"
+                )
+            if img.shape != (cam.height, cam.width):
+                raise ValueError(
+                    f"frames[{name!r}]: expected shape ({cam.height}, {cam.width}) for this rig, got {img.shape}"
+                )
+            out.append(img)
+        return out
+
+    def _collect(self, images, detections: Sequence[Detection], skipped: list[str]) -> list[_Crop]:
+        best: dict[tuple[int, str], _Crop] = {}
+        for i, d in enumerate(detections):
+            if not isinstance(d, Detection):
+                raise ValueError(f"detections[{i}]: expected a Detection, got {type(d).__name__}")
+            if d.camera not in self.rig:
+                raise ValueError(
+                    f"detections[{i}].camera: unknown camera {d.camera!r} (rig cameras: {list(self.rig.names)})"
+                )
+            if d.side not in SIDES:
+                raise ValueError(
+                    f"detections[{i}].side: expected 'left' or 'right', got {d.side!r}"
+                )
+            k = self.rig.index(d.camera)
+            box = np.asarray(d.box, dtype=np.float64)
+            cam = self.cameras[k]
+            why = None
+            if box.shape != (4,) or not np.isfinite(box).all():
+                why = "box is not 4 finite numbers"
+            elif box[2] <= box[0] or box[3] <= box[1]:
+                why = "box is degenerate (x1 <= x0 or y1 <= y0)"
+            elif box[2] < 0 or box[3] < 0 or box[0] >= cam.width or box[1] >= cam.height:
+                why = "box is entirely off the image"
+            elif images[k] is None:
+                why = f"no frame for camera {d.camera!r}"
+            elif not math.isfinite(d.score):
+                why = "score is not finite"
+            if why:
+                skipped.append(f"detections[{i}] ({d.camera}, {d.side}): {why}")
+                continue
+            key = (k, d.side)
+            if key in best:
+                skipped.append(
+                    f"detections[{i}] ({d.camera}, {d.side}): duplicate hand, kept the higher score"
+                )
+                if best[key].score >= d.score:
+                    continue
+            best[key] = _Crop(k, d.side, box, float(d.score), True)
+        if self.options.detection_free:
+            for side, hand in self._last.items():
+                for k, cam in enumerate(self.cameras):
+                    if (k, side) in best or images[k] is None:
+                        continue
+                    box = self._predict_box(k, hand)
+                    if box is not None:
+                        best[(k, side)] = _Crop(
+                            k, side, box, float(hand.confidence.mean()) * 0.5, False
+                        )
+        return list(best.values())
+
+    def _predict_box(self, k: int, hand: HandResult) -> np.ndarray | None:
+        """Next frame's box: the previous 3D hand projected into camera k."""
+        t = self._t_rig_cam[k]
+        pc = (hand.keypoints - t[:3, 3]) @ t[:3, :3]
+        pix, valid = self.cameras[k].project(pc)
+        cam = self.cameras[k]
+        inside = valid & cam.in_image(pix)
+        if inside.sum() < 10:
+            return None
+        p = pix[inside]
+        lo, hi = p.min(0), p.max(0)
+        c = 0.5 * (lo + hi)
+        half = 0.5 * self.options.tracking_padding * (hi - lo).max()
+        return np.array([c[0] - half, c[1] - half, c[0] + half, c[1] + half])
+
+    # ------------------------------------------------------------------ one frame
+    def track(
+        self, frames: Mapping[str, np.ndarray], detections: Sequence[Detection], timestamp: float
+    ) -> HandTrackerResult:
+        """Track one frame. See the module docstring for validation and skips."""
+        if self.model.session is None:
+            raise ValueError("tracker: closed; create a new HandTracker")
+        t0 = time.perf_counter()
+        images = self._check_frames(frames)
+        skipped: list[str] = []
+        crops = self._collect(images, list(detections), skipped)
+        level = self.budget.level
+        crops = self._shed(crops, level)
+        if not crops:
+            self._last.clear()
+            total = (time.perf_counter() - t0) * 1e3
+            return HandTrackerResult(
+                timestamp, (), self._timings(total, 0, 0, total), tuple(skipped)
+            )
+        n = len(crops)
+        idx = np.array([c.camera for c in crops])
+        boxes = np.stack([c.box for c in crops])
+        mirror = np.array([c.side == "left" for c in crops])
+        try:
+            views = prepare_views(self.cameras, idx, boxes, mirror, self.options.box_scale)
+        except ValueError as exc:  # a box centre outside the lens' valid angle
+            skipped.append(f"frame: {exc}")
+            total = (time.perf_counter() - t0) * 1e3
+            return HandTrackerResult(
+                timestamp, (), self._timings(total, 0, 0, total), tuple(skipped)
+            )
+        warp_crops(images, idx, views.affines, self._crops[:n, 0])
+        self._meta[:n] = views.metadata
+        pairs, stereo, pair_sides = self._pairs(crops, views.rotations, level)
+        t1 = time.perf_counter()
+        out = self.model.run(self._crops[:n], self._meta[:n], pairs, stereo)
+        t2 = time.perf_counter()
+        hands = self._postprocess(crops, views.rotations, out, pair_sides, pairs, timestamp)
+        t3 = time.perf_counter()
+        total = (t3 - t0) * 1e3
+        self.budget.update(total, True)
+        timings = self._timings((t1 - t0) * 1e3, (t2 - t1) * 1e3, (t3 - t2) * 1e3, total)
+        return HandTrackerResult(timestamp, tuple(hands), timings, tuple(skipped))
+
+    def _shed(self, crops: list[_Crop], level: int) -> list[_Crop]:
+        crops = sorted(crops, key=lambda c: -c.score)[:4]
+        if level >= 1:  # one view per hand
+            seen, keep = set(), []
+            for c in crops:
+                if c.side not in seen:
+                    seen.add(c.side)
+                    keep.append(c)
+            crops = keep
+        if level >= 2:
+            crops = crops[:1]
+        return crops
+
+    def _pairs(self, crops: list[_Crop], rotations: np.ndarray, level: int):
+        pairs, stereo, sides = [], [], []
+        if level == 0 and len(self.cameras) == 2:
+            for side in SIDES:
+                a = [i for i, c in enumerate(crops) if c.side == side and c.camera == 0]
+                b = [i for i, c in enumerate(crops) if c.side == side and c.camera == 1]
+                if a and b:
+                    ts = self._t_mirror if side == "left" else self._t_rig_cam
+                    r_ab, t_ab = stereo_extrinsics(
+                        rotations[a[0]][None], ts[0], rotations[b[0]][None], ts[1]
+                    )
+                    pairs.append((a[0], b[0]))
+                    stereo.append(np.concatenate([r_ab[0].reshape(9), t_ab[0]]))
+                    sides.append(side)
+        p = np.array(pairs, np.int64).reshape(-1, 2)
+        s = np.array(stereo, np.float32).reshape(-1, 12)
+        return p, s, sides
+
+    def _postprocess(self, crops, rotations, out, pair_sides, pairs, timestamp) -> list[HandResult]:
+        hands = []
+        for side in SIDES:
+            mine = [i for i, c in enumerate(crops) if c.side == side]
+            if not mine:
+                self._last.pop(side, None)
+                self._filters[side].reset()
+                continue
+            if side in pair_sides:
+                p = pair_sides.index(side)
+                i = int(pairs[p, 0])
+                pre = "pair_"
+                row = p
+                views = (
+                    self.rig.names[crops[pairs[p, 0]].camera],
+                    self.rig.names[crops[pairs[p, 1]].camera],
+                )
+            else:
+                i = max(mine, key=lambda j: crops[j].score)
+                pre, row = "", i
+                views = (self.rig.names[crops[i].camera],)
+            k = crops[i].camera
+            # virtual -> camera (R_vc^T), un-mirror (left), camera -> rig
+            to_cam = rotations[i].T
+            if side == "left":
+                to_cam = MIRROR_CAMERA @ to_cam
+            t = self._t_rig_cam[k]
+            r = t[:3, :3] @ to_cam
+            kps = out[pre + "keypoints"][row] @ r.T + t[:3, 3]
+            verts = out[pre + "vertices"][row] @ r.T + t[:3, 3]
+            sigma = np.exp(0.5 * out[pre + "logvar"][row])
+            conf = np.exp(-sigma / CONFIDENCE_SCALE_M)
+            if conf.mean() < self.options.min_confidence:
+                self._last.pop(side, None)
+                self._filters[side].reset()
+                continue
+            kps = self._filters[side](kps, timestamp)
+            hand = HandResult(
+                side=side,
+                keypoints=kps,
+                vertices=verts,
+                confidence=conf,
+                pose=out[pre + "pose"][row].copy(),
+                shape=out[pre + "shape"][row].copy(),
+                global_rotation=r @ out[pre + "rotation"][row],
+                views=views,
+                stereo=pre == "pair_",
+                from_detection=any(crops[j].from_detection for j in mine),
+            )
+            self._last[side] = hand
+            hands.append(hand)
+        return hands
+
+    def _timings(self, pre: float, inf: float, post: float, total: float) -> FrameTimings:
+        p50, p99 = self.budget.percentiles()
+        return FrameTimings(
+            pre, inf, post, total, p50, p99, self.options.budget.budget_ms, self.budget.level
+        )

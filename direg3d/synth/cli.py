@@ -1,0 +1,162 @@
+"""``direg3d-synth --out DIR --frames N --seed S --workers W [--rig FILE ...] [--preview]``."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import time
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from direg3d.geometry import Rig
+from direg3d.synth.dataset import GENERATOR_VERSION, SynthConfig, generate_shard
+
+
+@dataclass(frozen=True)
+class SynthCommand:
+    """Options of ``direg3d-synth``."""
+
+    out: Path
+    frames: int = 1000
+    seed: int = 0
+    workers: int = 2
+    frames_per_shard: int = 200
+    rigs: tuple[Path, ...] = field(default_factory=tuple)
+    store_frames: bool = False
+    preview: bool = False
+
+
+def _load_rig(path: Path) -> Rig:
+    if path.suffix in (".yaml", ".yml") and "cam0" in path.read_text():
+        return Rig.from_kalibr(path)
+    return Rig.load(path)
+
+
+def _work(args) -> dict:
+    out, shard, config = args
+    return generate_shard(out, shard, config)
+
+
+def run(cmd: SynthCommand) -> dict:
+    rigs = tuple(_load_rig(p) for p in cmd.rigs)
+    config = SynthConfig(
+        frames_per_shard=cmd.frames_per_shard,
+        seed=cmd.seed,
+        store_frames=cmd.store_frames,
+        rigs=rigs,
+    )
+    n_shards = math.ceil(cmd.frames / cmd.frames_per_shard)
+    last = cmd.frames - (n_shards - 1) * cmd.frames_per_shard
+    jobs = []
+    for s in range(n_shards):
+        cfg = config if s < n_shards - 1 else replace(config, frames_per_shard=last)
+        jobs.append((cmd.out, s, cfg))
+    cmd.out.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    stats = []
+    with tqdm(total=cmd.frames, unit="frame", desc="direg3d-synth") as bar:
+        if cmd.workers <= 1:
+            for job in jobs:
+                stats.append(_work(job))
+                bar.update(stats[-1]["frames"])
+        else:
+            with ProcessPoolExecutor(cmd.workers) as pool:
+                for st in pool.map(_work, jobs):
+                    stats.append(st)
+                    bar.update(st["frames"])
+    wall = time.perf_counter() - t0
+    card = _card(cmd, config, stats, wall)
+    (cmd.out / "card.json").write_text(json.dumps(card, indent=1))
+    if cmd.preview:
+        from direg3d.synth.preview import write_preview
+
+        card["preview"] = str(write_preview(cmd.out))
+        (cmd.out / "card.json").write_text(json.dumps(card, indent=1))
+    return card
+
+
+def _card(cmd: SynthCommand, config: SynthConfig, stats: list[dict], wall: float) -> dict:
+    total = {
+        k: sum(s[k] for s in stats)
+        for k in ("frames", "hands", "left_hands", "crops", "stereo_pairs")
+    }
+    hist = {
+        k: np.sum([s[k] for s in stats], axis=0).tolist()
+        for k in ("wrist_depth_hist", "visible_share_hist")
+    }
+    size = sum(f.stat().st_size for f in cmd.out.glob("shard_*/*.npy"))
+    return {
+        "generator_version": GENERATOR_VERSION,
+        "seed": cmd.seed,
+        "shards": len(stats),
+        "frames_per_shard": cmd.frames_per_shard,
+        **total,
+        "wrist_depth_hist": {
+            "bins_m": np.linspace(0.1, 0.8, 11).round(3).tolist(),
+            "counts": hist["wrist_depth_hist"],
+        },
+        "visible_share_hist": {
+            "bins": np.linspace(0, 1, 11).round(2).tolist(),
+            "counts": hist["visible_share_hist"],
+        },
+        "rig_distribution": "fixed rigs: " + ", ".join(str(p) for p in cmd.rigs)
+        if cmd.rigs
+        else config.rig_distribution.to_dict(),
+        "detector": asdict(config.detector),
+        "scene": asdict(config.scene),
+        "wall_s": round(wall, 2),
+        "frames_per_s": round(total["frames"] / wall, 2),
+        "workers": cmd.workers,
+        "bytes": size,
+        "bytes_per_frame": int(size / max(total["frames"], 1)),
+    }
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(prog="direg3d-synth", description="Synthetic HMD stereo data.")
+    parser.add_argument("--out", type=Path, required=True)
+    parser.add_argument("--frames", type=int, default=1000)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument("--frames-per-shard", type=int, default=200)
+    parser.add_argument("--rig", type=Path, action="append", default=[], help="rig file(s) to use")
+    parser.add_argument("--store-frames", action="store_true", help="also store the raw frames")
+    parser.add_argument("--preview", action="store_true", help="write preview.png")
+    a = parser.parse_args(argv)
+    if a.frames <= 0:
+        parser.error(f"--frames: expected a positive number, got {a.frames}")
+    cmd = SynthCommand(
+        out=a.out,
+        frames=a.frames,
+        seed=a.seed,
+        workers=a.workers,
+        frames_per_shard=a.frames_per_shard,
+        rigs=tuple(a.rig),
+        store_frames=a.store_frames,
+        preview=a.preview,
+    )
+    card = run(cmd)
+    print(
+        json.dumps(
+            {
+                k: card[k]
+                for k in (
+                    "frames",
+                    "hands",
+                    "crops",
+                    "stereo_pairs",
+                    "frames_per_s",
+                    "bytes_per_frame",
+                )
+            }
+        )
+    )
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,1 @@
+"""Training, losses and evaluation (torch)."""

@@ -1,0 +1,82 @@
+"""Checkpoints: network weights, its config, the metadata normalisers and the training state."""
+
+from __future__ import annotations
+
+from dataclasses import asdict
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from direg3d.handmodel import HandModel
+from direg3d.model import Direg3dNet, NetworkConfig
+from direg3d.train.data import Normalizers
+
+CHECKPOINT_VERSION = 1
+
+
+def save_checkpoint(path: Path, net: Direg3dNet, norm: Normalizers, extra: dict) -> None:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".tmp")
+    torch.save(
+        {
+            "version": CHECKPOINT_VERSION,
+            "network": asdict(net.config),
+            "template_id": net.layer.template_id,
+            "state_dict": net.state_dict(),
+            "normalizers": norm.to_dict(),
+            **extra,
+        },
+        tmp,
+    )
+    tmp.replace(path)
+
+
+def load_checkpoint(path: Path) -> tuple[Direg3dNet, Normalizers, dict]:
+    path = Path(path)
+    if not path.is_file():
+        raise ValueError(f"checkpoint: no such file {path}")
+    try:
+        ck = torch.load(path, map_location="cpu", weights_only=False)
+    except Exception as exc:  # torch raises many kinds for a truncated or foreign file
+        raise ValueError(
+            f"checkpoint {path}: cannot read it ({type(exc).__name__}: {exc})"
+        ) from None
+    if not isinstance(ck, dict) or ck.get("version") != CHECKPOINT_VERSION:
+        raise ValueError(
+            f"checkpoint {path}: not a direg3d checkpoint (version {CHECKPOINT_VERSION})"
+        )
+    net = Direg3dNet(HandModel.default(), NetworkConfig(**ck["network"]))
+    net.load_state_dict(ck["state_dict"])
+    net.eval()
+    return net, Normalizers.from_dict(ck["normalizers"]), ck
+
+
+class TorchPredictor:
+    """The eval ``Predictor`` protocol over a torch network (eager)."""
+
+    def __init__(self, net: Direg3dNet, norm: Normalizers, zero_metadata: bool = False) -> None:
+        self.net, self.norm, self.zero = net.eval(), norm, zero_metadata
+
+    @classmethod
+    def load(cls, path: Path, zero_metadata: bool = False) -> TorchPredictor:
+        net, norm, ck = load_checkpoint(path)
+        return cls(net, norm, zero_metadata or bool(ck.get("config", {}).get("no_metadata", False)))
+
+    @torch.no_grad()
+    def __call__(self, crops, meta_raw, pairs, stereo_raw):
+        meta = torch.as_tensor(self.norm.meta(meta_raw), dtype=torch.float32)
+        if self.zero:
+            meta = torch.zeros_like(meta)
+        stereo = (
+            torch.as_tensor(self.norm.stereo(stereo_raw), dtype=torch.float32)
+            if len(pairs)
+            else torch.zeros(0, 12)
+        )
+        x = torch.as_tensor(np.asarray(crops)).float() / 255.0
+        mono, pair = self.net(
+            x, meta, torch.as_tensor(pairs, dtype=torch.long).reshape(-1, 2), stereo
+        )
+        pk = pair["keypoints"].numpy() if pair is not None else np.zeros((0, 21, 3))
+        return mono["keypoints"].numpy(), pk

@@ -1,0 +1,226 @@
+"""``direg3d-eval``: MKPE, AUC, MPJPE and PA-MPJPE of a model on a test set, mono and stereo.
+
+The model is a torch checkpoint or an ONNX file (fp32 or int8); both go through the same
+``Predictor`` protocol: crops (B, 1, 128, 128) uint8, raw metadata (B, 28), pairs (P, 2) and
+raw stereo extrinsics (P, 12) in; keypoints (B, 21, 3) and pair keypoints (P, 21, 3) in the
+virtual camera frames out.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from direg3d.geometry.mirror import MIRROR_CAMERA
+from direg3d.synth.dataset import SynthDataset
+from direg3d.train.metrics import (
+    PCK_THRESHOLDS_MM,
+    errors_mm,
+    hand_size,
+    known_shape_correction,
+    pck_curve,
+    scale_floor_mm,
+    summarise,
+    virtual_to_rig,
+)
+
+Predictor = Callable[
+    [np.ndarray, np.ndarray, np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]
+]
+
+
+def mean_hand_size() -> float:
+    from direg3d.handmodel import HandModel
+
+    m = HandModel.default()
+    _, kp = m.forward(np.zeros(3), np.zeros(45), np.zeros(m.num_shape), np.zeros(3))
+    return float(hand_size(kp[None])[0])
+
+
+def run_predictor(
+    predict: Predictor, data: SynthDataset, crops: np.ndarray | None = None, batch: int = 64
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Predictions for crops (all by default) and all pairs among them, batch by batch.
+
+    Returns crop indices, their keypoints (N, 21, 3), pair rows, pair keypoints (P, 21, 3).
+    """
+    n = data.num_crops
+    crops = np.arange(n) if crops is None else np.asarray(crops)
+    inside = np.zeros(n, bool)
+    inside[crops] = True
+    pairs_all = np.asarray(data["pair_crops"])
+    pair_rows = (
+        np.nonzero(inside[pairs_all[:, 0]] & inside[pairs_all[:, 1]])[0]
+        if len(pairs_all)
+        else np.zeros(0, int)
+    )
+    images, meta = data["crop_image"], data["crop_meta"]
+    stereo = data["pair_stereo"]
+    out = np.zeros((len(crops), 21, 3))
+    for s in tqdm(range(0, len(crops), batch), desc="mono", leave=False):
+        idx = crops[s : s + batch]
+        k, _ = predict(
+            np.asarray(images[idx])[:, None],
+            np.asarray(meta[idx], np.float32),
+            np.zeros((0, 2), np.int64),
+            np.zeros((0, 12), np.float32),
+        )
+        out[s : s + len(idx)] = k
+    pout = np.zeros((len(pair_rows), 21, 3))
+    half = max(batch // 2, 1)
+    for s in tqdm(range(0, len(pair_rows), half), desc="stereo", leave=False):
+        rows = pair_rows[s : s + half]
+        pc = pairs_all[rows]
+        idx = np.concatenate([pc[:, 0], pc[:, 1]])
+        local = np.stack([np.arange(len(rows)), np.arange(len(rows), 2 * len(rows))], 1)
+        _, pk = predict(
+            np.asarray(images[idx])[:, None],
+            np.asarray(meta[idx], np.float32),
+            local,
+            np.asarray(stereo[rows], np.float32),
+        )
+        pout[s : s + len(rows)] = pk
+    return crops, out, pair_rows, pout
+
+
+def evaluate(
+    predict: Predictor, data: SynthDataset, crops: np.ndarray | None = None, batch: int = 64
+) -> dict:
+    """The JSON report (keys ``mono`` and ``stereo``) for a predictor on a data set."""
+    crops, kv, pair_rows, pkv = run_predictor(predict, data, crops, batch)
+    report = {"mono": _report(data, crops, kv, with_floor=True)}
+    if len(pair_rows):
+        a = np.asarray(data["pair_crops"])[pair_rows, 0]
+        report["stereo"] = _report(data, a, pkv, with_floor=False)
+        # the same hands, mono, from view a: the fair mono-vs-stereo comparison
+        pos = {c: i for i, c in enumerate(crops)}
+        report["stereo"]["mono_same_hands_mkpe_mm"] = float(
+            errors_mm(_to_rig(data, a, kv[[pos[c] for c in a]]), _gt_rig(data, a)).mean()
+        )
+    report["pck_thresholds_mm"] = PCK_THRESHOLDS_MM.tolist()
+    return report
+
+
+def _t_rig_cam(data: SynthDataset, crops: np.ndarray) -> np.ndarray:
+    f = np.asarray(data["crop_frame"])[crops]
+    k = np.asarray(data["crop_camera"])[crops].astype(np.int64)
+    return np.asarray(data["frame_T_rig_cam"])[f, k]
+
+
+def _to_rig(data: SynthDataset, crops: np.ndarray, kv: np.ndarray) -> np.ndarray:
+    left = np.asarray(data["crop_side"])[crops] == 1
+    return virtual_to_rig(
+        kv, np.asarray(data["crop_rotation"])[crops], left, _t_rig_cam(data, crops)
+    )
+
+
+def _gt_rig(data: SynthDataset, crops: np.ndarray) -> np.ndarray:
+    return np.asarray(data["hand_keypoints_rig"])[np.asarray(data["crop_hand"])[crops]].astype(
+        np.float64
+    )
+
+
+def _report(data: SynthDataset, crops: np.ndarray, kv: np.ndarray, with_floor: bool) -> dict:
+    pred = _to_rig(data, crops, kv)
+    gt = _gt_rig(data, crops)
+    rep = summarise(pred, gt)
+    rep["pck"] = pck_curve(errors_mm(pred, gt)).round(4).tolist()
+    if with_floor:
+        left = np.asarray(data["crop_side"])[crops] == 1
+        rot = np.asarray(data["crop_rotation"])[crops]
+        pc = np.einsum("nkj,nji->nki", kv, rot)
+        pc = np.where(left[:, None, None], pc @ MIRROR_CAMERA, pc)
+        t = _t_rig_cam(data, crops)
+        gc = np.einsum("nki,nij->nkj", gt - t[:, None, :3, 3], t[:, :3, :3])
+        rep["scale_floor_mm"] = scale_floor_mm(gc, mean_hand_size())
+        rep["mkpe_known_shape_mm"] = float(errors_mm(known_shape_correction(pc, gc), gc).mean())
+        depth = np.linalg.norm(gc[:, 0], axis=1)
+        rep["mean_wrist_distance_m"] = float(depth.mean())
+    return rep
+
+
+def plot_pck(report: dict, path: Path, title: str = "") -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(5, 4))
+    for key in ("mono", "stereo"):
+        if key in report:
+            r = report[key]
+            ax.plot(
+                report["pck_thresholds_mm"],
+                r["pck"],
+                label=f"{key}: MKPE {r['mkpe_mm']:.1f} mm, AUC {r['auc_0_50']:.3f}",
+            )
+    ax.set_xlabel("error threshold (mm)")
+    ax.set_ylabel("PCK (3D, rig frame)")
+    ax.set_ylim(0, 1)
+    ax.grid(alpha=0.3)
+    ax.legend(loc="lower right", fontsize=8)
+    ax.set_title(title, fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+@dataclass(frozen=True)
+class EvalConfig:
+    model: Path
+    data: Path
+    out: Path = Path("out/eval")
+    batch: int = 64
+    zero_metadata: bool = False
+
+
+def load_predictor(path: Path, zero_metadata: bool = False) -> Predictor:
+    """A predictor for a torch checkpoint (.pt) or an ONNX model (.onnx)."""
+    path = Path(path)
+    if not path.is_file():
+        raise ValueError(f"model: no such file {path}")
+    if path.suffix == ".onnx":
+        from direg3d.export.predictor import OnnxPredictor
+
+        return OnnxPredictor(path)
+    from direg3d.train.checkpoint import TorchPredictor
+
+    return TorchPredictor.load(path, zero_metadata=zero_metadata)
+
+
+def main(argv: list[str] | None = None) -> None:
+    p = argparse.ArgumentParser(prog="direg3d-eval", description=__doc__.splitlines()[0])
+    p.add_argument("--model", type=Path, required=True, help="checkpoint .pt or .onnx")
+    p.add_argument("--data", type=Path, required=True, help="direg3d-synth test set")
+    p.add_argument("--out", type=Path, default=EvalConfig.out)
+    p.add_argument("--batch", type=int, default=64)
+    p.add_argument("--zero-metadata", action="store_true", help="ablation: metadata set to 0")
+    a = p.parse_args(argv)
+    cfg = EvalConfig(a.model, a.data, a.out, a.batch, a.zero_metadata)
+    try:
+        data = SynthDataset(cfg.data)
+        predict = load_predictor(cfg.model, cfg.zero_metadata)
+    except ValueError as exc:
+        raise SystemExit(f"direg3d-eval: {exc}") from None
+    report = evaluate(predict, data, batch=cfg.batch)
+    report["model"] = str(cfg.model)
+    report["data"] = str(cfg.data)
+    cfg.out.mkdir(parents=True, exist_ok=True)
+    (cfg.out / "eval.json").write_text(json.dumps(report, indent=1))
+    plot_pck(report, cfg.out / "pck.png", str(cfg.model.name))
+    short = {
+        k: {m: report[k][m] for m in report[k] if m not in ("pck", "per_joint_mm")}
+        for k in ("mono", "stereo")
+        if k in report
+    }
+    print(json.dumps(short, indent=1))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,334 @@
+"""``direg3d-train``: one config dataclass, CLI flags override it.
+
+Reads a ``direg3d-synth`` data set (or generates a small one on the fly with ``--synth-frames``),
+trains with the paper's losses, logs every term to CSV (and TensorBoard where installed), saves
+checkpoints (``last.pt``, resumable; ``best.pt`` by validation MKPE) and runs under torchrun
+(DDP, one process per GPU or CPU group) when WORLD_SIZE is set.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import dataclasses
+import json
+import os
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from direg3d.handmodel import HandModel
+from direg3d.model import Direg3dNet, NetworkConfig
+from direg3d.synth.dataset import SynthDataset
+from direg3d.train.checkpoint import TorchPredictor, load_checkpoint, save_checkpoint
+from direg3d.train.data import Batcher, Normalizers, photometric_augment
+from direg3d.train.evaluate import evaluate
+from direg3d.train.losses import LossWeights, cross_view_loss, direg3d_losses
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    data: Path | None = None
+    out: Path = Path("runs/default")
+    synth_frames: int = 0  # generate a data set of this many frames into out/data first
+    backbone: str = "resnet10_w16"
+    decoder: bool = True
+    no_metadata: bool = False
+    steps: int = 20000
+    batch: int = 64
+    pairs: int = 16
+    lr: float = 2e-3
+    weight_decay: float = 1e-4
+    warmup: int = 300
+    seed: int = 0
+    labels: str = "3d"  # "3d" or "2d" (fine-tuning from 2D-only labels)
+    init: Path | None = None  # start from a checkpoint's weights (fine-tuning)
+    resume: bool = False
+    val_fraction: float = 0.03
+    val_every: int = 1000
+    log_every: int = 50
+    threads: int = 0
+    augment: bool = True
+    max_minutes: float = 0.0  # stop (and save) after this wall time; 0 = no limit
+    weights: LossWeights = field(default_factory=LossWeights)
+
+
+def _split(data: SynthDataset, fraction: float, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """Validation = whole frames (so pairs stay together), a fixed random share."""
+    frames = np.asarray(data["crop_frame"])
+    n_f = int(frames.max()) + 1 if len(frames) else 0
+    rng = np.random.default_rng([seed, 99])
+    val_frames = rng.random(n_f) < fraction
+    val = val_frames[frames]
+    return np.nonzero(~val)[0], np.nonzero(val)[0]
+
+
+def _lr(step: int, cfg: TrainConfig) -> float:
+    if step < cfg.warmup:
+        return cfg.lr * (step + 1) / cfg.warmup
+    t = (step - cfg.warmup) / max(cfg.steps - cfg.warmup, 1)
+    return cfg.lr * 0.5 * (1 + np.cos(np.pi * min(t, 1.0)))
+
+
+def train(cfg: TrainConfig) -> dict:
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    rank = int(os.environ.get("RANK", "0"))
+    if world > 1:
+        import torch.distributed as dist
+
+        dist.init_process_group("nccl" if torch.cuda.is_available() else "gloo")
+    device = torch.device(
+        f"cuda:{int(os.environ.get('LOCAL_RANK', 0))}" if torch.cuda.is_available() else "cpu"
+    )
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
+    torch.manual_seed(cfg.seed)
+    cfg.out.mkdir(parents=True, exist_ok=True)
+    data_path = cfg.data
+    if cfg.synth_frames and rank == 0:
+        from direg3d.synth.cli import SynthCommand, run
+
+        data_path = cfg.out / "data"
+        if not (data_path / "card.json").is_file():
+            run(
+                SynthCommand(
+                    out=data_path,
+                    frames=cfg.synth_frames,
+                    seed=cfg.seed + 1000,
+                    workers=1,
+                    frames_per_shard=min(200, cfg.synth_frames),
+                )
+            )
+    if data_path is None:
+        raise ValueError("data: give --data DIR (a direg3d-synth data set) or --synth-frames N")
+    data = SynthDataset(data_path)
+    train_idx, val_idx = _split(data, cfg.val_fraction, cfg.seed)
+    model = HandModel.default()
+    start_step = 0
+    if cfg.resume and (cfg.out / "last.pt").is_file():
+        net, norm, ck = load_checkpoint(cfg.out / "last.pt")
+        start_step = int(ck["step"])
+    elif cfg.init is not None:
+        net, norm, _ = load_checkpoint(cfg.init)
+    else:
+        norm = Normalizers.fit(data)
+        net = Direg3dNet(model, NetworkConfig(backbone=cfg.backbone, decoder=cfg.decoder))
+    net.to(device).train()
+    ddp_net = net
+    if world > 1:
+        ddp_net = torch.nn.parallel.DistributedDataParallel(net, find_unused_parameters=True)
+    opt = torch.optim.AdamW(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    if cfg.resume and start_step:
+        opt.load_state_dict(ck["optimizer"])
+    batcher = Batcher(data, norm, cfg.seed + start_step, train_idx, rank, world)
+    gen = torch.Generator().manual_seed(cfg.seed + start_step)
+    log_path = cfg.out / "log.csv"
+    writer = None
+    if rank == 0:
+        try:
+            from torch.utils.tensorboard import SummaryWriter
+
+            writer = SummaryWriter(str(cfg.out / "tb"))
+        except ImportError:
+            writer = None
+    fields: list[str] | None = None
+    best = float("inf")
+    t0 = time.perf_counter()
+    pose_mean = net.pose_mean
+    labels_3d = cfg.labels == "3d"
+    bar = tqdm(
+        range(start_step, cfg.steps),
+        initial=start_step,
+        total=cfg.steps,
+        disable=rank != 0,
+        desc="direg3d-train",
+    )
+    history = []
+    step = start_step
+    for step in bar:
+        for g in opt.param_groups:
+            g["lr"] = _lr(step, cfg)
+        b = batcher.sample(cfg.batch, cfg.pairs)
+        crops = photometric_augment(b["crops"], gen) if cfg.augment else b["crops"]
+        meta = torch.zeros_like(b["meta"]) if cfg.no_metadata else b["meta"]
+        b = {k: v.to(device) for k, v in b.items()}
+        mono, pair = ddp_net(
+            crops.to(device), meta.to(device), b["pairs"], b["stereo"], with_decoder=cfg.decoder
+        )
+        target = {
+            k: b[k] for k in ("keypoints", "vertices", "keypoints_2d", "visibility", "meta_raw")
+        }
+        terms = direg3d_losses(mono, target, cfg.weights, pose_mean, labels_3d)
+        loss = terms["total"]
+        logs = {f"mono/{k}": float(v) for k, v in terms.items()}
+        if pair is not None:
+            a, bb = b["pairs"][:, 0], b["pairs"][:, 1]
+            pt = {k: v[a] for k, v in target.items()}
+            sterms = direg3d_losses(pair, pt, cfg.weights, pose_mean, labels_3d)
+            xv = cross_view_loss(
+                pair["keypoints"],
+                b["stereo_raw"],
+                b["meta_raw"][a],
+                b["meta_raw"][bb],
+                b["keypoints_2d"][a],
+                b["keypoints_2d"][bb],
+                b["visibility"][a],
+                b["visibility"][bb],
+            )
+            loss = loss + sterms["total"] + cfg.weights.cross_view * xv
+            logs.update({f"stereo/{k}": float(v) for k, v in sterms.items()})
+            logs["stereo/cross_view"] = float(xv)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(net.parameters(), 5.0)
+        opt.step()
+        if rank == 0 and (step % cfg.log_every == 0 or step == cfg.steps - 1):
+            logs.update(
+                step=step,
+                lr=_lr(step, cfg),
+                loss=float(loss),
+                wall_s=round(time.perf_counter() - t0, 1),
+            )
+            if fields is None:
+                fields = sorted(set(logs) | {f"stereo/{k}" for k in terms} | {"stereo/cross_view"})
+                new = not (cfg.resume and log_path.is_file())
+                fh = log_path.open("a" if not new else "w", newline="")
+                wr = csv.DictWriter(
+                    fh,
+                    fieldnames=fields + ["val_mono_mkpe_mm", "val_stereo_mkpe_mm"],
+                    extrasaction="ignore",
+                )
+                if new:
+                    wr.writeheader()
+            wr.writerow(logs)
+            fh.flush()
+            if writer:
+                for k, v in logs.items():
+                    if isinstance(v, float):
+                        writer.add_scalar(k, v, step)
+            bar.set_postfix(
+                loss=f"{float(loss):.4f}", kp_mm=f"{1000 * logs['mono/keypoints'] / 3:.1f}"
+            )
+        timed_out = cfg.max_minutes > 0 and (time.perf_counter() - t0) > 60 * cfg.max_minutes
+        last = step == cfg.steps - 1 or timed_out
+        if rank == 0 and ((step + 1) % cfg.val_every == 0 or last):
+            net.eval()
+            rep = evaluate(TorchPredictor(net, norm, cfg.no_metadata), data, val_idx)
+            net.train()
+            v_mono = rep["mono"]["mkpe_mm"]
+            v_st = rep.get("stereo", {}).get("mkpe_mm", float("nan"))
+            history.append(
+                {"step": step + 1, "val_mono_mkpe_mm": v_mono, "val_stereo_mkpe_mm": v_st}
+            )
+            wr.writerow({"step": step, "val_mono_mkpe_mm": v_mono, "val_stereo_mkpe_mm": v_st})
+            fh.flush()
+            extra = {
+                "step": step + 1,
+                "optimizer": opt.state_dict(),
+                "config": _jsonable(cfg),
+                "val": rep["mono"]["mkpe_mm"],
+            }
+            save_checkpoint(cfg.out / "last.pt", net, norm, extra)
+            save_checkpoint(cfg.out / f"step_{step + 1:06d}.pt", net, norm, extra)
+            if v_mono < best:
+                best = v_mono
+                save_checkpoint(cfg.out / "best.pt", net, norm, extra)
+            tqdm.write(f"step {step + 1}: val mono MKPE {v_mono:.2f} mm, stereo {v_st:.2f} mm")
+        if timed_out:
+            break
+    summary = {
+        "steps": step + 1,
+        "wall_s": round(time.perf_counter() - t0, 1),
+        "best_val_mono_mkpe_mm": best,
+        "history": history,
+        "config": _jsonable(cfg),
+    }
+    if rank == 0:
+        (cfg.out / "train_summary.json").write_text(json.dumps(summary, indent=1))
+        if fields is not None:
+            fh.close()
+            plot_curves(log_path, cfg.out / "loss_curves.png")
+    return summary
+
+
+def _jsonable(cfg: TrainConfig) -> dict:
+    d = asdict(cfg)
+    return {k: (str(v) if isinstance(v, Path) else v) for k, v in d.items()}
+
+
+def plot_curves(log_path: Path, out: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = list(csv.DictReader(log_path.open()))
+    fig, axes = plt.subplots(1, 2, figsize=(10, 4))
+
+    def col(name):
+        pts = [(float(r["step"]), float(r[name])) for r in rows if r.get(name) not in (None, "")]
+        return np.array(pts).T if pts else np.zeros((2, 0))
+
+    for name in (
+        "mono/keypoints",
+        "mono/keypoints_param",
+        "mono/mesh_param",
+        "mono/mesh_decoder",
+        "stereo/keypoints",
+        "mono/projection_2d",
+    ):
+        s, v = col(name)
+        if len(s):
+            axes[0].plot(s, v, label=name, lw=0.8)
+    axes[0].set_yscale("log")
+    axes[0].set_xlabel("step")
+    axes[0].set_title("training losses")
+    axes[0].legend(fontsize=7)
+    for name in ("val_mono_mkpe_mm", "val_stereo_mkpe_mm"):
+        s, v = col(name)
+        if len(s):
+            axes[1].plot(s, v, "o-", label=name)
+    axes[1].set_xlabel("step")
+    axes[1].set_ylabel("mm")
+    axes[1].set_title("validation MKPE")
+    axes[1].legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+
+
+def main(argv: list[str] | None = None) -> None:
+    p = argparse.ArgumentParser(prog="direg3d-train", description=__doc__.splitlines()[0])
+    for f in dataclasses.fields(TrainConfig):
+        if f.name == "weights":
+            continue
+        default = f.default
+        flag = "--" + f.name.replace("_", "-")
+        if isinstance(default, bool):
+            p.add_argument(flag, action=argparse.BooleanOptionalAction, default=default)
+        elif f.name in ("data", "init", "out"):
+            p.add_argument(flag, type=Path, default=default)
+        else:
+            p.add_argument(flag, type=type(default), default=default)
+    for f in dataclasses.fields(LossWeights):
+        p.add_argument(
+            f"--w-{f.name.replace('_', '-')}", type=float, default=f.default, dest=f"w_{f.name}"
+        )
+    a = vars(p.parse_args(argv))
+    weights = LossWeights(**{f.name: a.pop(f"w_{f.name}") for f in dataclasses.fields(LossWeights)})
+    if a["labels"] not in ("3d", "2d"):
+        p.error(f"--labels: expected '3d' or '2d', got {a['labels']!r}")
+    cfg = TrainConfig(**a, weights=weights)
+    try:
+        summary = train(cfg)
+    except ValueError as exc:
+        raise SystemExit(f"direg3d-train: {exc}") from None
+    print(json.dumps({k: v for k, v in summary.items() if k != "config"}, indent=1))
+
+
+if __name__ == "__main__":
+    main()

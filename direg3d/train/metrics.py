@@ -1,0 +1,82 @@
+"""Evaluation metrics (NumPy): MKPE, PCK/AUC, root-relative and Procrustes-aligned MPJPE, and
+the mono scale floor. Errors in millimetres, keypoints in metres."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from direg3d.geometry.mirror import MIRROR_CAMERA
+from direg3d.handmodel.skeleton import BONE_INDEX
+
+PCK_THRESHOLDS_MM = np.linspace(0.0, 50.0, 101)
+
+
+def virtual_to_rig(
+    points_v: np.ndarray, rotation: np.ndarray, left: np.ndarray, t_rig_cam: np.ndarray
+) -> np.ndarray:
+    """(N, K, 3) virtual-camera points -> rig frame (un-mirroring left hands)."""
+    pc = np.einsum("nkj,nji->nki", points_v, rotation)  # R_vc^T p
+    pc = np.where(left[:, None, None], pc @ MIRROR_CAMERA, pc)
+    return np.einsum("nkj,nij->nki", pc, t_rig_cam[:, :3, :3]) + t_rig_cam[:, None, :3, 3]
+
+
+def hand_size(kps: np.ndarray) -> np.ndarray:
+    """Sum of the 20 bone lengths (N,), metres: the skeleton's scale."""
+    b = kps[:, BONE_INDEX[:, 1]] - kps[:, BONE_INDEX[:, 0]]
+    return np.linalg.norm(b, axis=-1).sum(-1)
+
+
+def errors_mm(pred: np.ndarray, gt: np.ndarray) -> np.ndarray:
+    return 1000.0 * np.linalg.norm(pred - gt, axis=-1)
+
+
+def auc(err_mm: np.ndarray) -> float:
+    pck = np.array([(err_mm <= t).mean() for t in PCK_THRESHOLDS_MM])
+    return float(np.trapezoid(pck, PCK_THRESHOLDS_MM) / PCK_THRESHOLDS_MM[-1])
+
+
+def pck_curve(err_mm: np.ndarray) -> np.ndarray:
+    return np.array([(err_mm <= t).mean() for t in PCK_THRESHOLDS_MM])
+
+
+def procrustes_align(pred: np.ndarray, gt: np.ndarray) -> np.ndarray:
+    """Similarity-align each pred (N, K, 3) to gt (scale, rotation, translation)."""
+    mp, mg = pred.mean(1, keepdims=True), gt.mean(1, keepdims=True)
+    p, g = pred - mp, gt - mg
+    h = np.einsum("nki,nkj->nij", p, g)
+    u, s, vt = np.linalg.svd(h)
+    d = np.sign(
+        np.linalg.det(np.einsum("nij,njk->nik", vt.transpose(0, 2, 1), u.transpose(0, 2, 1)))
+    )
+    corr = np.ones_like(s)
+    corr[:, -1] = d
+    r = np.einsum("nji,nj,nkj->nik", vt, corr, u)  # V diag U^T
+    scale = (s * corr).sum(1) / (p**2).sum((1, 2))
+    return scale[:, None, None] * np.einsum("nij,nkj->nki", r, p) + mg
+
+
+def summarise(pred_rig: np.ndarray, gt_rig: np.ndarray) -> dict:
+    err = errors_mm(pred_rig, gt_rig)
+    rr = errors_mm(pred_rig - pred_rig[:, :1], gt_rig - gt_rig[:, :1])
+    pa = errors_mm(procrustes_align(pred_rig, gt_rig), gt_rig)
+    return {
+        "count": int(pred_rig.shape[0]),
+        "mkpe_mm": float(err.mean()),
+        "auc_0_50": auc(err),
+        "mpjpe_root_relative_mm": float(rr.mean()),
+        "pa_mpjpe_mm": float(pa.mean()),
+        "per_joint_mm": err.mean(0).round(2).tolist(),
+        "median_mm": float(np.median(err)),
+    }
+
+
+def scale_floor_mm(gt_cam: np.ndarray, mean_size: float) -> float:
+    """MKPE of an oracle that knows the hand in the image but assumes a mean-size hand: true
+    camera-frame keypoints scaled about the camera centre by mean size / true size."""
+    s = mean_size / hand_size(gt_cam)
+    return float(errors_mm(gt_cam * s[:, None, None], gt_cam).mean())
+
+
+def known_shape_correction(pred_cam: np.ndarray, gt_cam: np.ndarray) -> np.ndarray:
+    """Predictions scaled about the camera centre by true size / predicted size."""
+    return pred_cam * (hand_size(gt_cam) / hand_size(pred_cam))[:, None, None]

@@ -1,0 +1,163 @@
+"""The network, the losses and a tiny overfit (issue 5)."""
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+pytest.importorskip("numba")
+
+from direg3d.geometry import default_rig  # noqa: E402
+from direg3d.handmodel import HandModel  # noqa: E402
+from direg3d.model import Direg3dNet, NetworkConfig  # noqa: E402
+from direg3d.synth.cli import SynthCommand, run  # noqa: E402
+from direg3d.synth.dataset import SynthDataset  # noqa: E402
+from direg3d.train import losses as L  # noqa: E402
+from direg3d.train.data import Batcher, Normalizers  # noqa: E402
+from direg3d.train.projection import project_fisheye  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory):
+    out = tmp_path_factory.mktemp("modeldata")
+    run(SynthCommand(out=out, frames=40, seed=3, workers=1, frames_per_shard=40))
+    return SynthDataset(out)
+
+
+@pytest.fixture(scope="module")
+def tiny():
+    torch.manual_seed(0)
+    return Direg3dNet(
+        HandModel.default(), NetworkConfig(backbone="resnet6_w8", fused=64, latent=16)
+    )
+
+
+def test_torch_projection_matches_numpy(rng):
+    cam = default_rig()["left"].camera
+    pts = rng.normal([0, 0.1, 0.4], 0.15, (500, 3))
+    pts[:, 2] = np.abs(pts[:, 2]) + 0.05
+    ref, valid = cam.project(pts)
+    k = torch.as_tensor(cam.K, dtype=torch.float64)[None]
+    d = torch.as_tensor(cam.distortion, dtype=torch.float64)[None]
+    ours = project_fisheye(torch.as_tensor(pts)[None], k, d)[0].numpy()
+    assert np.abs(ours[valid] - ref[valid]).max() < 1e-6
+
+
+def test_outputs_shapes_and_one_backbone_call(tiny, data):
+    b = Batcher(data, Normalizers.fit(data), 0).sample(12, 3)
+    calls = []
+    hook = tiny.backbone.register_forward_hook(lambda m, i, o: calls.append(i[0].shape[0]))
+    mono, pair = tiny(b["crops"], b["meta"], b["pairs"], b["stereo"], with_decoder=True)
+    hook.remove()
+    assert calls == [12], "one backbone pass over all crops; the stereo heads reuse its features"
+    n, p = 12, b["pairs"].shape[0]
+    assert mono["keypoints"].shape == (n, 21, 3) and mono["vertices"].shape == (n, 818, 3)
+    assert mono["logvar"].shape == (n, 21) and mono["vertices_decoder"].shape == (n, 818, 3)
+    assert pair["keypoints"].shape == (p, 21, 3) and p == 3
+    # virtual camera frame: an untrained net puts the wrist on the optical axis at the prior depth
+    assert torch.allclose(mono["wrist"][:, 2].mean(), torch.tensor(0.45), atol=0.2)
+
+
+def test_losses_zero_at_truth_and_grow(data, tiny):
+    b = Batcher(data, Normalizers.fit(data), 1).sample(8, 2)
+    gt = {k: b[k] for k in ("keypoints", "vertices", "keypoints_2d", "visibility", "meta_raw")}
+    kp, v = gt["keypoints"], gt["vertices"]
+    z = tiny.pose_mean
+    assert float(L.keypoint_l1(kp, kp)) == 0
+    assert float(L.bone_length_loss(kp, kp)) == 0
+    assert float(L.bone_angle_loss(kp, kp)) < 1e-6
+    assert float(L.projection_loss(kp, gt["meta_raw"], gt["keypoints_2d"], gt["visibility"])) < 2e-4
+    err = torch.linalg.vector_norm(torch.full_like(kp, 0.01), dim=-1)
+    assert abs(float(L.variance_nll(kp + 0.01, kp, 2 * torch.log(err + 1e-4)))) < 1e-5
+    assert float(L.regularisation(z.expand(4, 45), torch.zeros(4, 10), z)) == 0
+    a, bb = b["pairs"][:, 0], b["pairs"][:, 1]
+    xv0 = L.cross_view_loss(
+        kp[a],
+        b["stereo_raw"],
+        gt["meta_raw"][a],
+        gt["meta_raw"][bb],
+        gt["keypoints_2d"][a],
+        gt["keypoints_2d"][bb],
+        gt["visibility"][a],
+        gt["visibility"][bb],
+    )
+    assert float(xv0) < 2e-4
+    for scale in (0.005, 0.02):
+        off = kp + scale * torch.randn_like(kp)
+        assert float(L.keypoint_l1(off, kp)) > 0
+        assert float(L.bone_length_loss(off, kp)) > 0
+        assert float(L.bone_angle_loss(off, kp)) > 0
+        assert (
+            float(L.projection_loss(off, gt["meta_raw"], gt["keypoints_2d"], gt["visibility"]))
+            > 1e-3
+        )
+        xv = L.cross_view_loss(
+            off[a],
+            b["stereo_raw"],
+            gt["meta_raw"][a],
+            gt["meta_raw"][bb],
+            gt["keypoints_2d"][a],
+            gt["keypoints_2d"][bb],
+            gt["visibility"][a],
+            gt["visibility"][bb],
+        )
+        assert float(xv) > float(xv0)
+        assert float(L.keypoint_l1(v + scale, v)) > 0
+    grow = [float(L.keypoint_l1(kp + s, kp)) for s in (0.001, 0.01, 0.1)]
+    assert grow == sorted(grow)
+
+
+def test_tiny_set_overfits(data):
+    torch.manual_seed(0)
+    net = Direg3dNet(
+        HandModel.default(),
+        NetworkConfig(backbone="resnet6_w8", fused=128, latent=16, decoder=False),
+    )
+    norm = Normalizers.fit(data)
+    idx = np.arange(min(64, data.num_crops))
+    batcher = Batcher(data, norm, 0)
+    b = batcher.make(idx, np.zeros((0, 2), int), np.zeros(0, int))
+    opt = torch.optim.Adam(net.parameters(), lr=3e-3)
+    w = L.LossWeights(mesh_param=0.2, variance=0.0)
+    for _step in range(600):
+        mono, _ = net(b["crops"], b["meta"], b["pairs"], b["stereo"])
+        t = {k: b[k] for k in ("keypoints", "vertices", "keypoints_2d", "visibility", "meta_raw")}
+        loss = L.direg3d_losses(mono, t, w, net.pose_mean)["total"]
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    net.eval()
+    with torch.no_grad():
+        mono, _ = net(b["crops"], b["meta"], b["pairs"], b["stereo"])
+    mkpe = 1000 * torch.linalg.vector_norm(mono["keypoints"] - b["keypoints"], dim=-1).mean()
+    print(f"tiny overfit: {len(idx)} crops, MKPE {float(mkpe):.2f} mm")
+    assert float(mkpe) < 5.0
+
+
+def test_smoke_onnx_export(tiny, tmp_path):
+    ort = pytest.importorskip("onnxruntime")
+    tiny.eval()
+
+    class Wrapper(torch.nn.Module):
+        def __init__(self, net):
+            super().__init__()
+            self.net = net
+
+        def forward(self, crops, meta):
+            out = self.net.forward_head(self.net.forward_features(crops, meta))
+            return out["keypoints"], out["vertices"]
+
+    x = torch.rand(2, 1, 128, 128)
+    m = torch.randn(2, 28) * 0.3
+    torch.onnx.export(
+        Wrapper(tiny),
+        (x, m),
+        str(tmp_path / "t.onnx"),
+        input_names=["crops", "meta"],
+        opset_version=17,
+        dynamo=False,
+    )
+    sess = ort.InferenceSession(str(tmp_path / "t.onnx"), providers=["CPUExecutionProvider"])
+    k, _ = sess.run(None, {"crops": x.numpy(), "meta": m.numpy()})
+    with torch.no_grad():
+        ref = Wrapper(tiny)(x, m)[0].numpy()
+    assert np.abs(k - ref).max() < 1e-4

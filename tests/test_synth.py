@@ -1,0 +1,155 @@
+"""Synthetic data: projections, visibility, mirroring, determinism, reader, crops/metadata."""
+
+import json
+
+import numpy as np
+import pytest
+
+pytest.importorskip("numba")
+
+from direg3d.geometry import default_rig, mirror_image, mirror_points  # noqa: E402
+from direg3d.geometry.views import prepare_views, warp_crops  # noqa: E402
+from direg3d.handmodel import HandModel  # noqa: E402
+from direg3d.synth.cli import SynthCommand, run  # noqa: E402
+from direg3d.synth.dataset import SynthDataset  # noqa: E402
+from direg3d.synth.raster import edge_bend_px  # noqa: E402
+from direg3d.synth.render import Lighting, Skin, render_view  # noqa: E402
+from direg3d.synth.scene import RIG_MIRROR  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    out = tmp_path_factory.mktemp("synth")
+    rig = out / "rig.json"
+    default_rig().save(rig)
+    run(
+        SynthCommand(
+            out=out / "a",
+            frames=24,
+            seed=5,
+            workers=1,
+            frames_per_shard=12,
+            rigs=(rig,),
+            store_frames=True,
+            preview=True,
+        )
+    )
+    return out
+
+
+def test_card_and_preview(dataset):
+    card = json.loads((dataset / "a" / "card.json").read_text())
+    assert card["frames"] == 24 and card["shards"] == 2
+    assert card["crops"] > 10 and card["stereo_pairs"] > 0
+    assert sum(card["wrist_depth_hist"]["counts"]) == card["hands"]
+    assert (dataset / "a" / "preview.png").stat().st_size > 10_000
+
+
+def test_stored_2d_keypoints_are_projections(dataset):
+    d = SynthDataset(dataset / "a")
+    for c in range(d.num_crops):
+        f, k, h = d["crop_frame"][c], int(d["crop_camera"][c]), d["crop_hand"][c]
+        cam = d.camera(f, k)
+        kc = np.asarray(d["hand_keypoints_cam"][h, k], np.float64)
+        left = d["crop_side"][c] == 1
+        views = prepare_views([cam], np.array([0]), d["crop_box"][c][None], np.array([left]))
+        pix, _ = cam.project(mirror_points(kc) if left else kc)
+        s = (views.boxes[0, 2] - views.boxes[0, 0]) / 128
+        expect = (pix - views.boxes[0, :2]) / s
+        np.testing.assert_allclose(d["crop_keypoints_2d"][c], expect, atol=1e-3)
+        # and the virtual-frame keypoints are R_vc times the (mirrored) camera-frame ones
+        kv = (mirror_points(kc) if left else kc) @ d["crop_rotation"][c].T
+        np.testing.assert_allclose(d["crop_keypoints_virtual"][c], kv, atol=1e-5)
+
+
+def test_stored_crop_and_meta_equal_geometry(dataset):
+    d = SynthDataset(dataset / "a")
+    for c in range(d.num_crops):
+        f, k = d["crop_frame"][c], int(d["crop_camera"][c])
+        cam = d.camera(f, k)
+        frame = np.ascontiguousarray(d["frame_images"][f, k, : cam.height, : cam.width])
+        left = np.array([d["crop_side"][c] == 1])
+        views = prepare_views([cam], np.array([0]), d["crop_box"][c][None], left)
+        crop = warp_crops([frame], np.array([0]), views.affines, np.zeros((1, 128, 128), np.uint8))
+        np.testing.assert_array_equal(crop[0], d["crop_image"][c])
+        np.testing.assert_allclose(views.metadata[0], d["crop_meta"][c], rtol=1e-12, atol=1e-12)
+
+
+def test_visible_keypoints_on_silhouette(dataset):
+    d = SynthDataset(dataset / "a")
+    from direg3d.synth.dataset import SynthConfig, make_frame
+
+    # re-render shard 0 (deterministic) and check visibility against its hand masks
+    rig = default_rig()
+    rng = np.random.default_rng([5, 0])
+    model = HandModel.default()
+    fr = make_frame(rng, model, SynthConfig(seed=5, rigs=(rig,)))
+    assert fr.crops, "the first frame has detections"
+    for c in fr.crops:
+        rc = fr.scene.rig.cameras[c["camera"]]
+        pix, _ = rc.camera.project(rc.rig_to_camera(fr.scene.hands[c["hand"]].keypoints))
+        view = fr.views[c["camera"]]
+        for kp in np.nonzero(c["visibility"])[0]:
+            u, v = np.round(pix[kp]).astype(int)
+            assert view.hand_id[v, u] == c["hand"]
+    np.testing.assert_array_equal(fr.views[0].image, d["frame_images"][0, 0, :480, :640])
+
+
+def test_left_hand_render_is_mirror_of_mirrored_scene():
+    model = HandModel.default()
+    cam = default_rig()["left"].camera  # cx = 319.5: the mirror maps pixels onto pixels
+    verts, _ = model.forward(
+        np.array([0.3, 2.5, 0.2]), np.zeros(45), np.zeros(10), np.array([0.02, 0.05, 0.35])
+    )
+    left = verts @ RIG_MIRROR  # a left hand, here directly in camera coordinates
+    bg = np.zeros((480, 640), np.float32)
+    light = Lighting(read_noise=0.0, shot_noise=0.0, vignetting=0.0, light_dir=(0.0, 0.0, -1.0))
+    skin = [Skin(variation=0.0)]
+    zero = [np.zeros(model.num_vertices)]
+    a = render_view(cam, [left], model.faces, skin, zero, light, bg, np.random.default_rng(0))
+    b = render_view(
+        cam, [mirror_points(left)], model.faces, skin, zero, light, bg, np.random.default_rng(0)
+    )
+    mirrored = mirror_image(b.image, cam.cx)
+    diff = np.abs(a.image.astype(int) - mirrored.astype(int))
+    assert (a.hand_id >= 0).sum() > 500
+    assert np.mean(diff <= 2) > 0.995
+    assert (
+        np.mean((a.hand_id >= 0) == (mirror_image(b.hand_id.astype(np.uint8) + 1, cam.cx) > 0))
+        > 0.998
+    )
+
+
+def test_deterministic_by_seed(tmp_path):
+    for name in ("x", "y"):
+        run(SynthCommand(out=tmp_path / name, frames=4, seed=9, workers=1, frames_per_shard=4))
+    run(SynthCommand(out=tmp_path / "z", frames=4, seed=10, workers=1, frames_per_shard=4))
+    x, y, z = (SynthDataset(tmp_path / n) for n in "xyz")
+    for key in ("crop_image", "crop_meta", "hand_keypoints_rig", "pair_stereo"):
+        np.testing.assert_array_equal(x[key], y[key])
+    assert not np.array_equal(x["hand_keypoints_rig"][:1], z["hand_keypoints_rig"][:1])
+
+
+def test_reader_round_trip_and_iterator(dataset):
+    d = SynthDataset(dataset / "a")
+    n = d.num_crops
+    batches = list(d.iter_crops(batch_size=5))
+    assert sum(b["crops"].shape[0] for b in batches) == n
+    assert batches[0]["crops"].shape[1:] == (1, 128, 128) and batches[0]["meta"].dtype == np.float32
+    # global indices: crop_hand points at the hand of the crop's frame
+    assert (d["hand_frame"][d["crop_hand"]] == d["crop_frame"]).all()
+    pairs = d["pair_crops"]
+    assert (d["crop_hand"][pairs[:, 0]] == d["crop_hand"][pairs[:, 1]]).all()
+    v = d.vertices_camera(0, 0)
+    k = np.asarray(d["hand_keypoints_cam"][0, 0])
+    assert np.linalg.norm(v.mean(0) - k.mean(0)) < 0.05
+    with pytest.raises(ValueError, match="not a direg3d-synth data set"):
+        SynthDataset(dataset)
+
+
+def test_fisheye_edges_are_straight_enough():
+    model = HandModel.default()
+    cam = default_rig()["left"].camera
+    verts, _ = model.forward(np.zeros(3), np.zeros(45), np.zeros(10), np.array([-0.25, 0.1, 0.2]))
+    # straight edges in the image: the fisheye bends them by well under a pixel (ARCHITECTURE.md)
+    assert edge_bend_px(cam, verts, model.faces) < 0.6
