@@ -205,7 +205,7 @@ class HandTracker:
             best[key] = _Crop(k, d.side, box, float(d.score), True)
         if self.options.detection_free:
             for side, hand in self._last.items():
-                for k, cam in enumerate(self.cameras):
+                for k in range(len(self.cameras)):
                     if (k, side) in best or images[k] is None:
                         continue
                     box = self._predict_box(k, hand)

@@ -127,8 +127,8 @@ def make_frame(rng: np.random.Generator, model: HandModel, config: SynthConfig) 
     cams = [rc.camera for rc in scene.rig]
     crops: list[dict] = []
     det_boxes, det_cam, det_hand = [], [], []
-    for k, (rc, view) in enumerate(zip(scene.rig, views, strict=True)):
-        for h, _hand in enumerate(scene.hands):
+    for k, view in enumerate(views):
+        for h in range(len(scene.hands)):
             box = config.detector.detect(rng, view.hand_id == h)
             if box is not None:
                 det_boxes.append(box)

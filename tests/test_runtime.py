@@ -1,0 +1,225 @@
+"""HandTracker (issue 7): against the torch model, mirroring, stereo, bad input, budget."""
+
+import numpy as np
+import pytest
+
+from direg3d.geometry import default_rig
+from direg3d.runtime import (
+    BudgetSettings,
+    Detection,
+    HandTracker,
+    HandTrackerOptions,
+    LatencyBudget,
+    OneEuroFilter,
+    OneEuroSettings,
+)
+
+
+@pytest.fixture(scope="module")
+def setup(small_export):
+    from direg3d.synth.dataset import SynthConfig, make_frame
+    from direg3d.handmodel import HandModel
+
+    rig = default_rig()
+    model = HandModel.default()
+    rng = np.random.default_rng(7)
+    # a frame where both hands are seen by both cameras
+    for _ in range(50):
+        fr = make_frame(rng, model, SynthConfig(rigs=(rig,)))
+        cams = {(c["camera"], c["side"]) for c in fr.crops}
+        if len(cams) == 4:
+            break
+    frames = {rc.name: v.image for rc, v in zip(rig, fr.views, strict=True)}
+    dets = [
+        Detection(rig.names[c["camera"]], ("right", "left")[c["side"]], tuple(c["box"]), 0.9)
+        for c in fr.crops
+    ]
+    return {"rig": rig, "frames": frames, "dets": dets, "frame": fr, **small_export}
+
+
+def make(setup, path="fp32", **kw):
+    opts = HandTrackerOptions(
+        model_path=setup[path],
+        rig=setup["rig"],
+        min_confidence=0.0,
+        warmup_runs=1,
+        filter=OneEuroSettings(enabled=False),
+        **kw,
+    )
+    return HandTracker.create(opts)
+
+
+def test_matches_torch_model_on_same_crops(setup):
+    import torch
+
+    from direg3d.export.graph import InferenceGraph
+    from direg3d.geometry.views import prepare_views, warp_crops
+
+    with make(setup) as tracker:
+        res = tracker.track(setup["frames"], setup["dets"], 0.0)
+    assert len(res.hands) == 2 and all(h.stereo for h in res.hands)
+    # the same crops through the torch graph
+    rig = setup["rig"]
+    dets = sorted(setup["dets"], key=lambda d: -d.score)
+    idx = np.array([rig.index(d.camera) for d in dets])
+    views = prepare_views(
+        [rc.camera for rc in rig],
+        idx,
+        np.array([d.box for d in dets]),
+        np.array([d.side == "left" for d in dets]),
+    )
+    crops = warp_crops(
+        [setup["frames"][n] for n in rig.names],
+        idx,
+        views.affines,
+        np.zeros((len(dets), 128, 128), np.uint8),
+    )
+    graph = InferenceGraph(setup["net"], setup["norm"]).eval()
+    with torch.no_grad():
+        out = graph(
+            torch.as_tensor(crops[:, None]),
+            torch.as_tensor(views.metadata, dtype=torch.float32),
+            torch.zeros(0, 2, dtype=torch.long),
+            torch.zeros(0, 12),
+        )
+    # mono outputs of each crop, mapped to the rig, agree with the tracker's single-view path
+    with make(setup, budget=BudgetSettings(window=10, hold=1)) as tracker:
+        tracker.budget.level = 1  # no stereo: each hand from its best view
+        mono = tracker.track(setup["frames"], setup["dets"], 0.0)
+    for h in mono.hands:
+        i = next(j for j, d in enumerate(dets) if d.side == h.side and d.camera == h.views[0])
+        k = idx[i]
+        r = rig.cameras[k].T_rig_cam
+        to_cam = views.rotations[i].T
+        if h.side == "left":
+            to_cam = np.diag([-1.0, 1, 1]) @ to_cam
+        ref = out[0][i].numpy() @ (r[:3, :3] @ to_cam).T + r[:3, 3]
+        assert np.abs(h.keypoints - ref).max() < 1e-4
+
+
+def test_int8_tracker_close_to_fp32(setup):
+    with make(setup, "fp32") as a, make(setup, "int8") as b:
+        ra, rb = (
+            a.track(setup["frames"], setup["dets"], 0.0),
+            b.track(setup["frames"], setup["dets"], 0.0),
+        )
+    for ha in ra.hands:
+        hb = rb.hand(ha.side)
+        assert hb is not None
+        assert 1000 * np.linalg.norm(ha.keypoints - hb.keypoints, axis=1).mean() < 15.0
+
+
+def test_left_right_mirroring_consistency(setup):
+    """A left-hand detection of the mirrored image gives the mirror of the right-hand result."""
+    rig = default_rig()
+    cam = rig["left"].camera
+    img = setup["frames"]["left"]
+    from direg3d.geometry import mirror_image
+
+    det = next(d for d in setup["dets"] if d.camera == "left" and d.side == "right")
+    x0, y0, x1, y1 = det.box
+    mdet = Detection("left", "left", (2 * cam.cx - x1, y0, 2 * cam.cx - x0, y1), 0.9)
+    with make(setup) as tracker:
+        r = tracker.track({"left": img}, [det], 0.0).hand("right")
+        tracker.reset()
+        l_ = tracker.track({"left": mirror_image(img, cam.cx)}, [mdet], 0.0).hand("left")
+    # mirrored in the left camera's frame: x -> -x
+    t = rig["left"].T_rig_cam
+    rc = (r.keypoints - t[:3, 3]) @ t[:3, :3]
+    lc = (l_.keypoints - t[:3, 3]) @ t[:3, :3]
+    np.testing.assert_allclose(lc * [-1, 1, 1], rc, atol=2e-3)
+
+
+def test_stereo_path_when_both_views_see_a_hand(setup):
+    with make(setup, detection_free=False) as tracker:
+        res = tracker.track(setup["frames"], setup["dets"], 0.0)
+        assert {h.views for h in res.hands} == {("left", "right")}
+        one_view = [d for d in setup["dets"] if d.camera == "left"]
+        res1 = tracker.track(setup["frames"], one_view, 0.1)
+    assert all(not h.stereo for h in res1.hands)
+
+
+def test_more_than_four_and_no_detections(setup):
+    with make(setup, detection_free=False) as tracker:
+        extra = setup["dets"] + [Detection("left", "right", (10.0, 10.0, 90.0, 90.0), 0.1)]
+        res = tracker.track(setup["frames"], extra, 0.0)
+        assert any("duplicate" in s for s in res.skipped)
+        empty = tracker.track(setup["frames"], [], 0.1)
+        assert empty.hands == () and empty.timings.inference_ms == 0
+
+
+@pytest.mark.parametrize(
+    "frames, match",
+    [
+        ({"left": np.zeros((480, 640), np.float32)}, "frames\\['left'\\]: expected a uint8"),
+        ({"left": np.zeros((240, 320), np.uint8)}, "expected shape \\(480, 640\\)"),
+        ({"middle": np.zeros((480, 640), np.uint8)}, "unknown camera 'middle'"),
+    ],
+)
+def test_bad_frames_raise_and_tracker_survives(setup, frames, match):
+    with make(setup) as tracker:
+        with pytest.raises(ValueError, match=match):
+            tracker.track(frames, setup["dets"], 0.0)
+        assert len(tracker.track(setup["frames"], setup["dets"], 0.1).hands) == 2
+
+
+def test_bad_detections_skipped(setup):
+    bad = [
+        Detection("left", "right", (np.nan, 0, 10, 10), 0.9),
+        Detection("left", "right", (50, 50, 40, 80), 0.9),
+        Detection("right", "left", (700, 500, 800, 600), 0.9),
+    ]
+    with make(setup, detection_free=False) as tracker:
+        res = tracker.track(setup["frames"], bad, 0.0)
+        assert res.hands == () and len(res.skipped) == 3
+        assert (
+            "finite" in res.skipped[0]
+            and "degenerate" in res.skipped[1]
+            and "off the image" in res.skipped[2]
+        )
+        with pytest.raises(ValueError, match="detections\\[0\\].camera: unknown camera"):
+            tracker.track(setup["frames"], [Detection("top", "right", (0, 0, 10, 10))], 0.0)
+        with pytest.raises(ValueError, match="side"):
+            tracker.track(setup["frames"], [Detection("left", "up", (0, 0, 10, 10))], 0.0)
+        assert len(tracker.track(setup["frames"], setup["dets"], 0.2).hands) == 2
+
+
+def test_detection_free_tracking(setup):
+    with make(setup) as tracker:
+        tracker.track(setup["frames"], setup["dets"], 0.0)
+        res = tracker.track(setup["frames"], [], 1 / 30)
+    assert len(res.hands) == 2 and not any(h.from_detection for h in res.hands)
+
+
+def test_options_rejected_at_creation(setup):
+    with pytest.raises(ValueError, match="threads"):
+        HandTrackerOptions(model_path=setup["fp32"], threads=0)
+    with pytest.raises(ValueError, match="min_confidence"):
+        HandTrackerOptions(model_path=setup["fp32"], min_confidence=1.5)
+    with pytest.raises(ValueError, match="model_path: no such file"):
+        HandTracker.create(model_path=setup["root"] / "nope.onnx")
+    with pytest.raises(ValueError, match="either an options object or keyword"):
+        HandTracker.create(HandTrackerOptions(model_path=setup["fp32"]), threads=2)
+
+
+def test_budget_sheds_and_recovers():
+    b = LatencyBudget(BudgetSettings(budget_ms=5.0, window=30, hold=30))
+    for _ in range(40):
+        b.update(8.0, True)
+    assert b.level == 1
+    for _ in range(40):
+        b.update(8.0, True)
+    assert b.level == 2
+    for _ in range(80):
+        b.update(1.0, True)
+    assert b.level == 0
+
+
+def test_one_euro_smooths_jitter_and_follows_motion():
+    rng = np.random.default_rng(0)
+    f = OneEuroFilter(OneEuroSettings())
+    still = [f(np.array([0.1, 0.2, 0.3]) + rng.normal(0, 0.002, 3), t / 60) for t in range(120)]
+    assert np.std(np.array(still)[60:], axis=0).max() < 0.001
+    f.reset()
+    moving = [f(np.array([t / 60 * 1.0, 0, 0]), t / 60) for t in range(120)]
+    assert abs(moving[-1][0] - 119 / 60) < 0.02  # 1 m/s: lag under 2 cm
