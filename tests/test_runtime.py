@@ -17,8 +17,8 @@ from direg3d.runtime import (
 
 @pytest.fixture(scope="module")
 def setup(small_export):
-    from direg3d.synth.dataset import SynthConfig, make_frame
     from direg3d.handmodel import HandModel
+    from direg3d.synth.dataset import SynthConfig, make_frame
 
     rig = default_rig()
     model = HandModel.default()

@@ -2,8 +2,9 @@
 
 Our typed ``QuantizationSettings`` is translated into onnxruntime's options in one function
 (:meth:`QuantizationSettings.to_ort`). Only the image backbone and the metadata/fusion FC layers
-are quantized; the heads and the hand layer (skinning, rotations: small, precision-sensitive)
-stay fp32, which is where int8 error would cost millimetres.
+are quantized, and with ``quantize_heads`` the heads' fully connected layers; the hand layer
+(skinning, rotations, the kinematic chain: few FLOPs, precision-sensitive) always stays fp32.
+Which variant ships is decided by ``benchmarks/int8_variants.py`` (size, latency, MKPE).
 
 On x86 CPUs without VNNI (AVX2 only, such as AMD Zen 1), onnxruntime's u8s8 kernels use
 ``vpmaddubsw``, whose 16-bit intermediate sums can saturate; ``reduce_range=True`` quantizes
@@ -22,6 +23,8 @@ import onnx
 from direg3d.calibration.readers import CalibrationMethod
 
 QUANTIZED_PREFIXES = ("/backbone/", "/meta/", "/fusion/", "/stereo_meta/", "/stereo_fusion/")
+HEAD_PREFIXES = ("/heads/", "/stereo_heads/")
+STEM_PREFIX = "/backbone/stem/"
 QUANTIZED_OPS = ("Conv", "Gemm", "MatMul", "Add", "Relu", "GlobalAveragePool", "Flatten", "Concat")
 
 
@@ -33,6 +36,15 @@ class QuantizationSettings:
     calibration_count: int = 256
     percentile: float = 99.99
     prefixes: tuple[str, ...] = QUANTIZED_PREFIXES
+    quantize_heads: bool = True
+    quantize_stem: bool = True
+
+    def selected(self, name: str) -> bool:
+        """Whether a node (by its exported name) is quantized under these settings."""
+        prefixes = self.prefixes + (HEAD_PREFIXES if self.quantize_heads else ())
+        if not self.quantize_stem and name.startswith(STEM_PREFIX):
+            return False
+        return name.startswith(prefixes)
 
     def to_ort(self, model_path: Path) -> dict:
         """keyword arguments of ``onnxruntime.quantization.quantize_static``."""
@@ -41,9 +53,7 @@ class QuantizationSettings:
 
         model = onnx.load(str(model_path))
         nodes = [
-            n.name
-            for n in model.graph.node
-            if n.op_type in QUANTIZED_OPS and n.name.startswith(self.prefixes)
+            n.name for n in model.graph.node if n.op_type in QUANTIZED_OPS and self.selected(n.name)
         ]
         method = {
             CalibrationMethod.MINMAX: OrtMethod.MinMax,

@@ -80,3 +80,14 @@ class TorchPredictor:
         )
         pk = pair["keypoints"].numpy() if pair is not None else np.zeros((0, 21, 3))
         return mono["keypoints"].numpy(), pk
+
+
+def slim_checkpoint(src: Path, dst: Path, note: dict | None = None) -> Path:
+    """Copy of a checkpoint without the optimizer state (for shipping), with extra notes."""
+    ck = torch.load(Path(src), map_location="cpu", weights_only=False)
+    ck.pop("optimizer", None)
+    ck.update(note or {})
+    dst = Path(dst)
+    dst.parent.mkdir(parents=True, exist_ok=True)
+    torch.save(ck, dst)
+    return dst

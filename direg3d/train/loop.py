@@ -54,6 +54,7 @@ class TrainConfig:
     threads: int = 0
     augment: bool = True
     max_minutes: float = 0.0  # stop (and save) after this wall time; 0 = no limit
+    stop_at: int = 0  # stop (and save) after this many steps, keeping the schedule of ``steps``
     weights: LossWeights = field(default_factory=LossWeights)
 
 
@@ -213,7 +214,9 @@ def train(cfg: TrainConfig) -> dict:
             bar.set_postfix(
                 loss=f"{float(loss):.4f}", kp_mm=f"{1000 * logs['mono/keypoints'] / 3:.1f}"
             )
-        timed_out = cfg.max_minutes > 0 and (time.perf_counter() - t0) > 60 * cfg.max_minutes
+        timed_out = (cfg.max_minutes > 0 and (time.perf_counter() - t0) > 60 * cfg.max_minutes) or (
+            cfg.stop_at > 0 and step + 1 >= cfg.stop_at
+        )
         last = step == cfg.steps - 1 or timed_out
         if rank == 0 and ((step + 1) % cfg.val_every == 0 or last):
             net.eval()
