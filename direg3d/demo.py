@@ -64,22 +64,33 @@ def _sequence(rng, model, n: int):
 def run(config: DemoConfig) -> dict:
     from direg3d.handmodel import BONES, HandModel
     from direg3d.runtime import Detection, HandTracker, HandTrackerOptions
+    from direg3d.synth.background import sample_background
     from direg3d.synth.dataset import render_scene
+    from direg3d.synth.render import Lighting, Skin
     from direg3d.synth.scene import RIG_MIRROR, DetectorSimulation, Scene, SceneHand
 
     rng = np.random.default_rng(config.seed)
     rig = default_rig()
     model = HandModel.default()
     seqs = _sequence(rng, model, config.frames)
-    detector = DetectorSimulation(miss_p=0.0, truncate_p=0.0)
+    # a detector that misses 30 % of the time: detection-free tracking fills those frames
+    detector = DetectorSimulation(miss_p=0.3, truncate_p=0.0)
     opts = (
         HandTrackerOptions(rig=rig)
         if config.model is None
         else HandTrackerOptions(model_path=config.model, rig=rig)
     )
     errors, stereo_errors, latency, pre_post = [], [], [], []
+    lost = 0
+    from_tracking = 0
     shots = []
     keep = set(np.linspace(0, config.frames - 1, config.strip).round().astype(int))
+    # one scene: lights, skins and background stay fixed while the hands move
+    lighting = Lighting.sample(rng)
+    skins = [Skin.sample(rng) for _ in range(2)]
+    noise = [s.variation * rng.standard_normal(model.num_vertices) for s in skins]
+    cam0 = rig.cameras[0].camera
+    background, _ = sample_background(rng, cam0.width + 64, cam0.height + 16, "clutter")
     with HandTracker.create(opts) as tracker:
         for f in range(config.frames):
             hands = []
@@ -89,19 +100,19 @@ def run(config: DemoConfig) -> dict:
                     verts, kps = verts @ RIG_MIRROR, kps @ RIG_MIRROR
                 hands.append(SceneHand(side, seq[f], verts, kps))
             scene = Scene(rig, hands)
-            views = render_scene(scene, model, rng)
+            views = render_scene(scene, model, rng, lighting, skins, background, noise)
             frames = {rc.name: v.image for rc, v in zip(rig, views, strict=True)}
             dets = []
             for _k, (rc, view) in enumerate(zip(rig, views, strict=True)):
                 for h, hand in enumerate(hands):
-                    if hand.side in tracker.tracked_sides and tracker.options.detection_free:
-                        continue  # detection-free: the tracker predicts this box itself
                     box = detector.detect(rng, view.hand_id == h)
                     if box is not None:
                         dets.append(Detection(rc.name, hand.side, tuple(box), 0.9))
             res = tracker.track(frames, dets, f / config.fps)
+            lost += 2 - len(res.hands)
             latency.append(res.timings.total_ms)
             pre_post.append(res.timings.preprocess_ms + res.timings.postprocess_ms)
+            from_tracking += sum(not h.from_detection for h in res.hands)
             for hr in res.hands:
                 gt = next(h for h in hands if h.side == hr.side).keypoints
                 e = 1000 * np.linalg.norm(hr.keypoints - gt, axis=1).mean()
@@ -130,6 +141,8 @@ def run(config: DemoConfig) -> dict:
         "frames": config.frames,
         "model": str(tracker.options.model_path),
         "hands_tracked": len(all_err),
+        "hand_frames_missed": lost,
+        "hand_frames_from_tracking_only": from_tracking,
         "mkpe_mm": round(float(np.mean(all_err)), 2) if all_err else None,
         "mkpe_mono_mm": round(float(np.mean(errors)), 2) if errors else None,
         "mkpe_stereo_mm": round(float(np.mean(stereo_errors)), 2) if stereo_errors else None,

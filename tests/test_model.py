@@ -64,7 +64,7 @@ def test_losses_zero_at_truth_and_grow(data, tiny):
     z = tiny.pose_mean
     assert float(L.keypoint_l1(kp, kp)) == 0
     assert float(L.bone_length_loss(kp, kp)) == 0
-    assert float(L.bone_angle_loss(kp, kp)) < 1e-6
+    assert float(L.bone_angle_loss(kp, kp)) < 1e-5  # float32 rounding
     assert float(L.projection_loss(kp, gt["meta_raw"], gt["keypoints_2d"], gt["visibility"])) < 2e-4
     err = torch.linalg.vector_norm(torch.full_like(kp, 0.01), dim=-1)
     assert abs(float(L.variance_nll(kp + 0.01, kp, 2 * torch.log(err + 1e-4)))) < 1e-5

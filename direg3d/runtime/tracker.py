@@ -34,7 +34,7 @@ from direg3d.runtime.session import ModelSession
 
 SIDES = ("right", "left")
 #: keypoint confidence = exp(-sigma / CONFIDENCE_SCALE_M), sigma the predicted error scale
-CONFIDENCE_SCALE_M = 0.03
+CONFIDENCE_SCALE_M = 0.05
 
 
 def _default_model() -> Path:
@@ -50,7 +50,8 @@ class HandTrackerOptions:
     model_path: ONNX model (default: the shipped int8 model); rig: the headset (default:
     ``default_rig()``); threads: onnxruntime intra-op threads; budget: latency budget and shed
     policy; filter: One Euro settings; detection_free: predict next boxes from the tracked 3D
-    hand; min_confidence: hands whose mean keypoint confidence falls below are dropped;
+    hand; min_confidence: hands whose mean keypoint confidence falls below are dropped, and so
+    are hands whose wrist is farther than max_distance_m from the rig origin (a lost track);
     box_scale: detector boxes are squared and scaled by this; warmup_runs at creation.
     """
 
@@ -60,9 +61,10 @@ class HandTrackerOptions:
     budget: BudgetSettings = field(default_factory=BudgetSettings)
     filter: OneEuroSettings = field(default_factory=OneEuroSettings)
     detection_free: bool = True
-    min_confidence: float = 0.2
+    min_confidence: float = 0.1
     box_scale: float = 1.0
     tracking_padding: float = 1.25
+    max_distance_m: float = 1.0
     warmup_runs: int = 10
 
     def __post_init__(self) -> None:
@@ -337,7 +339,8 @@ class HandTracker:
             verts = out[pre + "vertices"][row] @ r.T + t[:3, 3]
             sigma = np.exp(0.5 * out[pre + "logvar"][row])
             conf = np.exp(-sigma / CONFIDENCE_SCALE_M)
-            if conf.mean() < self.options.min_confidence:
+            lost = np.linalg.norm(kps[0]) > self.options.max_distance_m
+            if conf.mean() < self.options.min_confidence or lost:
                 self._last.pop(side, None)
                 self._filters[side].reset()
                 continue

@@ -84,13 +84,28 @@ class FrameRecord:
     pairs: list[tuple[int, int, np.ndarray]]
 
 
-def render_scene(scene: Scene, model: HandModel, rng: np.random.Generator) -> list[RenderedView]:
-    """Both views of a scene (same lights, a shared background texture shifted per view)."""
-    lighting = Lighting.sample(rng)
-    skins = [Skin.sample(rng) for _ in scene.hands]
-    noise = [s.variation * rng.standard_normal(model.num_vertices) for s in skins]
+def render_scene(
+    scene: Scene,
+    model: HandModel,
+    rng: np.random.Generator,
+    lighting: Lighting | None = None,
+    skins: list[Skin] | None = None,
+    background: np.ndarray | None = None,
+    albedo_noise: list[np.ndarray] | None = None,
+) -> list[RenderedView]:
+    """Both views of a scene (same lights, a shared background texture shifted per view).
+
+    ``lighting``, ``skins``, ``albedo_noise`` and ``background`` (float32, at least
+    (H + 16, W + 64) of the first camera) are sampled when not given (in that order, which fixes
+    the data set's random stream); a sequence passes them to keep them fixed over time.
+    """
+    lighting = lighting or Lighting.sample(rng)
+    skins = skins or [Skin.sample(rng) for _ in scene.hands]
+    noise = albedo_noise or [s.variation * rng.standard_normal(model.num_vertices) for s in skins]
     cam0 = scene.rig.cameras[0].camera
-    bg, _ = sample_background(rng, cam0.width + 64, cam0.height + 16)
+    bg = background
+    if bg is None:
+        bg, _ = sample_background(rng, cam0.width + 64, cam0.height + 16)
     views = []
     for i, rc in enumerate(scene.rig):
         cam = rc.camera
