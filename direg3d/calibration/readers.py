@@ -50,7 +50,11 @@ def stratified_crops(data: SynthDataset, count: int, seed: int = 0) -> np.ndarra
 class SynthCalibrationReader:
     """Batches of 4 crops (2 stereo pairs where the data have them) from a synth data set."""
 
-    def __init__(self, data: SynthDataset | str | Path, count: int = 256, seed: int = 0) -> None:
+    def __init__(
+        self, data: SynthDataset | str | Path, count: int = 256, seed: int = 0, stereo_only: bool = False
+    ) -> None:
+        """``stereo_only`` keeps only 4-crop/2-pair feeds: the histogram methods (Entropy,
+        Percentile) need every feed to have the same shapes."""
         self.data = data if isinstance(data, SynthDataset) else SynthDataset(data)
         chosen = set(stratified_crops(self.data, count, seed).tolist())
         pairs = np.asarray(self.data["pair_crops"])
@@ -65,7 +69,7 @@ class SynthCalibrationReader:
                 [pairs[rows[0], 0], pairs[rows[0], 1], pairs[rows[1], 0], pairs[rows[1], 1]]
             )
             self.feeds.append(self._feed(idx, np.array([[0, 1], [2, 3]]), np.array(rows)))
-        for s in range(0, len(singles) - 3, 4):
+        for s in range(0, 0 if stereo_only else len(singles) - 3, 4):
             self.feeds.append(
                 self._feed(np.array(singles[s : s + 4]), np.zeros((0, 2), int), np.zeros(0, int))
             )

@@ -33,6 +33,8 @@ class ExportConfig:
     test_data: Path | None = None
     method: CalibrationMethod = CalibrationMethod.MINMAX
     reduce_range: bool = True
+    quantize_heads: bool = True
+    quantize_stem: bool = True
     calibration_count: int = 256
     fixed: bool = False
     with_decoder: bool = False
@@ -58,6 +60,20 @@ def latency_ms(path: Path, threads: int, repeats: int = 200) -> dict:
     return {"p50": float(np.median(t)), "p90": float(np.percentile(t, 90)), "min": float(np.min(t))}
 
 
+def data_inputs(data, n: int, p: int) -> dict[str, np.ndarray]:
+    """n crops of a data set (the first p stereo pairs' crops first) as model inputs."""
+    pairs = np.asarray(data["pair_crops"][:p])
+    idx = list(pairs.reshape(-1))
+    idx += [i for i in range(data.num_crops) if i not in idx][: n - len(idx)]
+    idx = np.array(idx[:n])
+    return {
+        "crops": np.asarray(data["crop_image"])[idx][:, None],
+        "meta": np.asarray(data["crop_meta"])[idx].astype(np.float32),
+        "pairs": np.arange(2 * p, dtype=np.int64).reshape(p, 2),
+        "stereo": np.asarray(data["pair_stereo"][:p], np.float32),
+    }
+
+
 def run(cfg: ExportConfig) -> dict:
     from direg3d.synth.dataset import SynthDataset
     from direg3d.train.checkpoint import load_checkpoint
@@ -71,14 +87,17 @@ def run(cfg: ExportConfig) -> dict:
     steps.update()
     sess = make_session(fp32, cfg.threads)
     diffs = []
+    source = cfg.test_data or cfg.calibration
+    real = SynthDataset(source) if source is not None else None
     for n, p in ((4, 2), (1, 0), (2, 1), (3, 0)):
-        ex = example_inputs(n, p, seed=n)
+        ex = data_inputs(real, n, p) if real is not None else example_inputs(n, p, seed=n)
         out = sess.run(None, {k: ex[k] for k in INPUTS})
         ref = torch_reference(net, norm, ex)
         diffs.append(
             max(float(np.abs(a - b).max()) for a, b in zip(out, ref, strict=False) if a.size)
         )
     report["fp32_vs_torch_max_abs_m"] = max(diffs)
+    report["fp32_vs_torch_inputs"] = str(source) if source is not None else "random"
     report["files"] = {"fp32": fp32.name}
     report["size_bytes"] = {"fp32": fp32.stat().st_size}
     if cfg.fixed:
@@ -95,8 +114,14 @@ def run(cfg: ExportConfig) -> dict:
             method=cfg.method,
             reduce_range=cfg.reduce_range,
             calibration_count=cfg.calibration_count,
+            quantize_heads=cfg.quantize_heads,
+            quantize_stem=cfg.quantize_stem,
         )
-        reader = SynthCalibrationReader(SynthDataset(cfg.calibration), cfg.calibration_count)
+        reader = SynthCalibrationReader(
+            SynthDataset(cfg.calibration),
+            cfg.calibration_count,
+            stereo_only=cfg.method != CalibrationMethod.MINMAX,
+        )
         int8 = quantize_int8(fp32, cfg.out / f"{cfg.name}_int8.onnx", reader, settings)
         steps.update()
         report["files"]["int8"] = int8.name
@@ -144,6 +169,8 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--method", choices=[m.value for m in CalibrationMethod], default=d.method.value)
     p.add_argument("--no-reduce-range", action="store_true", help="8-bit weights (VNNI CPUs)")
     p.add_argument("--calibration-count", type=int, default=d.calibration_count)
+    p.add_argument("--fp32-heads", action="store_true", help="keep the heads' FC layers fp32")
+    p.add_argument("--fp32-stem", action="store_true", help="keep the stem convolutions fp32")
     p.add_argument("--fixed", action="store_true", help="also export the static 4/2 variant")
     p.add_argument("--with-decoder", action="store_true", help="keep the mesh decoder output")
     p.add_argument("--threads", type=int, default=d.threads)
@@ -157,6 +184,8 @@ def main(argv: list[str] | None = None) -> None:
         test_data=a.test_data,
         method=CalibrationMethod(a.method),
         reduce_range=not a.no_reduce_range,
+        quantize_heads=not a.fp32_heads,
+        quantize_stem=not a.fp32_stem,
         calibration_count=a.calibration_count,
         fixed=a.fixed,
         with_decoder=a.with_decoder,

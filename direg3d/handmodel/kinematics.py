@@ -15,20 +15,13 @@ from __future__ import annotations
 
 import numpy as np
 
+from direg3d.geometry.transforms import axis_angle_to_matrix
 from direg3d.handmodel.skeleton import NUM_JOINTS
 
 
 def rodrigues(rotvec: np.ndarray) -> np.ndarray:
-    """Axis-angle (..., 3) radians -> rotation matrices (..., 3, 3)."""
-    rotvec = np.asarray(rotvec, dtype=np.float64)
-    angle = np.sqrt(np.sum(rotvec * rotvec, axis=-1, keepdims=True) + 1e-16)
-    axis = rotvec / angle
-    x, y, z = axis[..., 0], axis[..., 1], axis[..., 2]
-    zero = np.zeros_like(x)
-    k = np.stack([zero, -z, y, z, zero, -x, -y, x, zero], axis=-1).reshape(*x.shape, 3, 3)
-    s = np.sin(angle)[..., None]
-    c = np.cos(angle)[..., None]
-    return np.eye(3) + s * k + (1.0 - c) * (k @ k)
+    """Axis-angle (..., 3) radians -> rotation matrices (..., 3, 3) (the geometry package's)."""
+    return axis_angle_to_matrix(rotvec)
 
 
 def matrix_to_rotvec(matrix: np.ndarray) -> np.ndarray:
