@@ -58,7 +58,10 @@ def main() -> None:
             s = VARIANTS[name]
             s = replace(s, calibration_count=a.count)
             out = quantize_int8(
-                fp32, Path(tmp) / f"{name}.onnx", SynthCalibrationReader(calib, a.count, stereo_only=s.method != "minmax"), s
+                fp32,
+                Path(tmp) / f"{name}.onnx",
+                SynthCalibrationReader(calib, a.count, stereo_only=s.method != "minmax"),
+                s,
             )
             models[name] = (out, s)
         for name, (path, _s) in models.items():

@@ -116,15 +116,20 @@ def test_tiny_set_overfits(data):
     idx = np.arange(min(64, data.num_crops))
     batcher = Batcher(data, norm, 0)
     b = batcher.make(idx, np.zeros((0, 2), int), np.zeros(0, int))
-    opt = torch.optim.Adam(net.parameters(), lr=3e-3)
+    steps = 600
+    opt = torch.optim.Adam(net.parameters(), lr=5e-3)
+    # one-cycle to zero: at the end the weights settle and BatchNorm's running statistics match
+    # the batch's, so eval mode sees what training fitted
+    sched = torch.optim.lr_scheduler.OneCycleLR(opt, 5e-3, total_steps=steps, pct_start=0.15)
     w = L.LossWeights(mesh_param=0.2, variance=0.0)
-    for _step in range(600):
+    for _step in range(steps):
         mono, _ = net(b["crops"], b["meta"], b["pairs"], b["stereo"])
         t = {k: b[k] for k in ("keypoints", "vertices", "keypoints_2d", "visibility", "meta_raw")}
         loss = L.direg3d_losses(mono, t, w, net.pose_mean)["total"]
         opt.zero_grad()
         loss.backward()
         opt.step()
+        sched.step()
     net.eval()
     with torch.no_grad():
         mono, _ = net(b["crops"], b["meta"], b["pairs"], b["stereo"])
@@ -159,5 +164,5 @@ def test_smoke_onnx_export(tiny, tmp_path):
     sess = ort.InferenceSession(str(tmp_path / "t.onnx"), providers=["CPUExecutionProvider"])
     k, _ = sess.run(None, {"crops": x.numpy(), "meta": m.numpy()})
     with torch.no_grad():
-        ref = Wrapper(tiny)(x, m)[0].numpy()
+        ref = wrapper(x, m)[0].numpy()
     assert np.abs(k - ref).max() < 1e-4

@@ -51,7 +51,11 @@ class SynthCalibrationReader:
     """Batches of 4 crops (2 stereo pairs where the data have them) from a synth data set."""
 
     def __init__(
-        self, data: SynthDataset | str | Path, count: int = 256, seed: int = 0, stereo_only: bool = False
+        self,
+        data: SynthDataset | str | Path,
+        count: int = 256,
+        seed: int = 0,
+        stereo_only: bool = False,
     ) -> None:
         """``stereo_only`` keeps only 4-crop/2-pair feeds: the histogram methods (Entropy,
         Percentile) need every feed to have the same shapes."""

@@ -48,10 +48,12 @@ class LatencyBudget:
         self._since_change = 0
 
     def percentiles(self) -> tuple[float, float]:
+        """(p50, p99) of the window, nearest rank (a sort of <= window floats: microseconds)."""
         if not self.times:
             return 0.0, 0.0
-        arr = np.fromiter(self.times, float)
-        return float(np.percentile(arr, 50)), float(np.percentile(arr, 99))
+        ordered = sorted(self.times)
+        n = len(ordered)
+        return ordered[(n - 1) // 2], ordered[min(n - 1, int(np.ceil(0.99 * n)) - 1)]
 
     def update(self, total_ms: float, worked: bool) -> None:
         """Record a frame that ran inference (``worked``); frames without hands say nothing."""

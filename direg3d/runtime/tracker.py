@@ -25,7 +25,6 @@ import numpy as np
 
 from direg3d.geometry import Rig, default_rig
 from direg3d.geometry.mirror import MIRROR_CAMERA
-from direg3d.geometry.stereo import stereo_extrinsics
 from direg3d.geometry.views import prepare_views, warp_crops
 from direg3d.runtime.budget import BudgetSettings, LatencyBudget
 from direg3d.runtime.filters import OneEuroFilter, OneEuroSettings
@@ -105,6 +104,13 @@ class HandTracker:
         for t, m in zip(self._t_rig_cam, self._t_mirror, strict=True):
             m[:3, :3] = MIRROR_CAMERA @ t[:3, :3] @ MIRROR_CAMERA
             m[:3, 3] = MIRROR_CAMERA @ t[:3, 3]
+        # camera 0 -> camera 1 (and its mirrored-world twin), fixed per rig: a stereo pair then
+        # needs only R_ab = R_vc_b C R_vc_a^T, t_ab = R_vc_b c (geometry.stereo, precomputed)
+        self._cam_ab = {}
+        if len(self.cameras) == 2:
+            for side, ts in (("right", self._t_rig_cam), ("left", self._t_mirror)):
+                r_b_t = ts[1][:3, :3].T
+                self._cam_ab[side] = (r_b_t @ ts[0][:3, :3], r_b_t @ (ts[0][:3, 3] - ts[1][:3, 3]))
         self._crops = np.zeros((4, 1, 128, 128), np.uint8)
         self._meta = np.zeros((4, 28), np.float32)
         self.budget = LatencyBudget(o.budget)
@@ -296,12 +302,11 @@ class HandTracker:
                 a = [i for i, c in enumerate(crops) if c.side == side and c.camera == 0]
                 b = [i for i, c in enumerate(crops) if c.side == side and c.camera == 1]
                 if a and b:
-                    ts = self._t_mirror if side == "left" else self._t_rig_cam
-                    r_ab, t_ab = stereo_extrinsics(
-                        rotations[a[0]][None], ts[0], rotations[b[0]][None], ts[1]
-                    )
+                    c_rot, c_t = self._cam_ab[side]
+                    rb = rotations[b[0]]
+                    r_ab = rb @ c_rot @ rotations[a[0]].T
                     pairs.append((a[0], b[0]))
-                    stereo.append(np.concatenate([r_ab[0].reshape(9), t_ab[0]]))
+                    stereo.append(np.concatenate([r_ab.reshape(9), rb @ c_t]))
                     sides.append(side)
         p = np.array(pairs, np.int64).reshape(-1, 2)
         s = np.array(stereo, np.float32).reshape(-1, 12)
