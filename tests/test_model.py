@@ -153,8 +153,9 @@ def test_smoke_onnx_export(tiny, tmp_path):
 
     x = torch.rand(2, 1, 128, 128)
     m = torch.randn(2, 28) * 0.3
+    wrapper = Wrapper(tiny).eval()  # export restores the wrapper's mode on return
     torch.onnx.export(
-        Wrapper(tiny),
+        wrapper,
         (x, m),
         str(tmp_path / "t.onnx"),
         input_names=["crops", "meta"],
