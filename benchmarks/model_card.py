@@ -72,7 +72,7 @@ def main() -> None:
         m = ev["mono"]
         lines += [
             "",
-            f"- Mono scale floor (oracle knowing the hand in the image, assuming a mean-size hand): {m['scale_floor_mm']:.2f} mm on the same crops (mean keypoint distance from the camera {m['mean_wrist_distance_m']:.2f} m).",
+            f"- Mono scale floor (oracle knowing the hand in the image, assuming a mean-size hand): {m['scale_floor_mm']:.2f} mm on the same crops (mean wrist distance from the camera {m['mean_wrist_distance_m']:.2f} m).",
             f"- Mono MKPE with the true hand scale (known-shape mode): {m['mkpe_known_shape_mm']:.2f} mm.",
         ]
         if "stereo" in ev:
@@ -93,7 +93,7 @@ def main() -> None:
     if abl:
         lines += [
             "",
-            "## Ablations (equal steps, same data and seed)",
+            "## Ablations (full, no_metadata, no_decoder: 1000 steps of the same 8000-step schedule, same data and seed; the shipped model for scale)",
             "",
             "| model | test mono MKPE mm | test stereo MKPE mm | OOD mono MKPE mm |",
             "| --- | --- | --- | --- |",
