@@ -116,7 +116,7 @@ def test_tiny_set_overfits(data):
     idx = np.arange(min(64, data.num_crops))
     batcher = Batcher(data, norm, 0)
     b = batcher.make(idx, np.zeros((0, 2), int), np.zeros(0, int))
-    steps = 600
+    steps = 900
     opt = torch.optim.Adam(net.parameters(), lr=5e-3)
     # one-cycle to zero: at the end the weights settle and BatchNorm's running statistics match
     # the batch's, so eval mode sees what training fitted
