@@ -241,3 +241,16 @@ def test_fused_views_match_reference_functions(rng):
         np.testing.assert_allclose(views.metadata[i], metadata_vectors(cam, sq)[0], atol=1e-9)
         ref = crop_images(images[idx[i]], sq, cam.cx, mirror[i : i + 1])
         np.testing.assert_array_equal(crops[i], ref[0])
+
+
+def test_mirror_transform_maps_mirrored_points():
+    from direg3d.geometry.mirror import mirror_transform
+
+    t = default_rig()["left"].T_rig_cam
+    p_cam = np.array([0.05, 0.1, 0.4])
+    p_rig = t[:3, :3] @ p_cam + t[:3, 3]
+    m = mirror_transform(t)
+    np.testing.assert_allclose(
+        m[:3, :3] @ mirror_points(p_cam) + m[:3, 3], mirror_points(p_rig), atol=1e-12
+    )
+    np.testing.assert_allclose(mirror_transform(m), t, atol=1e-12)

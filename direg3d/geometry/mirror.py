@@ -43,6 +43,18 @@ def mirror_rotations(rotations: np.ndarray) -> np.ndarray:
     return MIRROR_CAMERA @ np.asarray(rotations, dtype=np.float64) @ MIRROR_CAMERA
 
 
+def mirror_transform(t_rig_cam: np.ndarray) -> np.ndarray:
+    """T_rig_cam (..., 4, 4) in the mirrored world where a left hand becomes a right hand.
+
+    Camera frames are mirrored (p' = M p) and so is the rig frame (p'_rig = M p_rig), so
+    p'_rig = (M R M) p' + M t.
+    """
+    out = np.array(t_rig_cam, dtype=np.float64, copy=True)
+    out[..., :3, :3] = MIRROR_CAMERA @ out[..., :3, :3] @ MIRROR_CAMERA
+    out[..., :3, 3] = out[..., :3, 3] @ MIRROR_CAMERA
+    return out
+
+
 def mirror_image(image: np.ndarray, cx: float) -> np.ndarray:
     """The whole image mirrored about u = cx (pixels mapped from outside are 0)."""
     h, w = image.shape[:2]

@@ -41,6 +41,11 @@ class CropViews:
     affines: np.ndarray
 
 
+def camera_params(cameras: Sequence[FisheyeCamera]) -> np.ndarray:
+    """(K, 9) fx, fy, cx, cy, k1..k4, valid angle per camera, for :func:`prepare_views`."""
+    return np.array([[c.fx, c.fy, c.cx, c.cy, *c.k, c.valid_theta] for c in cameras])
+
+
 def prepare_views(
     cameras: Sequence[FisheyeCamera],
     camera_index: np.ndarray,
@@ -48,6 +53,7 @@ def prepare_views(
     mirror: np.ndarray,
     box_scale: float = 1.0,
     size: int = CROP_SIZE,
+    params: np.ndarray | None = None,
 ) -> CropViews:
     """Square, mirror, and compute R_vc, metadata and crop affines for N detector boxes.
 
@@ -61,11 +67,13 @@ def prepare_views(
         their centres with side ``box_scale * max(w, h)``.
     mirror : np.ndarray, (N,) bool
         True for left hands: the box and everything after it live in the mirrored image.
+    params : np.ndarray, (K, 9), optional
+        ``camera_params(cameras)``, computed once by callers on a per-frame path.
     """
     boxes = check_boxes(boxes)
     idx = np.asarray(camera_index, dtype=np.intp)
     n = boxes.shape[0]
-    params = np.array([[c.fx, c.fy, c.cx, c.cy, *c.k, c.valid_theta] for c in cameras])[idx]
+    params = (camera_params(cameras) if params is None else params)[idx]
     fx, fy, cx, cy = params[:, 0], params[:, 1], params[:, 2], params[:, 3]
     k = params[:, 4:8]
     sign = np.where(mirror, -1.0, 1.0)

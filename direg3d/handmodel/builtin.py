@@ -34,7 +34,7 @@ from pathlib import Path
 
 import numpy as np
 
-from direg3d.handmodel.skeleton import NUM_JOINTS, Joint
+from direg3d.handmodel.skeleton import FINGERS, NUM_JOINTS, Joint
 
 GENERATOR_VERSION = 1
 TEMPLATE_ID = "direg3d-builtin-hand-v1"
@@ -67,13 +67,7 @@ _THUMB_MM = (81.9, 33.8, 24.6)  # wrist->MCP, MCP->IP, IP->tip
 _MCP_Y = {"index": -0.026, "middle": -0.007, "ring": 0.011, "little": 0.027}
 _FAN_DEG = {"index": -4.0, "middle": 0.0, "ring": 4.0, "little": 9.0}
 _RADIUS = {"index": 0.0088, "middle": 0.0092, "ring": 0.0086, "little": 0.0076, "thumb": 0.0105}
-_FINGER_JOINTS = {
-    "index": (Joint.INDEX1, Joint.INDEX2, Joint.INDEX3),
-    "middle": (Joint.MIDDLE1, Joint.MIDDLE2, Joint.MIDDLE3),
-    "ring": (Joint.RING1, Joint.RING2, Joint.RING3),
-    "little": (Joint.LITTLE1, Joint.LITTLE2, Joint.LITTLE3),
-    "thumb": (Joint.THUMB1, Joint.THUMB2, Joint.THUMB3),
-}
+_FINGER_JOINTS = FINGERS
 #: Order of the fingertip vertices in the asset (MANO's: thumb, index, middle, ring, little).
 TIP_ORDER = ("thumb", "index", "middle", "ring", "little")
 _N_AROUND_FINGER = 10

@@ -24,8 +24,9 @@ from pathlib import Path
 import numpy as np
 
 from direg3d.geometry import Rig, default_rig
-from direg3d.geometry.mirror import MIRROR_CAMERA
-from direg3d.geometry.views import prepare_views, warp_crops
+from direg3d.geometry.mirror import MIRROR_CAMERA, mirror_transform
+from direg3d.geometry.stereo import stereo_extrinsics
+from direg3d.geometry.views import camera_params, prepare_views, warp_crops
 from direg3d.runtime.budget import BudgetSettings, LatencyBudget
 from direg3d.runtime.filters import OneEuroFilter, OneEuroSettings
 from direg3d.runtime.results import Detection, FrameTimings, HandResult, HandTrackerResult
@@ -99,18 +100,19 @@ class HandTracker:
         self.rig = o.rig
         self.cameras = [rc.camera for rc in self.rig]
         self._t_rig_cam = np.stack([rc.T_rig_cam for rc in self.rig])
-        # T_rig_cam of the mirrored world a left hand's stereo pair lives in (see synth.dataset)
-        self._t_mirror = self._t_rig_cam.copy()
-        for t, m in zip(self._t_rig_cam, self._t_mirror, strict=True):
-            m[:3, :3] = MIRROR_CAMERA @ t[:3, :3] @ MIRROR_CAMERA
-            m[:3, 3] = MIRROR_CAMERA @ t[:3, 3]
-        # camera 0 -> camera 1 (and its mirrored-world twin), fixed per rig: a stereo pair then
-        # needs only R_ab = R_vc_b C R_vc_a^T, t_ab = R_vc_b c (geometry.stereo, precomputed)
+        self._params = camera_params(self.cameras)
+        # camera 0 -> camera 1, and its twin in the mirrored world of left hands, fixed per rig:
+        # stereo_extrinsics with identity R_vc gives (C, c), so that a pair per frame needs only
+        # R_ab = R_vc_b C R_vc_a^T, t_ab = R_vc_b c
         self._cam_ab = {}
         if len(self.cameras) == 2:
-            for side, ts in (("right", self._t_rig_cam), ("left", self._t_mirror)):
-                r_b_t = ts[1][:3, :3].T
-                self._cam_ab[side] = (r_b_t @ ts[0][:3, :3], r_b_t @ (ts[0][:3, 3] - ts[1][:3, 3]))
+            eye = np.eye(3)[None]
+            for side, ts in (
+                ("right", self._t_rig_cam),
+                ("left", mirror_transform(self._t_rig_cam)),
+            ):
+                c_rot, c_t = stereo_extrinsics(eye, ts[0], eye, ts[1])
+                self._cam_ab[side] = (c_rot[0], c_t[0])
         self._crops = np.zeros((4, 1, 128, 128), np.uint8)
         self._meta = np.zeros((4, 28), np.float32)
         self.budget = LatencyBudget(o.budget)
@@ -262,7 +264,9 @@ class HandTracker:
         boxes = np.stack([c.box for c in crops])
         mirror = np.array([c.side == "left" for c in crops])
         try:
-            views = prepare_views(self.cameras, idx, boxes, mirror, self.options.box_scale)
+            views = prepare_views(
+                self.cameras, idx, boxes, mirror, self.options.box_scale, params=self._params
+            )
         except ValueError as exc:  # a box centre outside the lens' valid angle
             skipped.append(f"frame: {exc}")
             total = (time.perf_counter() - t0) * 1e3

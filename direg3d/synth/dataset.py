@@ -43,7 +43,7 @@ from pathlib import Path
 import numpy as np
 
 from direg3d.geometry import Rig, image_to_crop_pixels, mirror_pixels, mirror_points
-from direg3d.geometry.mirror import MIRROR_CAMERA
+from direg3d.geometry.mirror import mirror_transform
 from direg3d.geometry.stereo import stereo_extrinsics, stereo_vectors
 from direg3d.geometry.views import prepare_views, warp_crops
 from direg3d.handmodel import HandModel
@@ -189,24 +189,12 @@ def make_frame(rng: np.random.Generator, model: HandModel, config: SynthConfig) 
                 left = crops[a]["side"] == 1
                 ta, tb = scene.rig.cameras[0].T_rig_cam, scene.rig.cameras[1].T_rig_cam
                 if left:  # mirrored space: the cameras' rotations conjugated by the mirror
-                    ta, tb = _mirror_transform(ta), _mirror_transform(tb)
+                    ta, tb = mirror_transform(ta), mirror_transform(tb)
                 r_ab, t_ab = stereo_extrinsics(
                     crops[a]["rotation"][None], ta, crops[b]["rotation"][None], tb
                 )
                 pairs.append((a, b, stereo_vectors(r_ab, t_ab)[0]))
     return FrameRecord(scene, views, crops, pairs)
-
-
-def _mirror_transform(t: np.ndarray) -> np.ndarray:
-    """T_rig_cam in the mirrored world where a left hand becomes a right hand.
-
-    Camera frames are mirrored (p' = M p, M = diag(-1, 1, 1)) and so is the rig frame
-    (p'_rig = M p_rig), so p'_rig = (M R M) p' + M t.
-    """
-    out = t.copy()
-    out[:3, :3] = MIRROR_CAMERA @ t[:3, :3] @ MIRROR_CAMERA
-    out[:3, 3] = MIRROR_CAMERA @ t[:3, 3]
-    return out
 
 
 def generate_shard(
