@@ -28,11 +28,14 @@ from direg3d.train.checkpoint import load_checkpoint
 from direg3d.train.evaluate import evaluate
 
 VARIANTS = {
-    "backbone_fusion": QuantizationSettings(quantize_heads=False),
-    "all_fc": QuantizationSettings(),
-    "all_fc_fp32_stem": QuantizationSettings(quantize_stem=False),
-    "all_fc_no_reduce_range": QuantizationSettings(reduce_range=False),
-    "all_fc_percentile": QuantizationSettings(method="percentile"),
+    # shipped: backbone + fusion int8; heads, stem and shape blend fp32 math with int8 weights
+    "shipped_w8_heads": QuantizationSettings(),
+    "backbone_fusion_fp32_heads": QuantizationSettings(int8_float_weights=False),
+    "backbone_fusion_int8_stem": QuantizationSettings(quantize_stem=True),
+    "all_fc": QuantizationSettings(quantize_heads=True, quantize_stem=True),
+    "all_fc_fp32_stem": QuantizationSettings(quantize_heads=True),
+    "shipped_no_reduce_range": QuantizationSettings(reduce_range=False),
+    "shipped_percentile": QuantizationSettings(method="percentile"),
 }
 
 

@@ -70,6 +70,7 @@ def test_int8_agrees_with_fp32(small_export):
     assert err_mm < 15.0  # random weights: a loose bound; the trained model's report is tighter
     counts = node_counts(small_export["int8"])
     assert counts["quantized_compute"] >= 8 and counts["quantize_linear"] > 0
+    assert counts["float_compute_int8_weights"] >= 8  # the heads and the shape blend
     assert small_export["int8"].stat().st_size < small_export["fp32"].stat().st_size
 
 
@@ -110,3 +111,74 @@ def test_export_cli_exit_code(tmp_path):
         text=True,
     )
     assert r.returncode != 0 and "no such file" in r.stderr
+
+
+def test_int8_weights_only_matches_rounded_weights(rng):
+    """Weight-only int8 (fp32 arithmetic): Gemm (transB), MatMul and Conv give the product with
+    the dequantized weights (in fp32: no int8 activations sneak in through an onnxruntime
+    fusion), and stay within the rounding bound of fp32."""
+    import onnx
+    from onnx import TensorProto, helper, numpy_helper
+
+    from direg3d.export.quantize import int8_weights_only
+
+    w_gemm = rng.normal(size=(48, 64)).astype(np.float32)
+    w_mm = (rng.normal(size=(48, 40)) * np.linspace(0.01, 3, 40)).astype(np.float32)
+    w_conv = rng.normal(size=(16, 4, 3, 3)).astype(np.float32)
+    small = rng.normal(size=(4, 4)).astype(np.float32)  # below the size threshold: untouched
+    graph = helper.make_graph(
+        [
+            helper.make_node("Gemm", ["x", "w_gemm"], ["h"], transB=1),
+            helper.make_node("MatMul", ["h", "w_mm"], ["y"]),
+            helper.make_node("Conv", ["img", "w_conv"], ["c"], pads=[1, 1, 1, 1]),
+            helper.make_node("MatMul", ["s", "small"], ["z"]),
+        ],
+        "g",
+        [
+            helper.make_tensor_value_info("x", TensorProto.FLOAT, [3, 64]),
+            helper.make_tensor_value_info("img", TensorProto.FLOAT, [2, 4, 8, 8]),
+            helper.make_tensor_value_info("s", TensorProto.FLOAT, [2, 4]),
+        ],
+        [
+            helper.make_tensor_value_info("h", TensorProto.FLOAT, [3, 48]),
+            helper.make_tensor_value_info("y", TensorProto.FLOAT, [3, 40]),
+            helper.make_tensor_value_info("c", TensorProto.FLOAT, [2, 16, 8, 8]),
+            helper.make_tensor_value_info("z", TensorProto.FLOAT, [2, 4]),
+        ],
+        [
+            numpy_helper.from_array(w_gemm, "w_gemm"),
+            numpy_helper.from_array(w_mm, "w_mm"),
+            numpy_helper.from_array(w_conv, "w_conv"),
+            numpy_helper.from_array(small, "small"),
+        ],
+    )
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
+    fp32 = model.SerializeToString()
+    assert int8_weights_only(model, min_elements=64) == 3
+    onnx.checker.check_model(model, full_check=True)
+    assert len(model.SerializeToString()) < 0.4 * len(fp32)
+    feed = {
+        "x": rng.normal(size=(3, 64)).astype(np.float32),
+        "img": rng.normal(size=(2, 4, 8, 8)).astype(np.float32),
+        "s": rng.normal(size=(2, 4)).astype(np.float32),
+    }
+    import onnxruntime as ort
+
+    def session(blob: bytes) -> ort.InferenceSession:
+        return ort.InferenceSession(blob, providers=["CPUExecutionProvider"])
+
+    ref = session(fp32).run(None, feed)
+    got = session(model.SerializeToString()).run(None, feed)
+    np.testing.assert_array_equal(got[3], ref[3])
+    inits = {t.name: numpy_helper.to_array(t) for t in model.graph.initializer}
+    dq = {
+        k: inits[f"{k}_w8"].astype(np.float32) * inits[f"{k}_w8_scale"].reshape(shape)
+        for k, shape in (("w_gemm", (-1, 1)), ("w_mm", (1, -1)))
+    }
+    np.testing.assert_allclose(got[0], feed["x"] @ dq["w_gemm"].T, rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(got[1], got[0] @ dq["w_mm"], rtol=1e-4, atol=1e-4)
+    # per output channel: |w - dq(w)| <= max|w_channel| / 254
+    assert np.all(np.abs(w_mm - dq["w_mm"]) <= np.abs(w_mm).max(0) / 254 + 1e-7)
+    for a, b in zip(got[:3], ref[:3], strict=True):
+        rel = np.linalg.norm(a - b) / np.linalg.norm(b)
+        assert rel < 0.01, rel

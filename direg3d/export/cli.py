@@ -33,8 +33,9 @@ class ExportConfig:
     test_data: Path | None = None
     method: CalibrationMethod = CalibrationMethod.MINMAX
     reduce_range: bool = True
-    quantize_heads: bool = True
-    quantize_stem: bool = True
+    quantize_heads: bool = False
+    quantize_stem: bool = False
+    int8_float_weights: bool = True
     calibration_count: int = 256
     fixed: bool = False
     with_decoder: bool = False
@@ -116,6 +117,7 @@ def run(cfg: ExportConfig) -> dict:
             calibration_count=cfg.calibration_count,
             quantize_heads=cfg.quantize_heads,
             quantize_stem=cfg.quantize_stem,
+            int8_float_weights=cfg.int8_float_weights,
         )
         reader = SynthCalibrationReader(
             SynthDataset(cfg.calibration),
@@ -169,8 +171,17 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--method", choices=[m.value for m in CalibrationMethod], default=d.method.value)
     p.add_argument("--no-reduce-range", action="store_true", help="8-bit weights (VNNI CPUs)")
     p.add_argument("--calibration-count", type=int, default=d.calibration_count)
-    p.add_argument("--fp32-heads", action="store_true", help="keep the heads' FC layers fp32")
-    p.add_argument("--fp32-stem", action="store_true", help="keep the stem convolutions fp32")
+    p.add_argument(
+        "--int8-heads", action="store_true", help="quantize the heads' FC layers (activations too)"
+    )
+    p.add_argument(
+        "--int8-stem", action="store_true", help="quantize the 1-channel stem (activations too)"
+    )
+    p.add_argument(
+        "--fp32-float-weights",
+        action="store_true",
+        help="keep fp32 weights in the float nodes (default: int8 weights, fp32 arithmetic)",
+    )
     p.add_argument("--fixed", action="store_true", help="also export the static 4/2 variant")
     p.add_argument("--with-decoder", action="store_true", help="keep the mesh decoder output")
     p.add_argument("--threads", type=int, default=d.threads)
@@ -184,8 +195,9 @@ def main(argv: list[str] | None = None) -> None:
         test_data=a.test_data,
         method=CalibrationMethod(a.method),
         reduce_range=not a.no_reduce_range,
-        quantize_heads=not a.fp32_heads,
-        quantize_stem=not a.fp32_stem,
+        quantize_heads=a.int8_heads,
+        quantize_stem=a.int8_stem,
+        int8_float_weights=not a.fp32_float_weights,
         calibration_count=a.calibration_count,
         fixed=a.fixed,
         with_decoder=a.with_decoder,

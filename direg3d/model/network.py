@@ -140,9 +140,17 @@ class Direg3dNet(nn.Module):
         return self.stereo_fusion(torch.cat([fa, fb, self.stereo_meta(stereo)], dim=1))
 
     def forward_head(
-        self, features: torch.Tensor, stereo: bool = False, with_decoder: bool = False
+        self,
+        features: torch.Tensor,
+        stereo: bool = False,
+        with_decoder: bool = False,
+        decoder_rows: int = 0,
     ) -> dict[str, torch.Tensor]:
-        """Features -> keypoints, vertices, hand parameters (virtual camera frame)."""
+        """Features -> keypoints, vertices, hand parameters (virtual camera frame).
+
+        ``decoder_rows`` > 0 runs the mesh decoder (a training aid) on the first rows only,
+        which is where most of a training step's head time goes otherwise.
+        """
         raw = (self.stereo_heads if stereo else self.heads)(features)
         n = features.shape[0]
         rot = rotation_6d_to_matrix(raw["rot6d"])
@@ -171,7 +179,8 @@ class Direg3dNet(nn.Module):
             "wrist": wrist,
         }
         if with_decoder and self.decoder is not None:
-            out["vertices_decoder"] = self.decoder(raw["latent"]) + kp_wrist[:, None]
+            k = decoder_rows if decoder_rows > 0 else n
+            out["vertices_decoder"] = self.decoder(raw["latent"][:k]) + kp_wrist[:k, None]
         return out
 
     def forward(
@@ -181,12 +190,21 @@ class Direg3dNet(nn.Module):
         pairs: torch.Tensor,
         stereo: torch.Tensor,
         with_decoder: bool = False,
+        decoder_rows: int = 0,
     ) -> tuple[dict[str, torch.Tensor], dict[str, torch.Tensor] | None]:
-        """One backbone pass for all crops; stereo heads on the pairs' features."""
+        """One backbone pass for all crops; stereo heads on the pairs' features.
+
+        ``decoder_rows`` (training): the decoder runs on that many crops and half as many pairs.
+        """
         feats = self.forward_features(crops, meta)
-        mono = self.forward_head(feats, with_decoder=with_decoder)
+        mono = self.forward_head(feats, with_decoder=with_decoder, decoder_rows=decoder_rows)
         pair_out = None
         if pairs.shape[0] > 0:
             pf = self.forward_stereo_features(feats, pairs, stereo)
-            pair_out = self.forward_head(pf, stereo=True, with_decoder=with_decoder)
+            pair_out = self.forward_head(
+                pf,
+                stereo=True,
+                with_decoder=with_decoder,
+                decoder_rows=(decoder_rows + 1) // 2 if decoder_rows else 0,
+            )
         return mono, pair_out

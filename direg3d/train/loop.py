@@ -37,6 +37,8 @@ class TrainConfig:
     synth_frames: int = 0  # generate a data set of this many frames into out/data first
     backbone: str = "resnet10_w16"
     decoder: bool = True
+    decoder_rows: int = 16  # crops per batch that the mesh decoder runs on (0 = all)
+    channels_last: bool = True  # NHWC convolutions: about 1.4x faster backbone on CPU
     no_metadata: bool = False
     steps: int = 20000
     batch: int = 64
@@ -119,6 +121,8 @@ def train(cfg: TrainConfig) -> dict:
         norm = Normalizers.fit(data)
         net = Direg3dNet(model, NetworkConfig(backbone=cfg.backbone, decoder=cfg.decoder))
     net.to(device).train()
+    if cfg.channels_last:
+        net.to(memory_format=torch.channels_last)
     ddp_net = net
     if world > 1:
         ddp_net = torch.nn.parallel.DistributedDataParallel(net, find_unused_parameters=True)
@@ -155,10 +159,17 @@ def train(cfg: TrainConfig) -> dict:
             g["lr"] = _lr(step, cfg)
         b = batcher.sample(cfg.batch, cfg.pairs)
         crops = photometric_augment(b["crops"], gen) if cfg.augment else b["crops"]
+        if cfg.channels_last:
+            crops = crops.contiguous(memory_format=torch.channels_last)
         meta = torch.zeros_like(b["meta"]) if cfg.no_metadata else b["meta"]
         b = {k: v.to(device) for k, v in b.items()}
         mono, pair = ddp_net(
-            crops.to(device), meta.to(device), b["pairs"], b["stereo"], with_decoder=cfg.decoder
+            crops.to(device),
+            meta.to(device),
+            b["pairs"],
+            b["stereo"],
+            with_decoder=cfg.decoder,
+            decoder_rows=cfg.decoder_rows,
         )
         target = {
             k: b[k] for k in ("keypoints", "vertices", "keypoints_2d", "visibility", "meta_raw")

@@ -137,13 +137,17 @@ def direg3d_losses(
         )
         terms["variance"] = variance_nll(k, target["keypoints"], out["logvar"])
         if "vertices_decoder" in out:
-            terms["mesh_decoder"] = keypoint_l1(out["vertices_decoder"], target["vertices"])
+            rows = out["vertices_decoder"].shape[0]  # the decoder may run on the first rows only
+            terms["mesh_decoder"] = keypoint_l1(
+                out["vertices_decoder"], target["vertices"][:rows]
+            )
     terms["regularisation"] = regularisation(out["pose"], out["shape"], pose_mean)
     terms["projection_2d"] = projection_loss(
         k, target["meta_raw"], target["keypoints_2d"], target["visibility"]
     ) + projection_loss(kp, target["meta_raw"], target["keypoints_2d"], target["visibility"])
     if "vertices_decoder" in out:
-        terms["mesh_consistency"] = keypoint_l1(out["vertices"], out["vertices_decoder"])
+        rows = out["vertices_decoder"].shape[0]
+        terms["mesh_consistency"] = keypoint_l1(out["vertices"][:rows], out["vertices_decoder"])
     w = weights.to_dict()
     terms["total"] = sum(w[name] * value for name, value in terms.items())
     return terms
