@@ -138,9 +138,7 @@ def direg3d_losses(
         terms["variance"] = variance_nll(k, target["keypoints"], out["logvar"])
         if "vertices_decoder" in out:
             rows = out["vertices_decoder"].shape[0]  # the decoder may run on the first rows only
-            terms["mesh_decoder"] = keypoint_l1(
-                out["vertices_decoder"], target["vertices"][:rows]
-            )
+            terms["mesh_decoder"] = keypoint_l1(out["vertices_decoder"], target["vertices"][:rows])
     terms["regularisation"] = regularisation(out["pose"], out["shape"], pose_mean)
     terms["projection_2d"] = projection_loss(
         k, target["meta_raw"], target["keypoints_2d"], target["visibility"]
