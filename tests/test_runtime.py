@@ -139,6 +139,32 @@ def test_stereo_path_when_both_views_see_a_hand(setup):
     assert all(not h.stereo for h in res1.hands)
 
 
+def test_calibrated_hand_size_scales_mono_about_camera(setup):
+    """hand_size_m: mono hands scaled about their camera centre by size / mean; stereo unchanged."""
+    from direg3d.handmodel import HandModel
+
+    mean = HandModel.default().mean_hand_size()
+    one_view = [d for d in setup["dets"] if d.camera == "left"]
+    with (
+        make(setup, detection_free=False) as a,
+        make(setup, detection_free=False, hand_size_m=1.1 * mean) as b,
+    ):
+        ra, rb = a.track(setup["frames"], one_view, 0.0), b.track(setup["frames"], one_view, 0.0)
+        sa, sb = (
+            a.track(setup["frames"], setup["dets"], 0.1),
+            b.track(setup["frames"], setup["dets"], 0.1),
+        )
+    centre = setup["rig"]["left"].T_rig_cam[:3, 3]
+    assert ra.hands
+    for ha in ra.hands:
+        hb = rb.hand(ha.side)
+        np.testing.assert_allclose(hb.keypoints - centre, 1.1 * (ha.keypoints - centre), atol=1e-6)
+    for ha in sa.hands:
+        np.testing.assert_allclose(sb.hand(ha.side).keypoints, ha.keypoints, atol=1e-6)
+    with pytest.raises(ValueError, match="hand_size_m"):
+        HandTrackerOptions(model_path=setup["fp32"], hand_size_m=83.0)
+
+
 def test_more_than_four_and_no_detections(setup):
     with make(setup, detection_free=False) as tracker:
         extra = setup["dets"] + [Detection("left", "right", (10.0, 10.0, 90.0, 90.0), 0.1)]

@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from direg3d.handmodel.kinematics import joint_frames, lbs
-from direg3d.handmodel.skeleton import JOINT_PARENTS, KEYPOINT_SOURCE, NUM_JOINTS
+from direg3d.handmodel.skeleton import JOINT_PARENTS, KEYPOINT_SOURCE, NUM_JOINTS, hand_size
 
 FORMAT_VERSION = 1
 _ASSET = Path(__file__).resolve().parent.parent / "assets" / "builtin_hand_v1.npz"
@@ -185,6 +185,12 @@ class HandModel:
         return int(self.shapedirs.shape[2])
 
     # --------------------------------------------------------------- forward
+    def mean_hand_size(self) -> float:
+        """Sum of the 20 bone lengths (metres) of the mean shape in the rest pose: the scale a
+        network trained on this model's shape prior assumes for a hand seen by one camera."""
+        _, kp = self.forward(np.zeros(3), np.zeros(45), np.zeros(self.num_shape), np.zeros(3))
+        return float(hand_size(kp))
+
     def pose_from_pca(self, coefficients: np.ndarray) -> np.ndarray:
         """PCA coefficients (..., C), C <= 45 -> axis-angle pose (..., 45)."""
         c = np.asarray(coefficients, dtype=np.float64)

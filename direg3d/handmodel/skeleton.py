@@ -130,6 +130,12 @@ for _bone in BONES:
 BONE_INDEX = np.array([[b.parent, b.child] for b in BONES])
 
 
+def hand_size(keypoints: np.ndarray) -> np.ndarray:
+    """Sum of the 20 bone lengths of keypoints (..., 21, 3): the skeleton's scale, in their unit."""
+    b = keypoints[..., BONE_INDEX[:, 1], :] - keypoints[..., BONE_INDEX[:, 0], :]
+    return np.linalg.norm(b, axis=-1).sum(-1)
+
+
 @dataclass(frozen=True)
 class JointLimits:
     """Active range of one joint, degrees, in the joint's anatomical frame.

@@ -53,6 +53,11 @@ class HandTrackerOptions:
     hand; min_confidence: hands whose mean keypoint confidence falls below are dropped, and so
     are hands whose wrist is farther than max_distance_m from the rig origin (a lost track);
     box_scale: detector boxes are squared and scaled by this; warmup_runs at creation.
+    hand_size_m: the user's calibrated hand size (sum of the 20 bone lengths, metres; the mean
+    built-in hand is about 0.83): one camera sees a hand's angular size only, so the network
+    places a mono hand as if it were the mean hand; with this set, mono results are scaled
+    about their camera's centre by hand_size_m / mean size (stereo results are metric already
+    and are left alone). None: no correction.
     """
 
     model_path: Path = field(default_factory=_default_model)
@@ -66,8 +71,13 @@ class HandTrackerOptions:
     tracking_padding: float = 1.25
     max_distance_m: float = 1.0
     warmup_runs: int = 10
+    hand_size_m: float | None = None
 
     def __post_init__(self) -> None:
+        if self.hand_size_m is not None and not 0.5 <= self.hand_size_m <= 1.2:
+            raise ValueError(
+                f"hand_size_m: expected a bone-length sum in [0.5, 1.2] m, got {self.hand_size_m}"
+            )
         if self.threads < 1:
             raise ValueError(f"threads: expected >= 1, got {self.threads}")
         if not 0 <= self.min_confidence < 1:
@@ -118,6 +128,11 @@ class HandTracker:
         self.budget = LatencyBudget(o.budget)
         self._filters = {s: OneEuroFilter(o.filter) for s in SIDES}
         self._last: dict[str, HandResult] = {}
+        self._mono_scale = 1.0
+        if o.hand_size_m is not None:
+            from direg3d.handmodel import HandModel
+
+            self._mono_scale = o.hand_size_m / HandModel.default().mean_hand_size()
         if o.warmup_runs:
             self.model.warm_up(o.warmup_runs)
 
@@ -344,8 +359,10 @@ class HandTracker:
                 to_cam = MIRROR_CAMERA @ to_cam
             t = self._t_rig_cam[k]
             r = t[:3, :3] @ to_cam
-            kps = out[pre + "keypoints"][row] @ r.T + t[:3, 3]
-            verts = out[pre + "vertices"][row] @ r.T + t[:3, 3]
+            # a calibrated hand size fixes a mono hand's depth (scale about the camera centre)
+            f = self._mono_scale if not pre else 1.0
+            kps = (f * out[pre + "keypoints"][row]) @ r.T + t[:3, 3]
+            verts = (f * out[pre + "vertices"][row]) @ r.T + t[:3, 3]
             sigma = np.exp(0.5 * out[pre + "logvar"][row])
             conf = np.exp(-sigma / CONFIDENCE_SCALE_M)
             lost = np.linalg.norm(kps[0]) > self.options.max_distance_m

@@ -22,8 +22,8 @@ from direg3d.synth.dataset import SynthDataset
 from direg3d.train.metrics import (
     PCK_THRESHOLDS_MM,
     errors_mm,
-    hand_size,
     known_shape_correction,
+    known_shape_prior_correction,
     pck_curve,
     scale_floor_mm,
     summarise,
@@ -38,9 +38,7 @@ Predictor = Callable[
 def mean_hand_size() -> float:
     from direg3d.handmodel import HandModel
 
-    m = HandModel.default()
-    _, kp = m.forward(np.zeros(3), np.zeros(45), np.zeros(m.num_shape), np.zeros(3))
-    return float(hand_size(kp[None])[0])
+    return HandModel.default().mean_hand_size()
 
 
 def run_predictor(
@@ -138,8 +136,12 @@ def _report(data: SynthDataset, crops: np.ndarray, kv: np.ndarray, with_floor: b
         pc = np.where(left[:, None, None], pc @ MIRROR_CAMERA, pc)
         t = _t_rig_cam(data, crops)
         gc = np.einsum("nki,nij->nkj", gt - t[:, None, :3, 3], t[:, :3, :3])
-        rep["scale_floor_mm"] = scale_floor_mm(gc, mean_hand_size())
+        mean_size = mean_hand_size()
+        rep["scale_floor_mm"] = scale_floor_mm(gc, mean_size)
         rep["mkpe_known_shape_mm"] = float(errors_mm(known_shape_correction(pc, gc), gc).mean())
+        rep["mkpe_known_shape_prior_mm"] = float(
+            errors_mm(known_shape_prior_correction(pc, gc, mean_size), gc).mean()
+        )
         depth = np.linalg.norm(gc[:, 0], axis=1)
         rep["mean_wrist_distance_m"] = float(depth.mean())
     return rep

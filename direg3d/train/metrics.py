@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 
 from direg3d.geometry.mirror import MIRROR_CAMERA
-from direg3d.handmodel.skeleton import BONE_INDEX
+from direg3d.handmodel.skeleton import hand_size
 
 PCK_THRESHOLDS_MM = np.linspace(0.0, 50.0, 101)
 
@@ -18,12 +18,6 @@ def virtual_to_rig(
     pc = np.einsum("nkj,nji->nki", points_v, rotation)  # R_vc^T p
     pc = np.where(left[:, None, None], pc @ MIRROR_CAMERA, pc)
     return np.einsum("nkj,nij->nki", pc, t_rig_cam[:, :3, :3]) + t_rig_cam[:, None, :3, 3]
-
-
-def hand_size(kps: np.ndarray) -> np.ndarray:
-    """Sum of the 20 bone lengths (N,), metres: the skeleton's scale."""
-    b = kps[:, BONE_INDEX[:, 1]] - kps[:, BONE_INDEX[:, 0]]
-    return np.linalg.norm(b, axis=-1).sum(-1)
 
 
 def errors_mm(pred: np.ndarray, gt: np.ndarray) -> np.ndarray:
@@ -80,3 +74,13 @@ def scale_floor_mm(gt_cam: np.ndarray, mean_size: float) -> float:
 def known_shape_correction(pred_cam: np.ndarray, gt_cam: np.ndarray) -> np.ndarray:
     """Predictions scaled about the camera centre by true size / predicted size."""
     return pred_cam * (hand_size(gt_cam) / hand_size(pred_cam))[:, None, None]
+
+
+def known_shape_prior_correction(
+    pred_cam: np.ndarray, gt_cam: np.ndarray, mean_size: float
+) -> np.ndarray:
+    """Predictions scaled about the camera centre by true size / mean size: the inverse of the
+    floor oracle's assumption, for a model whose metric scale is the training prior's mean hand.
+    Unlike :func:`known_shape_correction` it does not depend on the predicted bone lengths
+    (which an uncertain regressor shortens)."""
+    return pred_cam * (hand_size(gt_cam) / mean_size)[:, None, None]
