@@ -2,6 +2,9 @@
 
     python benchmarks/ablations.py --test DATA --ood DATA \
         --run full=runs/main/step_001000.pt --run no_metadata=runs/abl_nometa/last.pt ...
+
+A run named ``NAME+zero_meta`` evaluates its checkpoint with the metadata input set to zero
+(how much a model trained with metadata relies on it).
 """
 
 from __future__ import annotations
@@ -21,13 +24,16 @@ def main() -> None:
     p.add_argument("--ood", type=Path, default=None)
     p.add_argument("--run", action="append", required=True, help="name=checkpoint")
     p.add_argument("--json", type=Path, default=None)
+    p.add_argument(
+        "--update", action="store_true", help="keep the rows already in --json, replace by name"
+    )
     a = p.parse_args()
     test = SynthDataset(a.test)
     ood = SynthDataset(a.ood) if a.ood else None
-    table = {}
+    table = json.loads(a.json.read_text()) if a.update and a.json and a.json.is_file() else {}
     for item in a.run:
         name, path = item.split("=", 1)
-        pred = TorchPredictor.load(Path(path))
+        pred = TorchPredictor.load(Path(path), zero_metadata=name.endswith("+zero_meta"))
         rep = evaluate(pred, test)
         row = {
             "checkpoint": path,

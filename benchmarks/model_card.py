@@ -1,6 +1,7 @@
 """Write ``direg3d/assets/MODEL_CARD.md`` from the measured results (nothing typed by hand).
 
     python benchmarks/model_card.py --train runs/main/train_summary.json \
+        --train runs/long/train_summary.json \
         --eval benchmarks/results/eval_test.json --ood benchmarks/results/eval_ood.json \
         --export benchmarks/results/export_report.json --ablations benchmarks/results/ablations.json \
         --data-card /work/data/train_s1/card.json --test-card /work/data/test_s999/card.json
@@ -29,14 +30,30 @@ def _row(name: str, r: dict) -> str:
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    for k in ("train", "eval", "ood", "export", "ablations", "data_card", "test_card"):
+    p.add_argument(
+        "--train", type=Path, action="append", default=[], help="training summary, per stage"
+    )
+    for k in ("eval", "ood", "export", "ablations", "data_card", "test_card"):
         p.add_argument(f"--{k.replace('_', '-')}", type=Path, default=None)
     p.add_argument("--out", type=Path, default=MODEL_CARD)
     a = p.parse_args()
-    train, ev, ood = _load(a.train), _load(a.eval), _load(a.ood)
+    stages = [_load(t) for t in a.train]
+    ev, ood = _load(a.eval), _load(a.ood)
     exp, abl = _load(a.export), _load(a.ablations)
     dc, tc = _load(a.data_card), _load(a.test_card)
-    cfg = train["config"] if train else {}
+    train_lines = []
+    total_min = 0.0
+    for i, train in enumerate(stages, 1):
+        cfg = train["config"]
+        init = f" --init {cfg['init']}" if cfg.get("init") else ""
+        total_min += train["wall_s"] / 60
+        train_lines += [
+            f"- Stage {i}: `direg3d-train --data DATA --steps {cfg.get('steps')} --batch {cfg.get('batch')} --pairs {cfg.get('pairs')} --lr {cfg.get('lr')} --warmup {cfg.get('warmup')} --backbone {cfg.get('backbone')} --seed {cfg.get('seed')}{init}` (mesh decoder on {cfg.get('decoder_rows', 0) or 'all'} crops per batch): {train['steps']} steps, {train['wall_s'] / 60:.1f} min, best validation mono MKPE {train['best_val_mono_mkpe_mm']:.2f} mm.",
+        ]
+    if stages:
+        train_lines.append(
+            f"- Total wall time {total_min:.1f} min on {platform.machine()} CPU, 2 cores (torch {__import__('torch').__version__}); no GPU. Checkpoint shipped: the last stage's best by validation."
+        )
     lines = [
         "# direg3d default model",
         "",
@@ -47,13 +64,7 @@ def main() -> None:
         f"- Data: `direg3d-synth --frames {dc['frames']} --seed {dc['seed']}` ({dc['hands']} hands, {dc['crops']} crops, {dc['stereo_pairs']} stereo pairs; generator {dc['generator_version']}), 3 % of frames held out for validation."
         if dc
         else "- Data: see the training summary.",
-        f"- Command: `direg3d-train --data DATA --steps {cfg.get('steps')} --batch {cfg.get('batch')} --pairs {cfg.get('pairs')} --lr {cfg.get('lr')} --backbone {cfg.get('backbone')} --val-every {cfg.get('val_every')} --max-minutes {cfg.get('max_minutes')}`",
-        f"- Steps run: {train['steps']}, wall time {train['wall_s'] / 60:.1f} min on {platform.machine()} CPU, 2 cores (torch {__import__('torch').__version__}); no GPU."
-        if train
-        else "",
-        f"- Best validation mono MKPE {train['best_val_mono_mkpe_mm']:.2f} mm (checkpoint shipped: best by validation)."
-        if train
-        else "",
+        *train_lines,
         "- Loss curves: `docs/images/loss_curves.png`.",
         "",
         "## Test set",
@@ -73,7 +84,7 @@ def main() -> None:
         lines += [
             "",
             f"- Mono scale floor (oracle knowing the hand in the image, assuming a mean-size hand): {m['scale_floor_mm']:.2f} mm on the same crops (mean wrist distance from the camera {m['mean_wrist_distance_m']:.2f} m).",
-            f"- Mono MKPE with the true hand scale (known-shape mode): {m['mkpe_known_shape_mm']:.2f} mm.",
+            f"- Mono MKPE with the true hand scale (known-shape mode, scaled about the camera centre by true / predicted hand size): {m['mkpe_known_shape_mm']:.2f} mm; by true / mean hand size (what `HandTrackerOptions.hand_size_m` does): {m.get('mkpe_known_shape_prior_mm', float('nan')):.2f} mm.",
         ]
         if "stereo" in ev:
             lines.append(
@@ -93,14 +104,16 @@ def main() -> None:
     if abl:
         lines += [
             "",
-            "## Ablations (full, no_metadata, no_decoder: 1000 steps of the same 8000-step schedule, same data and seed; the shipped model for scale)",
+            "## Ablations",
             "",
-            "| model | test mono MKPE mm | test stereo MKPE mm | OOD mono MKPE mm |",
-            "| --- | --- | --- | --- |",
+            "Rows trained with a variant are 1000 steps of the 8000-step stage-1 schedule (same data, seed); `+zero_meta` rows are a model evaluated with its metadata input set to zero.",
+            "",
+            "| model | test mono MKPE mm | test stereo MKPE mm | OOD mono MKPE mm | OOD stereo MKPE mm |",
+            "| --- | --- | --- | --- | --- |",
         ]
         for name, r in abl.items():
             lines.append(
-                f"| {name} | {r['mono']:.2f} | {r['stereo']:.2f} | {r.get('ood_mono', float('nan')):.2f} |"
+                f"| {name} | {r['mono']:.2f} | {r['stereo']:.2f} | {r.get('ood_mono', float('nan')):.2f} | {r.get('ood_stereo', float('nan')):.2f} |"
             )
     if exp:
         lines += [

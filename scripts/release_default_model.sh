@@ -1,0 +1,49 @@
+#!/usr/bin/env bash
+# Turn a training run into the shipped default model and every measured figure about it:
+# slim checkpoint, eval (test and OOD rig), ablation rows, ONNX fp32/int8 export with its
+# report, int8 variant table, 4-crop runtime bench, model card, demo picture.
+#
+#   RUN=runs/long TRAIN=/work/data/train_s1 TEST=/work/data/test_s999 OOD=/work/data/ood_s777 \
+#       STAGES="runs/main/train_summary.json runs/long/train_summary.json" \
+#       scripts/release_default_model.sh
+set -euo pipefail
+: "${RUN:?training run directory}" "${TRAIN:?training data set}" "${TEST:?test data set}"
+: "${OOD:?out-of-distribution rig data set}"
+STAGES=${STAGES:-$RUN/train_summary.json}
+BIN=${BIN:-.venv/bin}
+R=benchmarks/results
+A=direg3d/assets
+
+"$BIN/python" -c "
+from direg3d.train.checkpoint import slim_checkpoint
+slim_checkpoint('$RUN/best.pt', '$A/direg3d_default.pt', {'note': 'direg3d default model, see MODEL_CARD.md'})
+"
+cp "$RUN/loss_curves.png" docs/images/loss_curves.png
+cp "$RUN/train_summary.json" "$R/train_summary.json"
+
+"$BIN/direg3d-eval" --model "$A/direg3d_default.pt" --data "$TEST" --out "$R/eval_test" | tee "$R/eval_test.log"
+cp "$R/eval_test/eval.json" "$R/eval_test.json"
+cp "$R/eval_test/pck.png" docs/images/pck_test.png
+"$BIN/direg3d-eval" --model "$A/direg3d_default.pt" --data "$OOD" --out "$R/eval_ood" | tee "$R/eval_ood.log"
+cp "$R/eval_ood/eval.json" "$R/eval_ood.json"
+
+"$BIN/python" benchmarks/ablations.py --test "$TEST" --ood "$OOD" --json "$R/ablations.json" --update \
+    --run "shipped=$A/direg3d_default.pt" --run "shipped+zero_meta=$A/direg3d_default.pt"
+
+"$BIN/direg3d-export" --int8 --fixed --checkpoint "$A/direg3d_default.pt" \
+    --calibration "$TRAIN" --test-data "$TEST" --out out/export > out/export.log
+cp out/export/direg3d_fp32.onnx out/export/direg3d_fp32_fixed.onnx out/export/direg3d_int8.onnx "$A/"
+cp out/export/export_report.json "$R/export_report.json"
+
+"$BIN/python" benchmarks/int8_variants.py --checkpoint "$A/direg3d_default.pt" \
+    --calibration "$TRAIN" --test-data "$TEST" --json "$R/int8_variants.json" > out/int8_variants.log
+
+"$BIN/direg3d-bench" --crops 4 --frames 500 --json "$R/bench_4crops.json" --png "$R/latency_hist.png"
+
+train_args=()
+for s in $STAGES; do train_args+=(--train "$s"); done
+"$BIN/python" benchmarks/model_card.py "${train_args[@]}" \
+    --eval "$R/eval_test.json" --ood "$R/eval_ood.json" --export "$R/export_report.json" \
+    --ablations "$R/ablations.json" --data-card "$TRAIN/card.json" --test-card "$TEST/card.json"
+"$BIN/direg3d-demo" --out out/demo
+cp out/demo/demo.png docs/images/demo.png
