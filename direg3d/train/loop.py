@@ -92,11 +92,11 @@ def train(cfg: TrainConfig) -> dict:
     torch.manual_seed(cfg.seed)
     cfg.out.mkdir(parents=True, exist_ok=True)
     data_path = cfg.data
-    if cfg.synth_frames and rank == 0:
-        from direg3d.synth.cli import SynthCommand, run
-
+    if cfg.synth_frames:
         data_path = cfg.out / "data"
-        if not (data_path / "card.json").is_file():
+        if rank == 0 and not (data_path / "card.json").is_file():
+            from direg3d.synth.cli import SynthCommand, run
+
             run(
                 SynthCommand(
                     out=data_path,
@@ -106,6 +106,8 @@ def train(cfg: TrainConfig) -> dict:
                     frames_per_shard=min(200, cfg.synth_frames),
                 )
             )
+        if world > 1:  # the other ranks read what rank 0 wrote
+            torch.distributed.barrier()
     if data_path is None:
         raise ValueError("data: give --data DIR (a direg3d-synth data set) or --synth-frames N")
     data = SynthDataset(data_path)
@@ -176,7 +178,7 @@ def train(cfg: TrainConfig) -> dict:
         }
         terms = direg3d_losses(mono, target, cfg.weights, pose_mean, labels_3d)
         loss = terms["total"]
-        logs = {f"mono/{k}": float(v) for k, v in terms.items()}
+        logs = {f"mono/{k}": v.item() for k, v in terms.items()}
         if pair is not None:
             a, bb = b["pairs"][:, 0], b["pairs"][:, 1]
             pt = {k: v[a] for k, v in target.items()}
@@ -192,8 +194,8 @@ def train(cfg: TrainConfig) -> dict:
                 b["visibility"][bb],
             )
             loss = loss + sterms["total"] + cfg.weights.cross_view * xv
-            logs.update({f"stereo/{k}": float(v) for k, v in sterms.items()})
-            logs["stereo/cross_view"] = float(xv)
+            logs.update({f"stereo/{k}": v.item() for k, v in sterms.items()})
+            logs["stereo/cross_view"] = xv.item()
         opt.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(net.parameters(), 5.0)
@@ -202,7 +204,7 @@ def train(cfg: TrainConfig) -> dict:
             logs.update(
                 step=step,
                 lr=_lr(step, cfg),
-                loss=float(loss),
+                loss=loss.item(),
                 wall_s=round(time.perf_counter() - t0, 1),
             )
             if fields is None:
@@ -222,9 +224,12 @@ def train(cfg: TrainConfig) -> dict:
                 for k, v in logs.items():
                     if isinstance(v, float):
                         writer.add_scalar(k, v, step)
-            bar.set_postfix(
-                loss=f"{float(loss):.4f}", kp_mm=f"{1000 * logs['mono/keypoints'] / 3:.1f}"
-            )
+            shown = {"loss": f"{loss.item():.4f}"}
+            if "mono/keypoints" in logs:  # 3D labels: mean L1 per axis, mm
+                shown["kp_mm"] = f"{1000 * logs['mono/keypoints'] / 3:.1f}"
+            else:  # 2D labels: reprojection error, fraction of the crop
+                shown["px2d"] = f"{logs['mono/projection_2d']:.4f}"
+            bar.set_postfix(**shown)
         timed_out = (cfg.max_minutes > 0 and (time.perf_counter() - t0) > 60 * cfg.max_minutes) or (
             cfg.stop_at > 0 and step + 1 >= cfg.stop_at
         )

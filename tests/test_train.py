@@ -1,0 +1,83 @@
+"""direg3d-train end to end on a data set it generates: logs, checkpoints, resume, 2D-only
+labels, and a two-process DDP run under torchrun (gloo, CPU)."""
+
+import csv
+import json
+import os
+import shutil
+import subprocess
+import sys
+
+import pytest
+
+torch = pytest.importorskip("torch")
+pytest.importorskip("numba")
+
+from direg3d.train.loop import main  # noqa: E402
+
+TINY = ["--backbone", "resnet6_w8", "--batch", "8", "--pairs", "2", "--warmup", "2"]
+TINY += ["--threads", "1", "--log-every", "1", "--val-fraction", "0.2"]
+
+
+@pytest.fixture(scope="module")
+def data_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("train") / "run"
+    main(["--synth-frames", "16", "--out", str(out), "--steps", "6", "--val-every", "3", *TINY])
+    return out
+
+
+def test_train_writes_logs_checkpoints_and_curves(data_run):
+    rows = list(csv.DictReader((data_run / "log.csv").open()))
+    logged = [r for r in rows if r["loss"]]
+    assert [int(r["step"]) for r in logged] == list(range(6))
+    for term in ("keypoints", "bone_length", "bone_angle", "variance", "projection_2d"):
+        assert all(float(r[f"mono/{term}"]) >= 0 for r in logged), term
+    assert any(r["stereo/cross_view"] for r in logged)
+    vals = [r for r in rows if r["val_mono_mkpe_mm"]]
+    assert len(vals) == 2 and all(float(v["val_mono_mkpe_mm"]) > 0 for v in vals)
+    for name in ("last.pt", "best.pt", "step_000003.pt", "loss_curves.png", "train_summary.json"):
+        assert (data_run / name).is_file(), name
+    summary = json.loads((data_run / "train_summary.json").read_text())
+    assert summary["steps"] == 6 and len(summary["history"]) == 2
+
+
+def test_resume_continues_from_last_step(data_run, tmp_path):
+    run = tmp_path / "run"
+    shutil.copytree(data_run, run)
+    main(
+        ["--data", str(run / "data"), "--out", str(run), "--steps", "9", "--val-every", "3"]
+        + ["--resume", *TINY]
+    )
+    steps = [int(r["step"]) for r in csv.DictReader((run / "log.csv").open()) if r["loss"]]
+    assert steps == list(range(9))  # 0..5 from the first run, 6..8 resumed
+    ck = torch.load(run / "last.pt", map_location="cpu", weights_only=False)
+    assert ck["step"] == 9
+
+
+def test_two_d_labels_fine_tuning(data_run, tmp_path):
+    out = tmp_path / "ft"
+    main(
+        ["--data", str(data_run / "data"), "--out", str(out), "--init", str(data_run / "best.pt")]
+        + ["--labels", "2d", "--steps", "3", "--val-every", "3", *TINY]
+    )
+    logged = [r for r in csv.DictReader((out / "log.csv").open()) if r["loss"]]
+    assert logged and all(not r.get("mono/keypoints") for r in logged)  # no 3D term used
+    assert all(float(r["mono/projection_2d"]) > 0 for r in logged)
+
+
+def test_bad_labels_flag_exits_with_message(capsys):
+    with pytest.raises(SystemExit):
+        main(["--labels", "depth"])
+    assert "--labels" in capsys.readouterr().err
+
+
+def test_ddp_two_processes(data_run, tmp_path):
+    out = tmp_path / "ddp"
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2"]
+    cmd += ["-m", "direg3d.train.loop", "--data", str(data_run / "data"), "--out", str(out)]
+    cmd += ["--steps", "4", "--val-every", "4", *TINY]
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    res = subprocess.run(cmd, capture_output=True, text=True, timeout=300, env=env)
+    assert res.returncode == 0, res.stderr[-2000:]
+    summary = json.loads((out / "train_summary.json").read_text())
+    assert summary["steps"] == 4 and (out / "last.pt").is_file()
