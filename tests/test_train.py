@@ -52,6 +52,8 @@ def test_resume_continues_from_last_step(data_run, tmp_path):
     assert steps == list(range(9))  # 0..5 from the first run, 6..8 resumed
     ck = torch.load(run / "last.pt", map_location="cpu", weights_only=False)
     assert ck["step"] == 9
+    first = json.loads((data_run / "train_summary.json").read_text())["wall_s"]
+    assert json.loads((run / "train_summary.json").read_text())["wall_s"] >= first  # accumulated
 
 
 def test_two_d_labels_fine_tuning(data_run, tmp_path):

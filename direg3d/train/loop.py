@@ -114,9 +114,11 @@ def train(cfg: TrainConfig) -> dict:
     train_idx, val_idx = _split(data, cfg.val_fraction, cfg.seed)
     model = HandModel.default()
     start_step = 0
+    wall_before = 0.0  # training wall time before a resume, seconds
     if cfg.resume and (cfg.out / "last.pt").is_file():
         net, norm, ck = load_checkpoint(cfg.out / "last.pt")
         start_step = int(ck["step"])
+        wall_before = float(ck.get("wall_s", 0.0))
     elif cfg.init is not None:
         net, norm, _ = load_checkpoint(cfg.init)
     else:
@@ -205,7 +207,7 @@ def train(cfg: TrainConfig) -> dict:
                 step=step,
                 lr=_lr(step, cfg),
                 loss=loss.item(),
-                wall_s=round(time.perf_counter() - t0, 1),
+                wall_s=round(wall_before + time.perf_counter() - t0, 1),
             )
             if fields is None:
                 fields = sorted(set(logs) | {f"stereo/{k}" for k in terms} | {"stereo/cross_view"})
@@ -250,6 +252,7 @@ def train(cfg: TrainConfig) -> dict:
                 "optimizer": opt.state_dict(),
                 "config": _jsonable(cfg),
                 "val": rep["mono"]["mkpe_mm"],
+                "wall_s": wall_before + time.perf_counter() - t0,
             }
             save_checkpoint(cfg.out / "last.pt", net, norm, extra)
             save_checkpoint(cfg.out / f"step_{step + 1:06d}.pt", net, norm, extra)
@@ -261,7 +264,7 @@ def train(cfg: TrainConfig) -> dict:
             break
     summary = {
         "steps": step + 1,
-        "wall_s": round(time.perf_counter() - t0, 1),
+        "wall_s": round(wall_before + time.perf_counter() - t0, 1),  # over all resumes
         "best_val_mono_mkpe_mm": best,
         "history": history,
         "config": _jsonable(cfg),
