@@ -22,18 +22,27 @@ from direg3d.calibration import SynthCalibrationReader
 from direg3d.export.cli import latency_ms
 from direg3d.export.onnx_export import export_onnx
 from direg3d.export.predictor import OnnxPredictor
-from direg3d.export.quantize import QuantizationSettings, node_counts, quantize_int8
+from direg3d.export.quantize import (
+    FIRST_STAGE_PREFIX,
+    QuantizationSettings,
+    node_counts,
+    quantize_int8,
+)
 from direg3d.synth.dataset import SynthDataset
 from direg3d.train.checkpoint import load_checkpoint
 from direg3d.train.evaluate import evaluate
 
 VARIANTS = {
-    # shipped: backbone + fusion int8; heads, stem and shape blend fp32 math with int8 weights
-    "shipped_w8_heads": QuantizationSettings(),
-    "backbone_fusion_fp32_heads": QuantizationSettings(int8_float_weights=False),
-    "backbone_fusion_int8_stem": QuantizationSettings(quantize_stem=True),
-    "all_fc": QuantizationSettings(quantize_heads=True, quantize_stem=True),
-    "all_fc_fp32_stem": QuantizationSettings(quantize_heads=True),
+    # shipped: backbone stages 2-4 + fusion int8; first stage, heads, stem and shape blend fp32
+    # arithmetic with int8 weights
+    "shipped": QuantizationSettings(),
+    "int8_first_stage": QuantizationSettings(fp32_prefixes=()),
+    "fp32_first_two_stages": QuantizationSettings(
+        fp32_prefixes=(FIRST_STAGE_PREFIX, "/backbone/stages/stages.1/")
+    ),
+    "shipped_fp32_weights": QuantizationSettings(int8_float_weights=False),
+    "int8_stem_and_first_stage": QuantizationSettings(quantize_stem=True, fp32_prefixes=()),
+    "all_fc": QuantizationSettings(quantize_heads=True, quantize_stem=True, fp32_prefixes=()),
     "shipped_no_reduce_range": QuantizationSettings(reduce_range=False),
     "shipped_percentile": QuantizationSettings(method="percentile"),
 }

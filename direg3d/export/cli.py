@@ -21,7 +21,12 @@ from direg3d.assets import DEFAULT_CHECKPOINT
 from direg3d.calibration.readers import CalibrationMethod, SynthCalibrationReader
 from direg3d.export.onnx_export import INPUTS, example_inputs, export_onnx, torch_reference
 from direg3d.export.predictor import OnnxPredictor, make_session
-from direg3d.export.quantize import QuantizationSettings, node_counts, quantize_int8
+from direg3d.export.quantize import (
+    FIRST_STAGE_PREFIX,
+    QuantizationSettings,
+    node_counts,
+    quantize_int8,
+)
 
 
 @dataclass(frozen=True)
@@ -36,6 +41,7 @@ class ExportConfig:
     quantize_heads: bool = False
     quantize_stem: bool = False
     int8_float_weights: bool = True
+    quantize_first_stage: bool = False
     calibration_count: int = 256
     fixed: bool = False
     with_decoder: bool = False
@@ -118,6 +124,7 @@ def run(cfg: ExportConfig) -> dict:
             quantize_heads=cfg.quantize_heads,
             quantize_stem=cfg.quantize_stem,
             int8_float_weights=cfg.int8_float_weights,
+            fp32_prefixes=() if cfg.quantize_first_stage else (FIRST_STAGE_PREFIX,),
         )
         reader = SynthCalibrationReader(
             SynthDataset(cfg.calibration),
@@ -178,6 +185,11 @@ def main(argv: list[str] | None = None) -> None:
         "--int8-stem", action="store_true", help="quantize the 1-channel stem (activations too)"
     )
     p.add_argument(
+        "--int8-first-stage",
+        action="store_true",
+        help="quantize the first residual stage too (slower than fp32 on AVX2 without VNNI)",
+    )
+    p.add_argument(
         "--fp32-float-weights",
         action="store_true",
         help="keep fp32 weights in the float nodes (default: int8 weights, fp32 arithmetic)",
@@ -198,6 +210,7 @@ def main(argv: list[str] | None = None) -> None:
         quantize_heads=a.int8_heads,
         quantize_stem=a.int8_stem,
         int8_float_weights=not a.fp32_float_weights,
+        quantize_first_stage=a.int8_first_stage,
         calibration_count=a.calibration_count,
         fixed=a.fixed,
         with_decoder=a.with_decoder,

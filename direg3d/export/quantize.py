@@ -32,6 +32,9 @@ from direg3d.calibration.readers import CalibrationMethod
 QUANTIZED_PREFIXES = ("/backbone/", "/meta/", "/fusion/", "/stereo_meta/", "/stereo_fusion/")
 HEAD_PREFIXES = ("/heads/", "/stereo_heads/")
 STEM_PREFIX = "/backbone/stem/"
+#: the first residual stage (16 channels at 32x32): its int8 convolutions cost more than its
+#: fp32 ones on AVX2 without VNNI (4 crops: 4.16 ms all int8 vs 4.01 ms with it fp32, fp32 3.78)
+FIRST_STAGE_PREFIX = "/backbone/stages/stages.0/"
 WEIGHT_ONLY_OPS = ("Conv", "Gemm", "MatMul")
 WEIGHT_ONLY_MIN_ELEMENTS = 1024
 QUANTIZED_OPS = ("Conv", "Gemm", "MatMul", "Add", "Relu", "GlobalAveragePool", "Flatten", "Concat")
@@ -48,11 +51,14 @@ class QuantizationSettings:
     quantize_heads: bool = False
     quantize_stem: bool = False
     int8_float_weights: bool = True
+    fp32_prefixes: tuple[str, ...] = (FIRST_STAGE_PREFIX,)  # kept float besides stem/heads
 
     def selected(self, name: str) -> bool:
         """Whether a node (by its exported name) is quantized under these settings."""
         prefixes = self.prefixes + (HEAD_PREFIXES if self.quantize_heads else ())
         if not self.quantize_stem and name.startswith(STEM_PREFIX):
+            return False
+        if self.fp32_prefixes and name.startswith(self.fp32_prefixes):
             return False
         return name.startswith(prefixes)
 
