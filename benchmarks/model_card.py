@@ -33,7 +33,7 @@ def main() -> None:
     p.add_argument(
         "--train", type=Path, action="append", default=[], help="training summary, per stage"
     )
-    for k in ("eval", "ood", "export", "ablations", "data_card", "test_card"):
+    for k in ("eval", "ood", "export", "ablations", "data_card", "test_card", "backbones"):
         p.add_argument(f"--{k.replace('_', '-')}", type=Path, default=None)
     p.add_argument("--out", type=Path, default=MODEL_CARD)
     a = p.parse_args()
@@ -114,6 +114,19 @@ def main() -> None:
         for name, r in abl.items():
             lines.append(
                 f"| {name} | {r['mono']:.2f} | {r['stereo']:.2f} | {r.get('ood_mono', float('nan')):.2f} | {r.get('ood_stereo', float('nan')):.2f} |"
+            )
+    bb = _load(a.backbones)
+    if bb:
+        lines += [
+            "",
+            "## Backbone variants (random weights; only the shipped one was trained)",
+            "",
+            "| backbone | GMAC per crop (backbone / network) | parameters (backbone / network incl. mesh decoder) | fp32 4-crop latency p50 ms |",
+            "| --- | --- | --- | --- |",
+        ]
+        for name, r in bb.items():
+            lines.append(
+                f"| {name} | {r['backbone_macs_per_crop'] / 1e9:.4f} / {r['network_macs_per_crop'] / 1e9:.4f} | {r['backbone_parameters']:,} / {r['network_parameters']:,} | {r['fp32_latency_4crops_ms']['p50']:.2f} |"
             )
     if exp:
         lines += [

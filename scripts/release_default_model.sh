@@ -44,6 +44,7 @@ train_args=()
 for s in $STAGES; do train_args+=(--train "$s"); done
 "$BIN/python" benchmarks/model_card.py "${train_args[@]}" \
     --eval "$R/eval_test.json" --ood "$R/eval_ood.json" --export "$R/export_report.json" \
-    --ablations "$R/ablations.json" --data-card "$TRAIN/card.json" --test-card "$TEST/card.json"
+    --ablations "$R/ablations.json" --data-card "$TRAIN/card.json" --test-card "$TEST/card.json" \
+    --backbones "$R/backbone_variants.json"
 "$BIN/direg3d-demo" --out out/demo
 cp out/demo/demo.png docs/images/demo.png

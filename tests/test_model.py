@@ -167,3 +167,18 @@ def test_smoke_onnx_export(tiny, tmp_path):
     with torch.no_grad():
         ref = wrapper(x, m)[0].numpy()
     assert np.abs(k - ref).max() < 1e-4
+
+
+def test_mac_and_parameter_counts():
+    from torch import nn
+
+    from direg3d.model.complexity import count_macs, count_parameters
+
+    net = nn.Sequential(nn.Conv2d(2, 4, 3, stride=2, padding=1), nn.Flatten(), nn.Linear(64, 5))
+    x = torch.zeros(3, 2, 8, 8)
+    # conv: 3 x 4 x 4 x 4 outputs x (2 x 3 x 3); linear: 3 rows x 64 x 5
+    assert count_macs(net, x) == 3 * 64 * 18 + 3 * 64 * 5
+    assert count_parameters(net) == (4 * 2 * 9 + 4) + (64 * 5 + 5)
+    bb = Direg3dNet(HandModel.default(), NetworkConfig()).backbone
+    macs = count_macs(bb, torch.zeros(1, 1, 128, 128))
+    assert 0.015e9 < macs < 0.03e9  # resnet10_w16: about 0.02 GMAC per crop (issue 5)
