@@ -36,6 +36,11 @@ def main() -> None:
     for k in ("eval", "ood", "export", "ablations", "data_card", "test_card", "backbones"):
         p.add_argument(f"--{k.replace('_', '-')}", type=Path, default=None)
     p.add_argument("--out", type=Path, default=MODEL_CARD)
+    p.add_argument(
+        "--shipped",
+        default="the last stage's best by validation mono MKPE",
+        help="which checkpoint ships, in words",
+    )
     a = p.parse_args()
     stages = [_load(t) for t in a.train]
     ev, ood = _load(a.eval), _load(a.ood)
@@ -52,7 +57,7 @@ def main() -> None:
         ]
     if stages:
         train_lines.append(
-            f"- Total wall time {total_min:.1f} min on {platform.machine()} CPU, 2 cores (torch {__import__('torch').__version__}); no GPU. Checkpoint shipped: the last stage's best by validation."
+            f"- Total wall time {total_min:.1f} min on {platform.machine()} CPU, 2 cores (torch {__import__('torch').__version__}); no GPU. Checkpoint shipped: {a.shipped}."
         )
     lines = [
         "# direg3d default model",

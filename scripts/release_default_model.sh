@@ -10,13 +10,15 @@ set -euo pipefail
 : "${RUN:?training run directory}" "${TRAIN:?training data set}" "${TEST:?test data set}"
 : "${OOD:?out-of-distribution rig data set}"
 STAGES=${STAGES:-$RUN/train_summary.json}
+CKPT=${CKPT:-$RUN/best.pt}
+SHIPPED=${SHIPPED:-the best checkpoint of the last stage by validation mono MKPE}
 BIN=${BIN:-.venv/bin}
 R=benchmarks/results
 A=direg3d/assets
 
 "$BIN/python" -c "
 from direg3d.train.checkpoint import slim_checkpoint
-slim_checkpoint('$RUN/best.pt', '$A/direg3d_default.pt', {'note': 'direg3d default model, see MODEL_CARD.md'})
+slim_checkpoint('$CKPT', '$A/direg3d_default.pt', {'note': 'direg3d default model, see MODEL_CARD.md'})
 "
 cp "$RUN/loss_curves.png" docs/images/loss_curves.png
 cp "$RUN/train_summary.json" "$R/train_summary.json"
@@ -42,7 +44,7 @@ cp out/export/export_report.json "$R/export_report.json"
 
 train_args=()
 for s in $STAGES; do train_args+=(--train "$s"); done
-"$BIN/python" benchmarks/model_card.py "${train_args[@]}" \
+"$BIN/python" benchmarks/model_card.py "${train_args[@]}" --shipped "$SHIPPED" \
     --eval "$R/eval_test.json" --ood "$R/eval_ood.json" --export "$R/export_report.json" \
     --ablations "$R/ablations.json" --data-card "$TRAIN/card.json" --test-card "$TEST/card.json" \
     --backbones "$R/backbone_variants.json"

@@ -1,0 +1,65 @@
+"""The shipped default model: its checkpoint exports, and the shipped ONNX files are that
+checkpoint (fp32 within 1e-4 m of torch, int8 close to fp32, a third of its size)."""
+
+import json
+
+import numpy as np
+import onnx
+import pytest
+
+pytest.importorskip("torch")
+
+from direg3d.assets import DEFAULT_CHECKPOINT, DEFAULT_FP32, DEFAULT_INT8  # noqa: E402
+from direg3d.export.onnx_export import (  # noqa: E402
+    INPUTS,
+    export_onnx,
+    read_metadata,
+    torch_reference,
+)
+from direg3d.export.predictor import make_session  # noqa: E402
+from direg3d.train.checkpoint import load_checkpoint  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def default_model():
+    net, norm, _ = load_checkpoint(DEFAULT_CHECKPOINT)
+    return net, norm
+
+
+def _real_inputs(small_export, n=4, p=2):
+    data = small_export["data"]
+    pairs = np.asarray(data["pair_crops"][:p])
+    idx = np.concatenate([pairs.reshape(-1), np.arange(n)])[:n]
+    return {
+        "crops": np.asarray(data["crop_image"])[idx][:, None],
+        "meta": np.asarray(data["crop_meta"])[idx].astype(np.float32),
+        "pairs": np.arange(2 * p, dtype=np.int64).reshape(p, 2),
+        "stereo": np.asarray(data["pair_stereo"][:p], np.float32),
+    }
+
+
+def test_default_checkpoint_exports(default_model, small_export, tmp_path):
+    net, norm = default_model
+    path = export_onnx(net, norm, tmp_path / "default_fp32.onnx")
+    onnx.checker.check_model(str(path), full_check=True)
+    ex = _real_inputs(small_export)
+    out = make_session(path).run(None, {k: ex[k] for k in INPUTS})
+    ref = torch_reference(net, norm, ex)
+    err = max(float(np.abs(a - b).max()) for a, b in zip(out, ref, strict=True) if a.size)
+    assert err <= 1e-4, err
+
+
+def test_shipped_onnx_files_are_the_default_checkpoint(default_model, small_export):
+    net, norm = default_model
+    ex = _real_inputs(small_export)
+    feed = {k: ex[k] for k in INPUTS}
+    ref = torch_reference(net, norm, feed)
+    fp32 = make_session(DEFAULT_FP32).run(None, feed)
+    assert float(np.abs(fp32[0] - ref[0]).max()) <= 1e-4  # the shipped fp32 is this checkpoint
+    int8 = make_session(DEFAULT_INT8).run(None, feed)
+    diff_mm = 1000 * np.linalg.norm(int8[0] - fp32[0], axis=-1).mean()
+    print(f"shipped int8 vs fp32 on 4 rendered crops: {diff_mm:.2f} mm mean keypoint difference")
+    assert diff_mm < 5.0
+    assert DEFAULT_INT8.stat().st_size <= DEFAULT_FP32.stat().st_size / 3
+    q = json.loads(read_metadata(DEFAULT_INT8)["quantization"])
+    assert q["reduce_range"] is True and q["format"] == "QDQ"
