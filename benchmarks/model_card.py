@@ -55,6 +55,8 @@ def main() -> None:
         train_lines += [
             f"- Stage {i}: `direg3d-train --data DATA --steps {cfg.get('steps')} --batch {cfg.get('batch')} --pairs {cfg.get('pairs')} --lr {cfg.get('lr')} --warmup {cfg.get('warmup')} --backbone {cfg.get('backbone')} --seed {cfg.get('seed')}{init}` (mesh decoder on {cfg.get('decoder_rows', 0) or 'all'} crops per batch): {train['steps']} steps, {train['wall_s'] / 60:.1f} min, best validation mono MKPE {train['best_val_mono_mkpe_mm']:.2f} mm.",
         ]
+        if train.get("wall_note"):
+            train_lines.append(f"  ({train['wall_note']}.)")
     if stages:
         train_lines.append(
             f"- Total wall time {total_min:.1f} min on {platform.machine()} CPU, 2 cores (torch {__import__('torch').__version__}); no GPU. Checkpoint shipped: {a.shipped}."
