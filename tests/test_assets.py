@@ -10,6 +10,7 @@ import pytest
 pytest.importorskip("torch")
 
 from direg3d.assets import DEFAULT_CHECKPOINT, DEFAULT_FP32, DEFAULT_INT8  # noqa: E402
+from direg3d.export.cli import data_inputs  # noqa: E402
 from direg3d.export.onnx_export import (  # noqa: E402
     INPUTS,
     export_onnx,
@@ -26,23 +27,11 @@ def default_model():
     return net, norm
 
 
-def _real_inputs(small_export, n=4, p=2):
-    data = small_export["data"]
-    pairs = np.asarray(data["pair_crops"][:p])
-    idx = np.concatenate([pairs.reshape(-1), np.arange(n)])[:n]
-    return {
-        "crops": np.asarray(data["crop_image"])[idx][:, None],
-        "meta": np.asarray(data["crop_meta"])[idx].astype(np.float32),
-        "pairs": np.arange(2 * p, dtype=np.int64).reshape(p, 2),
-        "stereo": np.asarray(data["pair_stereo"][:p], np.float32),
-    }
-
-
 def test_default_checkpoint_exports(default_model, small_export, tmp_path):
     net, norm = default_model
     path = export_onnx(net, norm, tmp_path / "default_fp32.onnx")
     onnx.checker.check_model(str(path), full_check=True)
-    ex = _real_inputs(small_export)
+    ex = data_inputs(small_export["data"], 4, 2)
     out = make_session(path).run(None, {k: ex[k] for k in INPUTS})
     ref = torch_reference(net, norm, ex)
     err = max(float(np.abs(a - b).max()) for a, b in zip(out, ref, strict=True) if a.size)
@@ -51,7 +40,7 @@ def test_default_checkpoint_exports(default_model, small_export, tmp_path):
 
 def test_shipped_onnx_files_are_the_default_checkpoint(default_model, small_export):
     net, norm = default_model
-    ex = _real_inputs(small_export)
+    ex = data_inputs(small_export["data"], 4, 2)
     feed = {k: ex[k] for k in INPUTS}
     ref = torch_reference(net, norm, feed)
     fp32 = make_session(DEFAULT_FP32).run(None, feed)

@@ -71,7 +71,7 @@ def data_inputs(data, n: int, p: int) -> dict[str, np.ndarray]:
     """n crops of a data set (the first p stereo pairs' crops first) as model inputs."""
     pairs = np.asarray(data["pair_crops"][:p])
     idx = list(pairs.reshape(-1))
-    idx += [i for i in range(data.num_crops) if i not in idx][: n - len(idx)]
+    idx += [i for i in range(n + len(idx)) if i not in idx][: n - len(idx)]
     idx = np.array(idx[:n])
     return {
         "crops": np.asarray(data["crop_image"])[idx][:, None],

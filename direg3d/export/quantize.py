@@ -134,8 +134,6 @@ def int8_weights_only(model: onnx.ModelProto, min_elements: int = WEIGHT_ONLY_MI
         trans_b = any(a.name == "transB" and a.i == 1 for a in node.attribute)
         axis = 0 if node.op_type == "Conv" or (node.op_type == "Gemm" and trans_b) else w.ndim - 1
         red = tuple(i for i in range(w.ndim) if i != axis)
-        shape = [1] * w.ndim
-        shape[axis] = -1
         scale = np.abs(w).max(axis=red, keepdims=True) / 127.0
         scale = np.where(scale > 0, scale, 1.0).astype(np.float32)
         q = np.clip(np.rint(w / scale), -127, 127).astype(np.int8)

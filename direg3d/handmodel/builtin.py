@@ -67,7 +67,6 @@ _THUMB_MM = (81.9, 33.8, 24.6)  # wrist->MCP, MCP->IP, IP->tip
 _MCP_Y = {"index": -0.026, "middle": -0.007, "ring": 0.011, "little": 0.027}
 _FAN_DEG = {"index": -4.0, "middle": 0.0, "ring": 4.0, "little": 9.0}
 _RADIUS = {"index": 0.0088, "middle": 0.0092, "ring": 0.0086, "little": 0.0076, "thumb": 0.0105}
-_FINGER_JOINTS = FINGERS
 #: Order of the fingertip vertices in the asset (MANO's: thumb, index, middle, ring, little).
 TIP_ORDER = ("thumb", "index", "middle", "ring", "little")
 _N_AROUND_FINGER = 10
@@ -193,7 +192,7 @@ def _finger(name: str, base: np.ndarray, direction: np.ndarray, lengths, radius:
         base + total * d,
     )
     a = (verts - base) @ d
-    joints = _FINGER_JOINTS[name]
+    joints = FINGERS[name]
     widths = [0.6 * radius, 0.35 * min(l1, l2), 0.35 * min(l2, l3)]
     w = _chain_weights(a, joints, stops, widths)
     ring_of = lambda r: 1 + r * _N_AROUND_FINGER + np.arange(_N_AROUND_FINGER)  # noqa: E731
@@ -297,7 +296,7 @@ def _palm(f: np.ndarray, skel: dict) -> _Part:
     closeness = _smoothstep((verts[:, 0] - (x_end_of(verts[:, 1]) - 0.02 * k)) / (0.02 * k))
     for fi, name in enumerate(names):
         sel = nearest == fi
-        j = _FINGER_JOINTS[name][0]
+        j = FINGERS[name][0]
         w[sel, j] = 0.3 * closeness[sel]
         w[sel, 0] -= w[sel, j]
     ring_wrist = 1 + 1 * _N_AROUND_PALM + np.arange(_N_AROUND_PALM)

@@ -35,12 +35,6 @@ Predictor = Callable[
 ]
 
 
-def mean_hand_size() -> float:
-    from direg3d.handmodel import HandModel
-
-    return HandModel.default().mean_hand_size()
-
-
 def run_predictor(
     predict: Predictor, data: SynthDataset, crops: np.ndarray | None = None, batch: int = 64
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -136,7 +130,9 @@ def _report(data: SynthDataset, crops: np.ndarray, kv: np.ndarray, with_floor: b
         pc = np.where(left[:, None, None], pc @ MIRROR_CAMERA, pc)
         t = _t_rig_cam(data, crops)
         gc = np.einsum("nki,nij->nkj", gt - t[:, None, :3, 3], t[:, :3, :3])
-        mean_size = mean_hand_size()
+        from direg3d.handmodel import HandModel
+
+        mean_size = HandModel.default().mean_hand_size()
         rep["scale_floor_mm"] = scale_floor_mm(gc, mean_size)
         rep["mkpe_known_shape_mm"] = float(errors_mm(known_shape_correction(pc, gc), gc).mean())
         rep["mkpe_known_shape_prior_mm"] = float(
