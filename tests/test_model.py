@@ -182,3 +182,50 @@ def test_mac_and_parameter_counts():
     bb = Direg3dNet(HandModel.default(), NetworkConfig()).backbone
     macs = count_macs(bb, torch.zeros(1, 1, 128, 128))
     assert 0.015e9 < macs < 0.03e9  # resnet10_w16: about 0.02 GMAC per crop (issue 5)
+
+
+def test_grown_network_computes_what_the_trained_one_did():
+    import dataclasses
+
+    from direg3d.model.transfer import grow_network
+
+    torch.manual_seed(3)
+    cfg = NetworkConfig(backbone="resnet6_w8", fused=64, latent=16)
+    src = Direg3dNet(HandModel.default(), cfg).eval()
+    with torch.no_grad():  # a trained-looking network: no parameter at its initial value
+        for p in src.parameters():
+            p.add_(0.05 * torch.randn_like(p))
+    dst = Direg3dNet(HandModel.default(), dataclasses.replace(cfg, backbone="resnet6_w8_s4"))
+    assert dst.backbone.out_dim == 16 * src.backbone.out_dim
+    grow_network(src, dst).eval()
+    x = torch.rand(4, 1, 128, 128)
+    meta, stereo = torch.randn(4, 28), torch.randn(2, 12)
+    pairs = torch.tensor([[0, 1], [2, 3]])
+    with torch.no_grad():
+        a, b = src(x, meta, pairs, stereo), dst(x, meta, pairs, stereo)
+        fa, fb = src.backbone(x), dst.backbone(x)
+    # the flattened feature averages back to the pooled one (channel-major cells)
+    torch.testing.assert_close(fb.reshape(4, -1, 16).mean(-1), fa)
+    for key in ("keypoints", "keypoints_param", "vertices"):
+        torch.testing.assert_close(a[0][key], b[0][key], atol=1e-5, rtol=0)
+        torch.testing.assert_close(a[1][key], b[1][key], atol=1e-5, rtol=0)
+    # the grown network is a different function once its new weights train
+    with torch.no_grad():
+        dst.fusion[0].weight[:, :16].add_(0.5)
+        assert (dst(x, meta, pairs, stereo)[0]["keypoints"] - a[0]["keypoints"]).abs().max() > 1e-4
+
+
+def test_grow_refuses_networks_that_do_not_fit():
+    from direg3d.model.transfer import grow_network
+
+    small = Direg3dNet(HandModel.default(), NetworkConfig(backbone="resnet6_w8", fused=64))
+    other = Direg3dNet(HandModel.default(), NetworkConfig(backbone="resnet10_w16_s4", fused=64))
+    with pytest.raises(ValueError, match="source shape"):
+        grow_network(small, other)
+    grown = Direg3dNet(HandModel.default(), NetworkConfig(backbone="resnet6_w8_s4", fused=64))
+    with pytest.raises(ValueError, match="src: expected a backbone with grid 1 or 1"):
+        grow_network(grown, small)
+    with pytest.raises(ValueError, match="grid: expected 1 or 4, got 2"):
+        from direg3d.model.backbone import ResNet
+
+        ResNet((8, 16, 16, 32), (1, 1, 1, 1), stem=4, grid=2)

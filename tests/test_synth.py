@@ -147,6 +147,35 @@ def test_reader_round_trip_and_iterator(dataset):
         SynthDataset(dataset)
 
 
+def test_merge_reads_like_the_union(dataset, tmp_path):
+    from direg3d.synth.cli import main as synth_main
+
+    run(SynthCommand(out=tmp_path / "b", frames=6, seed=6, workers=1, frames_per_shard=6))
+    a, b = SynthDataset(dataset / "a"), SynthDataset(tmp_path / "b")
+    synth_main(
+        [
+            "--out",
+            str(tmp_path / "m"),
+            "--merge",
+            str(dataset / "a"),
+            "--merge",
+            str(tmp_path / "b"),
+        ]
+    )
+    m = SynthDataset(tmp_path / "m")
+    assert m.num_crops == a.num_crops + b.num_crops
+    assert m.card["frames"] == 30 and m.card["seed"] == [5, 6]
+    np.testing.assert_array_equal(m["crop_image"][a.num_crops :], b["crop_image"])
+    # indices of the second data set are re-based past the first
+    assert (m["hand_frame"][m["crop_hand"]] == m["crop_frame"]).all()
+    pa = len(a["pair_crops"])
+    np.testing.assert_array_equal(m["pair_crops"][pa:], b["pair_crops"] + a.num_crops)
+    with pytest.raises(SystemExit, match="expected an empty or new folder"):
+        synth_main(["--out", str(tmp_path / "m"), "--merge", str(tmp_path / "b")])
+    with pytest.raises(SystemExit, match="has no card.json"):
+        synth_main(["--out", str(tmp_path / "n"), "--merge", str(tmp_path)])
+
+
 def test_fisheye_edges_are_straight_enough():
     model = HandModel.default()
     cam = default_rig()["left"].camera

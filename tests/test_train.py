@@ -67,6 +67,26 @@ def test_two_d_labels_fine_tuning(data_run, tmp_path):
     assert all(float(r["mono/projection_2d"]) > 0 for r in logged)
 
 
+def test_init_grows_into_the_flattened_backbone(data_run, tmp_path):
+    out = tmp_path / "grown"
+    args = [
+        "--data",
+        str(data_run / "data"),
+        "--out",
+        str(out),
+        "--init",
+        str(data_run / "last.pt"),
+    ]
+    main(args + ["--steps", "2", "--val-every", "2", *TINY, "--backbone", "resnet6_w8_s4"])
+    ck = torch.load(out / "last.pt", map_location="cpu", weights_only=False)
+    src = torch.load(data_run / "last.pt", map_location="cpu", weights_only=False)
+    assert ck["network"]["backbone"] == "resnet6_w8_s4"
+    w, w0 = ck["state_dict"]["fusion.0.weight"], src["state_dict"]["fusion.0.weight"]
+    assert w.shape[1] == 16 * 32 + 64 and w0.shape[1] == 32 + 64
+    # the metadata columns and the heads carry over from the trained network
+    assert torch.allclose(w[:, -64:], w0[:, -64:], atol=0.05)
+
+
 def test_bad_labels_flag_exits_with_message(capsys):
     with pytest.raises(SystemExit):
         main(["--labels", "depth"])

@@ -3,6 +3,12 @@
 A cheap stem (3x3 stride-2 convolutions instead of a 7x7 on one channel, which int8 runs badly
 on CPUs without VNNI) then four stages of basic residual blocks; global average pooling gives
 the image feature. ``resnet10_w16`` is 16-32-64-128 channels with one block per stage.
+
+``*_s4`` variants keep where things are: instead of averaging the last 4x4 map they flatten it
+(``grid=4``, feature = channels x 16, channel-major), so the fusion layer sees which part of the
+crop each feature comes from. Direct regression from an averaged feature has to encode the
+fingers' positions in the channels alone. A trained ``grid=1`` network grows into its ``grid=4``
+twin without changing its outputs (``direg3d.model.transfer``).
 """
 
 from __future__ import annotations
@@ -45,10 +51,22 @@ class BasicBlock(nn.Module):
 
 
 class ResNet(nn.Module):
-    """Input (N, 1, 128, 128) float in [0, 1]; output (N, widths[-1])."""
+    """Input (N, 1, 128, 128) float in [0, 1]; output (N, widths[-1] x grid^2).
 
-    def __init__(self, widths: tuple[int, ...], depths: tuple[int, ...], stem: int) -> None:
+    ``grid`` 1 averages the last (4x4) feature map; ``grid`` 4 flattens it (channel-major:
+    feature c * 16 + 4 * row + column).
+    """
+
+    INPUT = 128
+    STRIDE = 32  # two stride-2 stem convolutions and three stride-2 stages
+
+    def __init__(
+        self, widths: tuple[int, ...], depths: tuple[int, ...], stem: int, grid: int = 1
+    ) -> None:
         super().__init__()
+        final = self.INPUT // self.STRIDE
+        if grid not in (1, final):
+            raise ValueError(f"grid: expected 1 or {final}, got {grid}")
         self.stem = nn.Sequential(
             nn.Conv2d(1, stem, 3, 2, 1, bias=False),
             nn.BatchNorm2d(stem),
@@ -65,8 +83,9 @@ class ResNet(nn.Module):
             stages.append(nn.Sequential(*blocks))
             cin = w
         self.stages = nn.Sequential(*stages)  # 32 -> 4
-        self.pool = nn.AdaptiveAvgPool2d(1)
-        self.out_dim = widths[-1]
+        self.grid = grid
+        self.pool = nn.AdaptiveAvgPool2d(1) if grid == 1 else nn.Identity()
+        self.out_dim = widths[-1] * grid * grid
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return self.pool(self.stages(self.stem(x))).flatten(1)
@@ -75,6 +94,12 @@ class ResNet(nn.Module):
 @register("resnet10_w16")
 def resnet10_w16() -> ResNet:
     return ResNet((16, 32, 64, 128), (1, 1, 1, 1), stem=8)
+
+
+@register("resnet10_w16_s4")
+def resnet10_w16_s4() -> ResNet:
+    """resnet10_w16 with the last 4x4 map flattened (2048-D feature) instead of averaged."""
+    return ResNet((16, 32, 64, 128), (1, 1, 1, 1), stem=8, grid=4)
 
 
 @register("resnet10_w24")
@@ -91,6 +116,12 @@ def resnet10_w32() -> ResNet:
 def resnet6_w8() -> ResNet:
     """A tiny variant for tests."""
     return ResNet((8, 16, 16, 32), (1, 1, 1, 1), stem=4)
+
+
+@register("resnet6_w8_s4")
+def resnet6_w8_s4() -> ResNet:
+    """The tiny test variant with the last 4x4 map flattened."""
+    return ResNet((8, 16, 16, 32), (1, 1, 1, 1), stem=4, grid=4)
 
 
 def create_backbone(name: str) -> ResNet:

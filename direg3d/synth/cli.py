@@ -1,4 +1,8 @@
-"""``direg3d-synth --out DIR --frames N --seed S --workers W [--rig FILE ...] [--preview]``."""
+"""``direg3d-synth --out DIR --frames N --seed S --workers W [--rig FILE ...] [--preview]``.
+
+``direg3d-synth --out DIR --merge A --merge B`` makes one data set of several without copying:
+DIR gets symbolic links to their shards and a card that sums theirs and lists them.
+"""
 
 from __future__ import annotations
 
@@ -117,6 +121,40 @@ def _card(cmd: SynthCommand, config: SynthConfig, stats: list[dict], wall: float
     }
 
 
+def merge(out: Path, sources: list[Path]) -> dict:
+    """Link the shards of ``sources`` (direg3d-synth data sets) into ``out``; returns the card.
+
+    Shards keep their order (source by source); ``SynthDataset`` re-bases the frame, hand and
+    crop indices of each shard, so the union reads like one data set.
+    """
+    out = Path(out)
+    if out.exists() and any(out.iterdir()):
+        raise ValueError(f"out: expected an empty or new folder, got {out} with files in it")
+    cards = []
+    for i, src in enumerate(sources):
+        src = Path(src).resolve()
+        card = src / "card.json"
+        if not card.is_file():
+            raise ValueError(f"merge: expected a direg3d-synth data set, {src} has no card.json")
+        cards.append({"path": str(src), **json.loads(card.read_text())})
+        out.mkdir(parents=True, exist_ok=True)
+        for shard in sorted(src.glob("shard_*")):
+            (out / f"shard_m{i:02d}_{shard.name[len('shard_') :]}").symlink_to(shard)
+    keys = ("frames", "hands", "left_hands", "crops", "stereo_pairs", "bytes")
+    merged = {
+        "generator_version": GENERATOR_VERSION,
+        "merged_from": [
+            {k: c.get(k) for k in ("path", "seed", "frames", "crops", "stereo_pairs")}
+            for c in cards
+        ],
+        "seed": [c.get("seed") for c in cards],
+        "shards": sum(int(c.get("shards", 0)) for c in cards),
+        **{k: sum(int(c.get(k, 0)) for c in cards) for k in keys},
+    }
+    (out / "card.json").write_text(json.dumps(merged, indent=1))
+    return merged
+
+
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(prog="direg3d-synth", description="Synthetic HMD stereo data.")
     parser.add_argument("--out", type=Path, required=True)
@@ -127,7 +165,21 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--rig", type=Path, action="append", default=[], help="rig file(s) to use")
     parser.add_argument("--store-frames", action="store_true", help="also store the raw frames")
     parser.add_argument("--preview", action="store_true", help="write preview.png")
+    parser.add_argument(
+        "--merge",
+        type=Path,
+        action="append",
+        default=[],
+        help="link this data set's shards into --out instead of generating (repeat for several)",
+    )
     a = parser.parse_args(argv)
+    if a.merge:
+        try:
+            card = merge(a.out, a.merge)
+        except ValueError as exc:
+            raise SystemExit(f"direg3d-synth: {exc}") from None
+        print(json.dumps({k: card[k] for k in ("frames", "hands", "crops", "stereo_pairs")}))
+        return
     if a.frames <= 0:
         parser.error(f"--frames: expected a positive number, got {a.frames}")
     cmd = SynthCommand(

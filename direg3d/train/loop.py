@@ -23,6 +23,7 @@ from tqdm import tqdm
 
 from direg3d.handmodel import HandModel
 from direg3d.model import Direg3dNet, NetworkConfig
+from direg3d.model.transfer import grow_network
 from direg3d.synth.dataset import SynthDataset
 from direg3d.train.checkpoint import TorchPredictor, load_checkpoint, save_checkpoint
 from direg3d.train.data import Batcher, Normalizers, photometric_augment
@@ -35,7 +36,7 @@ class TrainConfig:
     data: Path | None = None
     out: Path = Path("runs/default")
     synth_frames: int = 0  # generate a data set of this many frames into out/data first
-    backbone: str = "resnet10_w16"
+    backbone: str = ""  # "" = resnet10_w16, or with --init the checkpoint's; else grown into
     decoder: bool = True
     decoder_rows: int = 16  # crops per batch that the mesh decoder runs on (0 = all)
     channels_last: bool = True  # NHWC convolutions: about 1.4x faster backbone on CPU
@@ -121,9 +122,14 @@ def train(cfg: TrainConfig) -> dict:
         wall_before = float(ck.get("wall_s", 0.0))
     elif cfg.init is not None:
         net, norm, _ = load_checkpoint(cfg.init)
+        if cfg.backbone and cfg.backbone != net.config.backbone:
+            # grow the trained network into the requested variant, outputs unchanged
+            grown = dataclasses.replace(net.config, backbone=cfg.backbone)
+            net = grow_network(net, Direg3dNet(model, grown))
     else:
         norm = Normalizers.fit(data)
-        net = Direg3dNet(model, NetworkConfig(backbone=cfg.backbone, decoder=cfg.decoder))
+        backbone = cfg.backbone or NetworkConfig.backbone
+        net = Direg3dNet(model, NetworkConfig(backbone=backbone, decoder=cfg.decoder))
     net.to(device).train()
     if cfg.channels_last:
         net.to(memory_format=torch.channels_last)
