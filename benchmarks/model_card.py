@@ -28,6 +28,27 @@ def _row(name: str, r: dict) -> str:
     )
 
 
+def _data_line(dc: dict | None) -> str:
+    if not dc:
+        return "- Data: see the training summary."
+    if "merged_from" in dc:
+        parts = ", ".join(
+            f"seed {m['seed']} ({m['frames']} frames, {m['crops']} crops)"
+            for m in dc["merged_from"]
+        )
+        return (
+            f"- Data: `direg3d-synth --merge` of {parts}: {dc['frames']} frames, {dc['hands']} hands, "
+            f"{dc['crops']} crops, {dc['stereo_pairs']} stereo pairs (generator "
+            f"{dc['generator_version']}); 3 % of frames held out for validation. Each stage's "
+            "`--data` below says which it read."
+        )
+    return (
+        f"- Data: `direg3d-synth --frames {dc['frames']} --seed {dc['seed']}` ({dc['hands']} hands, "
+        f"{dc['crops']} crops, {dc['stereo_pairs']} stereo pairs; generator "
+        f"{dc['generator_version']}), 3 % of frames held out for validation."
+    )
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument(
@@ -35,6 +56,12 @@ def main() -> None:
     )
     for k in ("eval", "ood", "export", "ablations", "data_card", "test_card", "backbones"):
         p.add_argument(f"--{k.replace('_', '-')}", type=Path, default=None)
+    p.add_argument(
+        "--variant-eval",
+        action="append",
+        default=[],
+        help="BACKBONE=EVAL_JSON: test accuracy of a trained variant for the backbone table",
+    )
     p.add_argument("--out", type=Path, default=MODEL_CARD)
     p.add_argument(
         "--shipped",
@@ -53,7 +80,7 @@ def main() -> None:
         init = f" --init {cfg['init']}" if cfg.get("init") else ""
         total_min += train["wall_s"] / 60
         train_lines += [
-            f"- Stage {i}: `direg3d-train --data DATA --steps {cfg.get('steps')} --batch {cfg.get('batch')} --pairs {cfg.get('pairs')} --lr {cfg.get('lr')} --warmup {cfg.get('warmup')} --backbone {cfg.get('backbone')} --seed {cfg.get('seed')}{init}` (mesh decoder on {cfg.get('decoder_rows', 0) or 'all'} crops per batch): {train['steps']} steps, {train['wall_s'] / 60:.1f} min, best validation mono MKPE {train['best_val_mono_mkpe_mm']:.2f} mm.",
+            f"- Stage {i}: `direg3d-train --data {Path(str(cfg.get('data'))).name} --steps {cfg.get('steps')} --batch {cfg.get('batch')} --pairs {cfg.get('pairs')} --lr {cfg.get('lr')} --warmup {cfg.get('warmup')} --backbone {cfg.get('backbone')} --seed {cfg.get('seed')}{init}` (mesh decoder on {cfg.get('decoder_rows', 0) or 'all'} crops per batch): {train['steps']} steps, {train['wall_s'] / 60:.1f} min, best validation mono MKPE {train['best_val_mono_mkpe_mm']:.2f} mm.",
         ]
         if train.get("wall_note"):
             train_lines.append(f"  ({train['wall_note']}.)")
@@ -68,9 +95,7 @@ def main() -> None:
         "",
         "## Training",
         "",
-        f"- Data: `direg3d-synth --frames {dc['frames']} --seed {dc['seed']}` ({dc['hands']} hands, {dc['crops']} crops, {dc['stereo_pairs']} stereo pairs; generator {dc['generator_version']}), 3 % of frames held out for validation."
-        if dc
-        else "- Data: see the training summary.",
+        _data_line(dc),
         *train_lines,
         "- Loss curves: `docs/images/loss_curves.png`.",
         "",
@@ -113,7 +138,7 @@ def main() -> None:
             "",
             "## Ablations",
             "",
-            "Rows trained with a variant are 1000 steps of the 8000-step stage-1 schedule (same data, seed); `+zero_meta` rows are a model evaluated with its metadata input set to zero.",
+            "`full`, `no_metadata`, `no_decoder`: trained for 1000 steps of the 8000-step stage-1 schedule (same data, seed), each with one part removed; `stage1_w16`, `stage2_w16`: the default model after those stages (earlier releases); `shipped`: this model; `+zero_meta` rows are a model evaluated with its metadata input set to zero.",
             "",
             "| model | test mono MKPE mm | test stereo MKPE mm | OOD mono MKPE mm | OOD stereo MKPE mm |",
             "| --- | --- | --- | --- | --- |",
@@ -123,17 +148,27 @@ def main() -> None:
                 f"| {name} | {r['mono']:.2f} | {r['stereo']:.2f} | {r.get('ood_mono', float('nan')):.2f} | {r.get('ood_stereo', float('nan')):.2f} |"
             )
     bb = _load(a.backbones)
+    trained = {}
+    for item in a.variant_eval:
+        name, _, path = item.partition("=")
+        trained[name] = _load(Path(path))
     if bb:
         lines += [
             "",
-            "## Backbone variants (random weights; only the shipped one was trained)",
+            "## Backbone variants",
             "",
-            "| backbone | GMAC per crop (backbone / network) | parameters (backbone / network incl. mesh decoder) | fp32 4-crop latency p50 ms |",
-            "| --- | --- | --- | --- |",
+            "MACs, parameters and latency of each registered backbone (random weights, fp32, onnxruntime, 4 crops); test MKPE where a variant was trained (the files named by `--variant-eval`; a variant grown from another continued that one's training, see Training).",
+            "",
+            "| backbone | GMAC per crop (backbone / network) | parameters (backbone / network incl. mesh decoder) | fp32 4-crop latency p50 ms | test mono / stereo MKPE mm |",
+            "| --- | --- | --- | --- | --- |",
         ]
         for name, r in bb.items():
+            t = trained.get(name)
+            acc = (
+                f"{t['mono']['mkpe_mm']:.2f} / {t['stereo']['mkpe_mm']:.2f}" if t else "not trained"
+            )
             lines.append(
-                f"| {name} | {r['backbone_macs_per_crop'] / 1e9:.4f} / {r['network_macs_per_crop'] / 1e9:.4f} | {r['backbone_parameters']:,} / {r['network_parameters']:,} | {r['fp32_latency_4crops_ms']['p50']:.2f} |"
+                f"| {name} | {r['backbone_macs_per_crop'] / 1e9:.4f} / {r['network_macs_per_crop'] / 1e9:.4f} | {r['backbone_parameters']:,} / {r['network_parameters']:,} | {r['fp32_latency_4crops_ms']['p50']:.2f} | {acc} |"
             )
     if exp:
         lines += [

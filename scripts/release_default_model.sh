@@ -3,9 +3,13 @@
 # slim checkpoint, eval (test and OOD rig), ablation rows, ONNX fp32/int8 export with its
 # report, int8 variant table, 4-crop runtime bench, model card, demo picture.
 #
-#   RUN=runs/long TRAIN=/work/data/train_s1 TEST=/work/data/test_s999 OOD=/work/data/ood_s777 \
-#       STAGES="runs/main/train_summary.json runs/long/train_summary.json" \
+#   RUN=runs/stage3 CKPT=runs/stage3/last.pt TRAIN=/work/data/train_mix \
+#       TEST=/work/data/test_s999 OOD=/work/data/ood_s777 \
+#       STAGES="runs/main/train_summary.json runs/long/train_summary.json runs/stage3/train_summary.json" \
+#       VARIANT_EVALS="resnet10_w16=benchmarks/results/eval_test_resnet10_w16.json" \
 #       scripts/release_default_model.sh
+#
+# The shipped network's own test eval is added to the backbone table under its backbone name.
 set -euo pipefail
 : "${RUN:?training run directory}" "${TRAIN:?training data set}" "${TEST:?test data set}"
 : "${OOD:?out-of-distribution rig data set}"
@@ -40,10 +44,18 @@ cp out/export/export_report.json "$R/export_report.json"
 "$BIN/python" benchmarks/int8_variants.py --checkpoint "$A/direg3d_default.pt" \
     --calibration "$TRAIN" --test-data "$TEST" --json "$R/int8_variants.json" > out/int8_variants.log
 
+"$BIN/python" benchmarks/backbone_variants.py --json "$R/backbone_variants.json"
+
 "$BIN/direg3d-bench" --crops 4 --frames 500 --json "$R/bench_4crops.json" --png "$R/latency_hist.png"
 
 train_args=()
 for s in $STAGES; do train_args+=(--train "$s"); done
+shipped_backbone=$("$BIN/python" -c "
+import torch
+print(torch.load('$A/direg3d_default.pt', map_location='cpu', weights_only=False)['network']['backbone'])
+")
+train_args+=(--variant-eval "$shipped_backbone=$R/eval_test.json")
+for v in ${VARIANT_EVALS:-}; do train_args+=(--variant-eval "$v"); done
 "$BIN/python" benchmarks/model_card.py "${train_args[@]}" --shipped "$SHIPPED" \
     --eval "$R/eval_test.json" --ood "$R/eval_ood.json" --export "$R/export_report.json" \
     --ablations "$R/ablations.json" --data-card "$TRAIN/card.json" --test-card "$TEST/card.json" \
