@@ -174,6 +174,9 @@ def test_merge_reads_like_the_union(dataset, tmp_path):
         synth_main(["--out", str(tmp_path / "m"), "--merge", str(tmp_path / "b")])
     with pytest.raises(SystemExit, match="has no card.json"):
         synth_main(["--out", str(tmp_path / "n"), "--merge", str(tmp_path)])
+    with pytest.raises(SystemExit, match="has no card.json"):  # nothing linked before the check
+        synth_main(["--out", str(tmp_path / "n"), "--merge", str(tmp_path / "b"), "--merge", "."])
+    assert not (tmp_path / "n").exists()
 
 
 def test_fisheye_edges_are_straight_enough():

@@ -48,20 +48,12 @@ def grow_network(src: Direg3dNet, dst: Direg3dNet) -> Direg3dNet:
     for name, value in d_state.items():
         old = s_state[name]
         if name == FUSION_WEIGHT and old.shape != value.shape:
-            c = src.backbone.out_dim
-            cells = gd * gd
-            if value.shape != (old.shape[0], c * cells + old.shape[1] - c):
-                raise ValueError(
-                    f"{name}: expected shape {(old.shape[0], c * cells + old.shape[1] - c)}, "
-                    f"got {tuple(value.shape)}"
-                )
-            image = old[:, :c].repeat_interleave(cells, dim=1) / cells
-            new_state[name] = torch.cat([image, old[:, c:]], dim=1)
-        elif old.shape != value.shape:
+            c, cells = src.backbone.out_dim, gd * gd
+            old = torch.cat([old[:, :c].repeat_interleave(cells, dim=1) / cells, old[:, c:]], 1)
+        if old.shape != value.shape:
             raise ValueError(
                 f"{name}: source shape {tuple(old.shape)} does not fit {tuple(value.shape)}"
             )
-        else:
-            new_state[name] = old
+        new_state[name] = old
     dst.load_state_dict(new_state)
     return dst

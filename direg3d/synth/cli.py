@@ -130,14 +130,13 @@ def merge(out: Path, sources: list[Path]) -> dict:
     out = Path(out)
     if out.exists() and any(out.iterdir()):
         raise ValueError(f"out: expected an empty or new folder, got {out} with files in it")
-    cards = []
-    for i, src in enumerate(sources):
-        src = Path(src).resolve()
-        card = src / "card.json"
-        if not card.is_file():
+    roots = [Path(src).resolve() for src in sources]
+    for src in roots:  # every source checked before anything is linked
+        if not (src / "card.json").is_file():
             raise ValueError(f"merge: expected a direg3d-synth data set, {src} has no card.json")
-        cards.append({"path": str(src), **json.loads(card.read_text())})
-        out.mkdir(parents=True, exist_ok=True)
+    cards = [{"path": str(src), **json.loads((src / "card.json").read_text())} for src in roots]
+    out.mkdir(parents=True, exist_ok=True)
+    for i, src in enumerate(roots):
         for shard in sorted(src.glob("shard_*")):
             (out / f"shard_m{i:02d}_{shard.name[len('shard_') :]}").symlink_to(shard)
     keys = ("frames", "hands", "left_hands", "crops", "stereo_pairs", "bytes")

@@ -36,7 +36,9 @@ class TrainConfig:
     data: Path | None = None
     out: Path = Path("runs/default")
     synth_frames: int = 0  # generate a data set of this many frames into out/data first
-    backbone: str = ""  # "" = resnet10_w16, or with --init the checkpoint's; else grown into
+    # "": resnet10_w16, or with --init the checkpoint's; with --init and another name, the
+    # checkpoint is grown into that variant (direg3d.model.transfer)
+    backbone: str = ""
     decoder: bool = True
     decoder_rows: int = 16  # crops per batch that the mesh decoder runs on (0 = all)
     channels_last: bool = True  # NHWC convolutions: about 1.4x faster backbone on CPU
