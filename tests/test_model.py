@@ -64,6 +64,9 @@ def test_losses_zero_at_truth_and_grow(data, tiny):
     z = tiny.pose_mean
     assert float(L.keypoint_l1(kp, kp)) == 0
     assert float(L.bone_length_loss(kp, kp)) == 0
+    # root-relative: zero at the truth and wherever the whole hand is moved
+    assert float(L.root_relative_l1(kp, kp)) == 0
+    assert float(L.root_relative_l1(kp + torch.tensor([0.01, -0.02, 0.05]), kp)) < 1e-7
     assert float(L.bone_angle_loss(kp, kp)) < 1e-5  # float32 rounding
     assert float(L.projection_loss(kp, gt["meta_raw"], gt["keypoints_2d"], gt["visibility"])) < 2e-4
     err = torch.linalg.vector_norm(torch.full_like(kp, 0.01), dim=-1)
@@ -85,6 +88,7 @@ def test_losses_zero_at_truth_and_grow(data, tiny):
         off = kp + scale * torch.randn_like(kp)
         assert float(L.keypoint_l1(off, kp)) > 0
         assert float(L.bone_length_loss(off, kp)) > 0
+        assert float(L.root_relative_l1(off, kp)) > 0
         assert float(L.bone_angle_loss(off, kp)) > 0
         assert (
             float(L.projection_loss(off, gt["meta_raw"], gt["keypoints_2d"], gt["visibility"]))

@@ -223,7 +223,8 @@ def train(cfg: TrainConfig) -> dict:
                 fh = log_path.open("a" if not new else "w", newline="")
                 wr = csv.DictWriter(
                     fh,
-                    fieldnames=fields + ["val_mono_mkpe_mm", "val_stereo_mkpe_mm"],
+                    fieldnames=fields
+                    + [f"val_{h}_{m}_mm" for m in ("mkpe", "rr") for h in ("mono", "stereo")],
                     extrasaction="ignore",
                 )
                 if new:
@@ -249,11 +250,16 @@ def train(cfg: TrainConfig) -> dict:
             rep = evaluate(TorchPredictor(net, norm, cfg.no_metadata), data, val_idx)
             net.train()
             v_mono = rep["mono"]["mkpe_mm"]
-            v_st = rep.get("stereo", {}).get("mkpe_mm", float("nan"))
-            history.append(
-                {"step": step + 1, "val_mono_mkpe_mm": v_mono, "val_stereo_mkpe_mm": v_st}
-            )
-            wr.writerow({"step": step, "val_mono_mkpe_mm": v_mono, "val_stereo_mkpe_mm": v_st})
+            nan = float("nan")
+            val = {
+                "val_mono_mkpe_mm": v_mono,
+                "val_stereo_mkpe_mm": rep.get("stereo", {}).get("mkpe_mm", nan),
+                "val_mono_rr_mm": rep["mono"].get("mpjpe_root_relative_mm", nan),
+                "val_stereo_rr_mm": rep.get("stereo", {}).get("mpjpe_root_relative_mm", nan),
+            }
+            v_st = val["val_stereo_mkpe_mm"]
+            history.append({"step": step + 1, **val})
+            wr.writerow({"step": step, **val})
             fh.flush()
             extra = {
                 "step": step + 1,
@@ -267,7 +273,10 @@ def train(cfg: TrainConfig) -> dict:
             if v_mono < best:
                 best = v_mono
                 save_checkpoint(cfg.out / "best.pt", net, norm, extra)
-            tqdm.write(f"step {step + 1}: val mono MKPE {v_mono:.2f} mm, stereo {v_st:.2f} mm")
+            tqdm.write(
+                f"step {step + 1}: val MKPE mono {v_mono:.2f} / stereo {v_st:.2f} mm, "
+                f"root-relative {val['val_mono_rr_mm']:.2f} / {val['val_stereo_rr_mm']:.2f} mm"
+            )
         if timed_out:
             break
     summary = {

@@ -22,6 +22,16 @@ def keypoint_l1(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
     return (pred - target).abs().sum(-1).mean()
 
 
+def root_relative_l1(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """Mean L1 over keypoints (N, 21, 3) relative to each hand's wrist (keypoint 0), metres.
+
+    Invariant to where the hand is: in a mono crop the wrist's depth is uncertain (angular, not
+    metric, size), and under the absolute L1 alone a depth error of a few centimetres gives every
+    keypoint the same gradient sign along z, which drowns the articulation's own signal.
+    """
+    return keypoint_l1(pred - pred[:, :1], target - target[:, :1])
+
+
 def bone_vectors(kps: torch.Tensor) -> torch.Tensor:
     return kps[:, _BONES[:, 1]] - kps[:, _BONES[:, 0]]
 
@@ -96,6 +106,7 @@ def cross_view_loss(
 class LossWeights:
     keypoints: float = 1.0
     keypoints_param: float = 1.0
+    keypoints_relative: float = 1.0
     mesh_param: float = 0.5
     mesh_decoder: float = 0.5
     bone_length: float = 0.5
@@ -128,6 +139,9 @@ def direg3d_losses(
     if labels_3d:
         terms["keypoints"] = keypoint_l1(k, target["keypoints"])
         terms["keypoints_param"] = keypoint_l1(kp, target["keypoints"])
+        terms["keypoints_relative"] = root_relative_l1(k, target["keypoints"]) + root_relative_l1(
+            kp, target["keypoints"]
+        )
         terms["mesh_param"] = keypoint_l1(out["vertices"], target["vertices"])
         terms["bone_length"] = bone_length_loss(k, target["keypoints"]) + bone_length_loss(
             kp, target["keypoints"]
