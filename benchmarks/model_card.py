@@ -78,9 +78,18 @@ def main() -> None:
     for i, train in enumerate(stages, 1):
         cfg = train["config"]
         init = f" --init {cfg['init']}" if cfg.get("init") else ""
+        w_rel = cfg.get("weights", {}).get("keypoints_relative")
+        rel = f"wrist-relative keypoint L1 weight {w_rel:g}" if w_rel else "no wrist-relative L1"
+        last = train["history"][-1] if train.get("history") else {}
+        rr = (
+            f", last validation root-relative MPJPE mono {last['val_mono_rr_mm']:.2f} / stereo "
+            f"{last['val_stereo_rr_mm']:.2f} mm"
+            if "val_mono_rr_mm" in last
+            else ""
+        )
         total_min += train["wall_s"] / 60
         train_lines += [
-            f"- Stage {i}: `direg3d-train --data {Path(str(cfg.get('data'))).name} --steps {cfg.get('steps')} --batch {cfg.get('batch')} --pairs {cfg.get('pairs')} --lr {cfg.get('lr')} --warmup {cfg.get('warmup')} --backbone {cfg.get('backbone')} --seed {cfg.get('seed')}{init}` (mesh decoder on {cfg.get('decoder_rows', 0) or 'all'} crops per batch): {train['steps']} steps, {train['wall_s'] / 60:.1f} min, best validation mono MKPE {train['best_val_mono_mkpe_mm']:.2f} mm.",
+            f"- Stage {i}: `direg3d-train --data {Path(str(cfg.get('data'))).name} --steps {cfg.get('steps')} --batch {cfg.get('batch')} --pairs {cfg.get('pairs')} --lr {cfg.get('lr')} --warmup {cfg.get('warmup')} --backbone {cfg.get('backbone')} --seed {cfg.get('seed')}{init}` (mesh decoder on {cfg.get('decoder_rows', 0) or 'all'} crops per batch; {rel}): {train['steps']} steps, {train['wall_s'] / 60:.1f} min, best validation mono MKPE {train['best_val_mono_mkpe_mm']:.2f} mm{rr}.",
         ]
         if train.get("wall_note"):
             train_lines.append(f"  ({train['wall_note']}.)")
@@ -138,7 +147,7 @@ def main() -> None:
             "",
             "## Ablations",
             "",
-            "`full`, `no_metadata`, `no_decoder`: trained for 1000 steps of the 8000-step stage-1 schedule (same data, seed), each with one part removed; `stage1_w16`, `stage2_w16`: the default model after those stages (earlier releases); `shipped`: this model; `+zero_meta` rows are a model evaluated with its metadata input set to zero.",
+            "`full`, `no_metadata`, `no_decoder`: trained for 1000 steps of the 8000-step stage-1 schedule (same data, seed), each with one part removed; `stage1_w16`, `stage2_w16`, `stage3_s4`: the default model after those stages (earlier releases); `shipped`: this model; `+zero_meta` rows are a model evaluated with its metadata input set to zero.",
             "",
             "| model | test mono MKPE mm | test stereo MKPE mm | OOD mono MKPE mm | OOD stereo MKPE mm |",
             "| --- | --- | --- | --- | --- |",
