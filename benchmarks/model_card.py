@@ -54,7 +54,16 @@ def main() -> None:
     p.add_argument(
         "--train", type=Path, action="append", default=[], help="training summary, per stage"
     )
-    for k in ("eval", "ood", "export", "ablations", "data_card", "test_card", "backbones"):
+    for k in (
+        "eval",
+        "ood",
+        "export",
+        "ablations",
+        "data_card",
+        "test_card",
+        "backbones",
+        "breakdown",
+    ):
         p.add_argument(f"--{k.replace('_', '-')}", type=Path, default=None)
     p.add_argument(
         "--variant-eval",
@@ -155,6 +164,24 @@ def main() -> None:
         for name, r in abl.items():
             lines.append(
                 f"| {name} | {r['mono']:.2f} | {r['stereo']:.2f} | {r.get('ood_mono', float('nan')):.2f} | {r.get('ood_stereo', float('nan')):.2f} |"
+            )
+    br = _load(a.breakdown)
+    if br:
+        lines += [
+            "",
+            "## Where the error is",
+            "",
+            "`benchmarks/error_breakdown.py` on the test set: mean keypoint error (mm) after removing more and more of the global pose (wrist; centroid; centroid + best scale; centroid + best rotation; all, = PA-MPJPE), the angle of that rotation, and the spread of predicted / true hand size (true sizes spread about 6 %). Stereo rows other than the head are fusions of the two views' mono predictions done in geometry.",
+            "",
+            "| head | MKPE | wrist-rel. | centroid-rel. | + scale | + rotation | PA | rotation err. deg (mean) | size ratio mean / SD |",
+            "| --- | --- | --- | --- | --- | --- | --- | --- | --- |",
+        ]
+        rows = [("mono", br["mono"])] + [
+            (f"stereo: {k.replace('_', ' ')}", v) for k, v in br.get("stereo", {}).items()
+        ]
+        for name, r in rows:
+            lines.append(
+                f"| {name} | {r['mkpe_mm']:.2f} | {r['wrist_relative_mm']:.2f} | {r['centroid_relative_mm']:.2f} | {r['centroid_scale_mm']:.2f} | {r['centroid_rotation_mm']:.2f} | {r['pa_mpjpe_mm']:.2f} | {r['rotation_error_deg']['mean']:.1f} | {r['size_ratio']['mean']:.3f} / {r['size_ratio']['sd']:.3f} |"
             )
     bb = _load(a.backbones)
     trained = {}

@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Turn a training run into the shipped default model and every measured figure about it:
-# slim checkpoint, eval (test and OOD rig), ablation rows, ONNX fp32/int8 export with its
-# report, int8 variant table, 4-crop runtime bench, model card, demo picture.
+# slim checkpoint, eval (test and OOD rig), error breakdown, ablation rows, ONNX fp32/int8
+# export with its report, int8 variant table, 4-crop runtime bench, model card, demo picture.
 #
 #   RUN=runs/stage3 CKPT=runs/stage3/last.pt TRAIN=/work/data/train_mix \
 #       TEST=/work/data/test_s999 OOD=/work/data/ood_s777 \
@@ -19,6 +19,7 @@ SHIPPED=${SHIPPED:-the best checkpoint of the last stage by validation mono MKPE
 BIN=${BIN:-.venv/bin}
 R=benchmarks/results
 A=direg3d/assets
+mkdir -p out
 
 "$BIN/python" -c "
 from direg3d.train.checkpoint import slim_checkpoint
@@ -32,6 +33,8 @@ cp "$R/eval_test/eval.json" "$R/eval_test.json"
 cp "$R/eval_test/pck.png" docs/images/pck_test.png
 "$BIN/direg3d-eval" --model "$A/direg3d_default.pt" --data "$OOD" --out "$R/eval_ood" | tee "$R/eval_ood.log"
 cp "$R/eval_ood/eval.json" "$R/eval_ood.json"
+"$BIN/python" benchmarks/error_breakdown.py --model "$A/direg3d_default.pt" --data "$TEST" \
+    --json "$R/error_breakdown.json" > out/error_breakdown.log
 
 "$BIN/python" benchmarks/ablations.py --test "$TEST" --ood "$OOD" --json "$R/ablations.json" --update \
     --run "shipped=$A/direg3d_default.pt" --run "shipped+zero_meta=$A/direg3d_default.pt"
@@ -59,6 +62,6 @@ for v in ${VARIANT_EVALS:-}; do train_args+=(--variant-eval "$v"); done
 "$BIN/python" benchmarks/model_card.py "${train_args[@]}" --shipped "$SHIPPED" \
     --eval "$R/eval_test.json" --ood "$R/eval_ood.json" --export "$R/export_report.json" \
     --ablations "$R/ablations.json" --data-card "$TRAIN/card.json" --test-card "$TEST/card.json" \
-    --backbones "$R/backbone_variants.json"
+    --backbones "$R/backbone_variants.json" --breakdown "$R/error_breakdown.json"
 "$BIN/direg3d-demo" --out out/demo
 cp out/demo/demo.png docs/images/demo.png

@@ -1,5 +1,6 @@
 """Virtual cameras, crops, metadata layout, mirroring and stereo extrinsics."""
 
+import cv2
 import numpy as np
 import pytest
 
@@ -23,6 +24,7 @@ from direg3d.geometry import (
     square_boxes,
     stereo_extrinsics,
     stereo_vectors,
+    triangulate_midpoints,
     virtual_camera_rotations,
     virtual_to_camera,
 )
@@ -185,6 +187,43 @@ def test_stereo_extrinsics_map_virtual_cameras():
     vec = stereo_vectors(r_ab, t_ab)
     assert vec.shape == (1, 12)
     np.testing.assert_allclose(np.linalg.norm(vec[0, 9:]), 0.10, atol=1e-9)  # the baseline
+
+
+def test_triangulate_midpoints_against_opencv(rng):
+    rig = default_rig()
+    a, b = rig["left"], rig["right"]
+    hand = rng.normal([0.0, 0.15, 0.45], 0.03, (6, 21, 3))  # rig frame
+    ca, cb = a.T_rig_cam[:3, 3], b.T_rig_cam[:3, 3]
+    # any point on each camera's ray through the keypoint: scaled about the centre
+    on_a = ca + rng.uniform(0.5, 2.0, (6, 21, 1)) * (hand - ca)
+    on_b = cb + rng.uniform(0.5, 2.0, (6, 21, 1)) * (hand - cb)
+    centres = lambda c: np.broadcast_to(c, (6, 3))  # noqa: E731
+    got = triangulate_midpoints(centres(ca), on_a, centres(cb), on_b)
+    np.testing.assert_allclose(got, hand, atol=1e-12)
+
+    # OpenCV's DLT on the normalised image points of the same rays agrees
+    def normalised(cam, pts):
+        pc = cam.rig_to_camera(pts.reshape(-1, 3))
+        return (pc[:, :2] / pc[:, 2:]).T, np.linalg.inv(cam.T_rig_cam)[:3]
+
+    xa, pa = normalised(a, hand)
+    xb, pb = normalised(b, hand)
+    h = cv2.triangulatePoints(pa, pb, xa, xb)
+    np.testing.assert_allclose((h[:3] / h[3]).T.reshape(6, 21, 3), got, atol=1e-9)
+    # rays that miss each other: the midpoint is equally far from both
+    noisy = on_b + rng.normal(0, 0.002, on_b.shape)
+    mid = triangulate_midpoints(centres(ca), on_a, centres(cb), noisy)
+
+    def ray_distance(c, p, x):
+        d = (p - c) / np.linalg.norm(p - c, axis=-1, keepdims=True)
+        v = x - c
+        return np.linalg.norm(v - (v * d).sum(-1, keepdims=True) * d, axis=-1)
+
+    np.testing.assert_allclose(
+        ray_distance(ca, on_a, mid), ray_distance(cb, noisy, mid), atol=1e-12
+    )
+    with pytest.raises(ValueError, match="points_b"):
+        triangulate_midpoints(centres(ca), on_a, centres(cb), on_b[:, :5])
 
 
 def test_normalizer(tmp_path, camera, rng):

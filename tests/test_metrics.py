@@ -10,6 +10,7 @@ from direg3d.train.metrics import (
     known_shape_correction,
     known_shape_prior_correction,
     procrustes_align,
+    rotation_error_deg,
     scale_floor_mm,
     summarise,
 )
@@ -29,6 +30,27 @@ def test_procrustes_recovers_similarity(rng):
     np.testing.assert_allclose(procrustes_align(pred, gt), gt, atol=1e-9)
     rep = summarise(pred, gt)
     assert rep["pa_mpjpe_mm"] < 1e-6 and rep["mkpe_mm"] > 10
+
+
+def test_procrustes_parts_and_rotation_error(rng):
+    gt = _hands(rng)
+    rotvec = rng.normal(size=(len(gt), 3))
+    rotvec *= (
+        np.radians(rng.uniform(5, 120, (len(gt), 1))) / np.linalg.norm(rotvec, axis=1)[:, None]
+    )
+    rot = Rotation.from_rotvec(rotvec).as_matrix()
+    c = gt.mean(1, keepdims=True)
+    rotated = np.einsum("nij,nkj->nki", rot, gt - c) + c + 0.01
+    np.testing.assert_allclose(procrustes_align(rotated, gt, scale=False), gt, atol=1e-9)
+    np.testing.assert_allclose(
+        rotation_error_deg(rotated, gt), np.degrees(np.linalg.norm(rotvec, axis=1))
+    )
+    scaled = 0.8 * (gt - c) + c - 0.02
+    np.testing.assert_allclose(procrustes_align(scaled, gt, rotation=False), gt, atol=1e-9)
+    # rotation alone cannot undo a scale, nor scale a rotation
+    assert errors_mm(procrustes_align(scaled, gt, scale=False), gt).mean() > 1
+    assert errors_mm(procrustes_align(rotated, gt, rotation=False), gt).mean() > 1
+    assert rotation_error_deg(scaled, gt).max() < 1e-5
 
 
 def test_auc_bounds(rng):

@@ -44,7 +44,7 @@ from direg3d.geometry.mirror import (
     mirror_rotations,
 )
 from direg3d.geometry.rig import Rig, RigCamera, default_rig, load_opencv_camera, save_opencv_camera
-from direg3d.geometry.stereo import stereo_extrinsics, stereo_vectors
+from direg3d.geometry.stereo import stereo_extrinsics, stereo_vectors, triangulate_midpoints
 from direg3d.geometry.transforms import (
     axis_angle_to_matrix,
     invert_transform,
@@ -100,6 +100,7 @@ __all__ = [
     "stereo_extrinsics",
     "stereo_vectors",
     "transform_points",
+    "triangulate_midpoints",
     "unproject_pixels_kannala_brandt",
     "virtual_camera_rotations",
     "virtual_to_camera",

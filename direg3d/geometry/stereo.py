@@ -47,3 +47,38 @@ def stereo_vectors(r_ab: np.ndarray, t_ab: np.ndarray) -> np.ndarray:
     r_ab = check_shape(r_ab, (None, 3, 3), "r_ab")
     t_ab = check_shape(t_ab, (r_ab.shape[0], 3), "t_ab")
     return np.concatenate([r_ab.reshape(-1, 9), t_ab], axis=1)
+
+
+def triangulate_midpoints(
+    centres_a: np.ndarray, points_a: np.ndarray, centres_b: np.ndarray, points_b: np.ndarray
+) -> np.ndarray:
+    """Midpoints of closest approach between the rays centre_a -> point_a and centre_b -> point_b.
+
+    Parameters
+    ----------
+    centres_a, centres_b : np.ndarray, shape (N, 3)
+        Camera centres, metres, one frame (e.g. the rig's).
+    points_a, points_b : np.ndarray, shape (N, K, 3)
+        A point on each ray (e.g. a prediction in that camera), same frame.
+
+    Returns
+    -------
+    np.ndarray, shape (N, K, 3)
+        The midpoint between the two rays' closest points; the intersection when they meet.
+        Parallel rays (no depth from the pair) give the midpoint of the two centres' feet.
+    """
+    centres_a = check_shape(centres_a, (None, 3), "centres_a")
+    n = centres_a.shape[0]
+    centres_b = check_shape(centres_b, (n, 3), "centres_b")
+    points_a = check_shape(points_a, (n, None, 3), "points_a")
+    points_b = check_shape(points_b, points_a.shape, "points_b")
+    da = points_a - centres_a[:, None]
+    db = points_b - centres_b[:, None]
+    da /= np.linalg.norm(da, axis=-1, keepdims=True)
+    db /= np.linalg.norm(db, axis=-1, keepdims=True)
+    w0 = (centres_a - centres_b)[:, None]
+    b = (da * db).sum(-1)
+    d, e = (da * w0).sum(-1), (db * w0).sum(-1)
+    den = np.maximum(1.0 - b * b, 1e-12)  # unit directions
+    s, t = (b * e - d) / den, (e - b * d) / den
+    return 0.5 * (centres_a[:, None] + s[..., None] * da + centres_b[:, None] + t[..., None] * db)

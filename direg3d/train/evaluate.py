@@ -93,34 +93,39 @@ def evaluate(
         # the same hands, mono, from view a: the fair mono-vs-stereo comparison
         pos = {c: i for i, c in enumerate(crops)}
         report["stereo"]["mono_same_hands_mkpe_mm"] = float(
-            errors_mm(_to_rig(data, a, kv[[pos[c] for c in a]]), _gt_rig(data, a)).mean()
+            errors_mm(
+                prediction_to_rig(data, a, kv[[pos[c] for c in a]]), truth_rig(data, a)
+            ).mean()
         )
     report["pck_thresholds_mm"] = PCK_THRESHOLDS_MM.tolist()
     return report
 
 
-def _t_rig_cam(data: SynthDataset, crops: np.ndarray) -> np.ndarray:
+def crop_t_rig_cam(data: SynthDataset, crops: np.ndarray) -> np.ndarray:
+    """T_rig_cam (N, 4, 4) of each crop's camera in its frame's rig."""
     f = np.asarray(data["crop_frame"])[crops]
     k = np.asarray(data["crop_camera"])[crops].astype(np.int64)
     return np.asarray(data["frame_T_rig_cam"])[f, k]
 
 
-def _to_rig(data: SynthDataset, crops: np.ndarray, kv: np.ndarray) -> np.ndarray:
+def prediction_to_rig(data: SynthDataset, crops: np.ndarray, kv: np.ndarray) -> np.ndarray:
+    """Keypoints (N, 21, 3) in the crops' virtual camera frames -> rig frame, metres."""
     left = np.asarray(data["crop_side"])[crops] == 1
     return virtual_to_rig(
-        kv, np.asarray(data["crop_rotation"])[crops], left, _t_rig_cam(data, crops)
+        kv, np.asarray(data["crop_rotation"])[crops], left, crop_t_rig_cam(data, crops)
     )
 
 
-def _gt_rig(data: SynthDataset, crops: np.ndarray) -> np.ndarray:
+def truth_rig(data: SynthDataset, crops: np.ndarray) -> np.ndarray:
+    """True keypoints (N, 21, 3) of each crop's hand, rig frame, metres."""
     return np.asarray(data["hand_keypoints_rig"])[np.asarray(data["crop_hand"])[crops]].astype(
         np.float64
     )
 
 
 def _report(data: SynthDataset, crops: np.ndarray, kv: np.ndarray, with_floor: bool) -> dict:
-    pred = _to_rig(data, crops, kv)
-    gt = _gt_rig(data, crops)
+    pred = prediction_to_rig(data, crops, kv)
+    gt = truth_rig(data, crops)
     rep = summarise(pred, gt)
     rep["pck"] = pck_curve(errors_mm(pred, gt)).round(4).tolist()
     if with_floor:
@@ -128,7 +133,7 @@ def _report(data: SynthDataset, crops: np.ndarray, kv: np.ndarray, with_floor: b
         rot = np.asarray(data["crop_rotation"])[crops]
         pc = np.einsum("nkj,nji->nki", kv, rot)
         pc = np.where(left[:, None, None], pc @ MIRROR_CAMERA, pc)
-        t = _t_rig_cam(data, crops)
+        t = crop_t_rig_cam(data, crops)
         gc = np.einsum("nki,nij->nkj", gt - t[:, None, :3, 3], t[:, :3, :3])
         from direg3d.handmodel import HandModel
 

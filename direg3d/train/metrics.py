@@ -33,10 +33,9 @@ def pck_curve(err_mm: np.ndarray) -> np.ndarray:
     return np.array([(err_mm <= t).mean() for t in PCK_THRESHOLDS_MM])
 
 
-def procrustes_align(pred: np.ndarray, gt: np.ndarray) -> np.ndarray:
-    """Similarity-align each pred (N, K, 3) to gt (scale, rotation, translation)."""
-    mp, mg = pred.mean(1, keepdims=True), gt.mean(1, keepdims=True)
-    p, g = pred - mp, gt - mg
+def _kabsch(p: np.ndarray, g: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Rotation r (N, 3, 3) with r @ p_k ~ g_k for centred point sets (N, K, 3), and the
+    sign-corrected singular values (N, 3) whose sum is the optimal trace."""
     h = np.einsum("nki,nkj->nij", p, g)
     u, s, vt = np.linalg.svd(h)
     d = np.sign(
@@ -45,8 +44,30 @@ def procrustes_align(pred: np.ndarray, gt: np.ndarray) -> np.ndarray:
     corr = np.ones_like(s)
     corr[:, -1] = d
     r = np.einsum("nji,nj,nkj->nik", vt, corr, u)  # V diag U^T
-    scale = (s * corr).sum(1) / (p**2).sum((1, 2))
-    return scale[:, None, None] * np.einsum("nij,nkj->nki", r, p) + mg
+    return r, s * corr
+
+
+def procrustes_align(
+    pred: np.ndarray, gt: np.ndarray, scale: bool = True, rotation: bool = True
+) -> np.ndarray:
+    """Align each pred (N, K, 3) to gt: translation always (centroids), then the optimal rotation
+    and/or scale (both by default: the similarity alignment of PA-MPJPE)."""
+    mp, mg = pred.mean(1, keepdims=True), gt.mean(1, keepdims=True)
+    p, g = pred - mp, gt - mg
+    if rotation:
+        r, s = _kabsch(p, g)
+        p = np.einsum("nij,nkj->nki", r, p)
+    if scale:
+        k = (p * g).sum((1, 2)) / (p**2).sum((1, 2))
+        p = k[:, None, None] * p
+    return p + mg
+
+
+def rotation_error_deg(pred: np.ndarray, gt: np.ndarray) -> np.ndarray:
+    """Angle (N,) of the rotation that best aligns each centred pred (N, K, 3) to gt, degrees."""
+    r, _ = _kabsch(pred - pred.mean(1, keepdims=True), gt - gt.mean(1, keepdims=True))
+    cos = (np.trace(r, axis1=1, axis2=2) - 1.0) / 2.0
+    return np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
 
 
 def summarise(pred_rig: np.ndarray, gt_rig: np.ndarray) -> dict:

@@ -1,0 +1,98 @@
+"""Where a model's 3D error comes from, and what geometric fusion of the two views would give.
+
+    python benchmarks/error_breakdown.py --model direg3d/assets/direg3d_default.pt \
+        --data TEST --json benchmarks/results/error_breakdown.json
+
+Per head (mono: every crop; stereo: every pair, in view a), mean keypoint errors in mm after
+removing more and more of the global pose: none (MKPE), the wrist (root-relative), the centroid,
+the centroid and the best scale, the centroid and the best rotation, all three (PA-MPJPE); the
+angle of that best rotation; predicted / true hand size; the wrist's error along the axes of
+the (first) camera. For pairs, also fusions of the two mono predictions done in geometry rather
+than by the stereo head: their mean in the rig frame, their triangulation (midpoint of the two
+cameras' rays through each predicted keypoint), and the stereo head's wrist with its
+root-relative pose averaged with the two mono ones.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import numpy as np
+
+from direg3d.geometry.stereo import triangulate_midpoints
+from direg3d.handmodel.skeleton import hand_size
+from direg3d.synth.dataset import SynthDataset
+from direg3d.train.evaluate import (
+    crop_t_rig_cam,
+    load_predictor,
+    prediction_to_rig,
+    run_predictor,
+    truth_rig,
+)
+from direg3d.train.metrics import errors_mm, procrustes_align, rotation_error_deg
+
+
+def breakdown(pred: np.ndarray, gt: np.ndarray, t_rig_cam: np.ndarray) -> dict:
+    """Error parts of predictions (N, 21, 3) vs truth, rig frame, metres -> mm figures."""
+
+    def mean_mm(p: np.ndarray, g: np.ndarray = gt) -> float:
+        return float(errors_mm(p, g).mean())
+
+    rel = lambda x: x - x[:, :1]  # noqa: E731
+    ratio = hand_size(pred) / hand_size(gt)
+    wrist_cam = np.einsum("ni,nij->nj", pred[:, 0] - gt[:, 0], t_rig_cam[:, :3, :3])
+    rot = rotation_error_deg(pred, gt)
+    return {
+        "count": int(len(pred)),
+        "mkpe_mm": mean_mm(pred),
+        "wrist_relative_mm": mean_mm(rel(pred), rel(gt)),
+        "centroid_relative_mm": mean_mm(procrustes_align(pred, gt, scale=False, rotation=False)),
+        "centroid_scale_mm": mean_mm(procrustes_align(pred, gt, rotation=False)),
+        "centroid_rotation_mm": mean_mm(procrustes_align(pred, gt, scale=False)),
+        "pa_mpjpe_mm": mean_mm(procrustes_align(pred, gt)),
+        "rotation_error_deg": {"mean": float(rot.mean()), "median": float(np.median(rot))},
+        "size_ratio": {"mean": float(ratio.mean()), "sd": float(ratio.std())},
+        "wrist_error_camera_axes_mm": (1000 * np.abs(wrist_cam).mean(0)).round(2).tolist(),
+    }
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--model", type=Path, required=True, help="checkpoint .pt or .onnx")
+    p.add_argument("--data", type=Path, required=True, help="direg3d-synth test set")
+    p.add_argument("--json", type=Path, default=None)
+    a = p.parse_args()
+    data = SynthDataset(a.data)
+    crops, kv, rows, pkv = run_predictor(load_predictor(a.model), data)
+    mono = prediction_to_rig(data, crops, kv)
+    report = {
+        "model": str(a.model),
+        "data": str(a.data),
+        "mono": breakdown(mono, truth_rig(data, crops), crop_t_rig_cam(data, crops)),
+    }
+    if len(rows):
+        pc = np.asarray(data["pair_crops"])[rows]
+        pos = np.full(data.num_crops, -1)
+        pos[crops] = np.arange(len(crops))
+        ma, mb = mono[pos[pc[:, 0]]], mono[pos[pc[:, 1]]]
+        ta, tb = crop_t_rig_cam(data, pc[:, 0]), crop_t_rig_cam(data, pc[:, 1])
+        gt = truth_rig(data, pc[:, 0])
+        stereo = prediction_to_rig(data, pc[:, 0], pkv)
+        rel_mean = (stereo - stereo[:, :1] + ma - ma[:, :1] + mb - mb[:, :1]) / 3
+        fusions = {
+            "stereo_head": stereo,
+            "mean_of_mono_views": 0.5 * (ma + mb),
+            "triangulated_mono_views": triangulate_midpoints(ta[:, :3, 3], ma, tb[:, :3, 3], mb),
+            "stereo_wrist_mean_relative_pose": stereo[:, :1] + rel_mean,
+        }
+        report["stereo"] = {name: breakdown(f, gt, ta) for name, f in fusions.items()}
+    text = json.dumps(report, indent=1)
+    print(text)
+    if a.json:
+        a.json.write_text(text + "\n")
+
+
+if __name__ == "__main__":
+    main()
