@@ -87,6 +87,8 @@ def main() -> None:
     for i, train in enumerate(stages, 1):
         cfg = train["config"]
         init = f" --init {cfg['init']}" if cfg.get("init") else ""
+        # an empty backbone with --init means the checkpoint's own (no flag given)
+        backbone = f" --backbone {cfg['backbone']}" if cfg.get("backbone") else ""
         w_rel = cfg.get("weights", {}).get("keypoints_relative")
         rel = f"wrist-relative keypoint L1 weight {w_rel:g}" if w_rel else "no wrist-relative L1"
         last = train["history"][-1] if train.get("history") else {}
@@ -98,7 +100,7 @@ def main() -> None:
         )
         total_min += train["wall_s"] / 60
         train_lines += [
-            f"- Stage {i}: `direg3d-train --data {Path(str(cfg.get('data'))).name} --steps {cfg.get('steps')} --batch {cfg.get('batch')} --pairs {cfg.get('pairs')} --lr {cfg.get('lr')} --warmup {cfg.get('warmup')} --backbone {cfg.get('backbone')} --seed {cfg.get('seed')}{init}` (mesh decoder on {cfg.get('decoder_rows', 0) or 'all'} crops per batch; {rel}): {train['steps']} steps, {train['wall_s'] / 60:.1f} min, best validation mono MKPE {train['best_val_mono_mkpe_mm']:.2f} mm{rr}.",
+            f"- Stage {i}: `direg3d-train --data {Path(str(cfg.get('data'))).name} --steps {cfg.get('steps')} --batch {cfg.get('batch')} --pairs {cfg.get('pairs')} --lr {cfg.get('lr')} --warmup {cfg.get('warmup')}{backbone} --seed {cfg.get('seed')}{init}` (mesh decoder on {cfg.get('decoder_rows', 0) or 'all'} crops per batch; {rel}): {train['steps']} steps, {train['wall_s'] / 60:.1f} min, best validation mono MKPE {train['best_val_mono_mkpe_mm']:.2f} mm{rr}.",
         ]
         if train.get("wall_note"):
             train_lines.append(f"  ({train['wall_note']}.)")
