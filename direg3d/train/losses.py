@@ -1,4 +1,5 @@
-"""The paper's losses (section 4.3), each a function that is zero at the ground truth.
+"""The paper's losses (section 4.3) plus a wrist-relative keypoint L1, each a function that is
+zero at the ground truth.
 
 Units: 3D terms in metres, 2D terms in crop pixels divided by the crop size (128), angles in
 radians. ``LossWeights`` weights them; ``direg3d_losses`` returns every term for logging.
