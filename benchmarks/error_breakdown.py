@@ -31,27 +31,27 @@ from direg3d.train.evaluate import (
     run_predictor,
     truth_rig,
 )
-from direg3d.train.metrics import errors_mm, procrustes_align, rotation_error_deg
+from direg3d.train.metrics import errors_mm, procrustes_align, rotation_error_deg, summarise
 
 
 def breakdown(pred: np.ndarray, gt: np.ndarray, t_rig_cam: np.ndarray) -> dict:
     """Error parts of predictions (N, 21, 3) vs truth, rig frame, metres -> mm figures."""
 
-    def mean_mm(p: np.ndarray, g: np.ndarray = gt) -> float:
-        return float(errors_mm(p, g).mean())
+    def mean_mm(p: np.ndarray) -> float:
+        return float(errors_mm(p, gt).mean())
 
-    rel = lambda x: x - x[:, :1]  # noqa: E731
+    summary = summarise(pred, gt)  # MKPE, root-relative and PA as direg3d-eval reports them
     ratio = hand_size(pred) / hand_size(gt)
     wrist_cam = np.einsum("ni,nij->nj", pred[:, 0] - gt[:, 0], t_rig_cam[:, :3, :3])
     rot = rotation_error_deg(pred, gt)
     return {
         "count": int(len(pred)),
-        "mkpe_mm": mean_mm(pred),
-        "wrist_relative_mm": mean_mm(rel(pred), rel(gt)),
+        "mkpe_mm": summary["mkpe_mm"],
+        "wrist_relative_mm": summary["mpjpe_root_relative_mm"],
         "centroid_relative_mm": mean_mm(procrustes_align(pred, gt, scale=False, rotation=False)),
         "centroid_scale_mm": mean_mm(procrustes_align(pred, gt, rotation=False)),
         "centroid_rotation_mm": mean_mm(procrustes_align(pred, gt, scale=False)),
-        "pa_mpjpe_mm": mean_mm(procrustes_align(pred, gt)),
+        "pa_mpjpe_mm": summary["pa_mpjpe_mm"],
         "rotation_error_deg": {"mean": float(rot.mean()), "median": float(np.median(rot))},
         "size_ratio": {"mean": float(ratio.mean()), "sd": float(ratio.std())},
         "wrist_error_camera_axes_mm": (1000 * np.abs(wrist_cam).mean(0)).round(2).tolist(),

@@ -63,6 +63,14 @@ class TrainConfig:
     weights: LossWeights = field(default_factory=LossWeights)
 
 
+# validation columns of the log and the summary: column -> (head, key of the eval report)
+_VAL_COLUMNS = {
+    f"val_{head}_{short}_mm": (head, key)
+    for short, key in (("mkpe", "mkpe_mm"), ("rr", "mpjpe_root_relative_mm"))
+    for head in ("mono", "stereo")
+}
+
+
 def _split(data: SynthDataset, fraction: float, seed: int) -> tuple[np.ndarray, np.ndarray]:
     """Validation = whole frames (so pairs stay together), a fixed random share."""
     frames = np.asarray(data["crop_frame"])
@@ -223,8 +231,7 @@ def train(cfg: TrainConfig) -> dict:
                 fh = log_path.open("a" if not new else "w", newline="")
                 wr = csv.DictWriter(
                     fh,
-                    fieldnames=fields
-                    + [f"val_{h}_{m}_mm" for m in ("mkpe", "rr") for h in ("mono", "stereo")],
+                    fieldnames=fields + list(_VAL_COLUMNS),
                     extrasaction="ignore",
                 )
                 if new:
@@ -250,12 +257,9 @@ def train(cfg: TrainConfig) -> dict:
             rep = evaluate(TorchPredictor(net, norm, cfg.no_metadata), data, val_idx)
             net.train()
             v_mono = rep["mono"]["mkpe_mm"]
-            nan = float("nan")
             val = {
-                "val_mono_mkpe_mm": v_mono,
-                "val_stereo_mkpe_mm": rep.get("stereo", {}).get("mkpe_mm", nan),
-                "val_mono_rr_mm": rep["mono"].get("mpjpe_root_relative_mm", nan),
-                "val_stereo_rr_mm": rep.get("stereo", {}).get("mpjpe_root_relative_mm", nan),
+                col: rep.get(head, {}).get(key, float("nan"))
+                for col, (head, key) in _VAL_COLUMNS.items()
             }
             v_st = val["val_stereo_mkpe_mm"]
             history.append({"step": step + 1, **val})

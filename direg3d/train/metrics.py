@@ -33,9 +33,8 @@ def pck_curve(err_mm: np.ndarray) -> np.ndarray:
     return np.array([(err_mm <= t).mean() for t in PCK_THRESHOLDS_MM])
 
 
-def _kabsch(p: np.ndarray, g: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Rotation r (N, 3, 3) with r @ p_k ~ g_k for centred point sets (N, K, 3), and the
-    sign-corrected singular values (N, 3) whose sum is the optimal trace."""
+def _kabsch(p: np.ndarray, g: np.ndarray) -> np.ndarray:
+    """Rotation r (N, 3, 3) with r @ p_k ~ g_k for centred point sets (N, K, 3)."""
     h = np.einsum("nki,nkj->nij", p, g)
     u, s, vt = np.linalg.svd(h)
     d = np.sign(
@@ -43,8 +42,7 @@ def _kabsch(p: np.ndarray, g: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     )
     corr = np.ones_like(s)
     corr[:, -1] = d
-    r = np.einsum("nji,nj,nkj->nik", vt, corr, u)  # V diag U^T
-    return r, s * corr
+    return np.einsum("nji,nj,nkj->nik", vt, corr, u)  # V diag U^T
 
 
 def procrustes_align(
@@ -55,8 +53,7 @@ def procrustes_align(
     mp, mg = pred.mean(1, keepdims=True), gt.mean(1, keepdims=True)
     p, g = pred - mp, gt - mg
     if rotation:
-        r, s = _kabsch(p, g)
-        p = np.einsum("nij,nkj->nki", r, p)
+        p = np.einsum("nij,nkj->nki", _kabsch(p, g), p)
     if scale:
         k = (p * g).sum((1, 2)) / (p**2).sum((1, 2))
         p = k[:, None, None] * p
@@ -65,7 +62,7 @@ def procrustes_align(
 
 def rotation_error_deg(pred: np.ndarray, gt: np.ndarray) -> np.ndarray:
     """Angle (N,) of the rotation that best aligns each centred pred (N, K, 3) to gt, degrees."""
-    r, _ = _kabsch(pred - pred.mean(1, keepdims=True), gt - gt.mean(1, keepdims=True))
+    r = _kabsch(pred - pred.mean(1, keepdims=True), gt - gt.mean(1, keepdims=True))
     cos = (np.trace(r, axis1=1, axis2=2) - 1.0) / 2.0
     return np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
 
