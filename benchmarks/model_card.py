@@ -15,6 +15,7 @@ import platform
 from pathlib import Path
 
 from direg3d.assets import MODEL_CARD
+from direg3d.train.losses import LossWeights
 
 
 def _load(p: Path | None) -> dict | None:
@@ -25,6 +26,17 @@ def _row(name: str, r: dict) -> str:
     return (
         f"| {name} | {r['mkpe_mm']:.2f} | {r['auc_0_50']:.3f} | {r['mpjpe_root_relative_mm']:.2f} "
         f"| {r['pa_mpjpe_mm']:.2f} | {r['count']} |"
+    )
+
+
+def _weight_flags(weights: dict) -> str:
+    """``--w-*`` flags of the loss weights a stage set away from today's defaults (a weight the
+    stage's config lacks did not exist then and is described separately)."""
+    default = LossWeights().to_dict()
+    return "".join(
+        f" --w-{k.replace('_', '-')} {v:g}"
+        for k, v in weights.items()
+        if k in default and k != "keypoints_relative" and v != default[k]
     )
 
 
@@ -89,6 +101,9 @@ def main() -> None:
         init = f" --init {cfg['init']}" if cfg.get("init") else ""
         # an empty backbone with --init means the checkpoint's own (no flag given)
         backbone = f" --backbone {cfg['backbone']}" if cfg.get("backbone") else ""
+        flags = _weight_flags(cfg.get("weights", {}))
+        if cfg.get("max_minutes"):
+            flags += f" --max-minutes {cfg['max_minutes']:g}"
         w_rel = cfg.get("weights", {}).get("keypoints_relative")
         rel = f"wrist-relative keypoint L1 weight {w_rel:g}" if w_rel else "no wrist-relative L1"
         last = train["history"][-1] if train.get("history") else {}
@@ -100,7 +115,7 @@ def main() -> None:
         )
         total_min += train["wall_s"] / 60
         train_lines += [
-            f"- Stage {i}: `direg3d-train --data {Path(str(cfg.get('data'))).name} --steps {cfg.get('steps')} --batch {cfg.get('batch')} --pairs {cfg.get('pairs')} --lr {cfg.get('lr')} --warmup {cfg.get('warmup')}{backbone} --seed {cfg.get('seed')}{init}` (mesh decoder on {cfg.get('decoder_rows', 0) or 'all'} crops per batch; {rel}): {train['steps']} steps, {train['wall_s'] / 60:.1f} min, best validation mono MKPE {train['best_val_mono_mkpe_mm']:.2f} mm{rr}.",
+            f"- Stage {i}: `direg3d-train --data {Path(str(cfg.get('data'))).name} --steps {cfg.get('steps')} --batch {cfg.get('batch')} --pairs {cfg.get('pairs')} --lr {cfg.get('lr')} --warmup {cfg.get('warmup')}{backbone} --seed {cfg.get('seed')}{init}{flags}` (mesh decoder on {cfg.get('decoder_rows', 0) or 'all'} crops per batch; {rel}): {train['steps']} steps, {train['wall_s'] / 60:.1f} min, best validation mono MKPE {train['best_val_mono_mkpe_mm']:.2f} mm{rr}.",
         ]
         if train.get("wall_note"):
             train_lines.append(f"  ({train['wall_note']}.)")
@@ -158,7 +173,7 @@ def main() -> None:
             "",
             "## Ablations",
             "",
-            "`full`, `no_metadata`, `no_decoder`: trained for 1000 steps of the 8000-step stage-1 schedule (same data, seed), each with one part removed; `stage1_w16`, `stage2_w16`, `stage3_s4`: the default model after those stages (earlier releases); `shipped`: this model; `+zero_meta` rows are a model evaluated with its metadata input set to zero.",
+            "`full`, `no_metadata`, `no_decoder`: trained for 1000 steps of the 8000-step stage-1 schedule (same data, seed), each with one part removed; `stageN_<backbone>`: the default model after stage N (an earlier release; its backbone after the underscore: `w16` = resnet10_w16, `s4` = resnet10_w16_s4); `shipped`: this model; `+zero_meta` rows are a model evaluated with its metadata input set to zero.",
             "",
             "| model | test mono MKPE mm | test stereo MKPE mm | OOD mono MKPE mm | OOD stereo MKPE mm |",
             "| --- | --- | --- | --- | --- |",
