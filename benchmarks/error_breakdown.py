@@ -28,6 +28,7 @@ from direg3d.train.evaluate import (
     crop_t_rig_cam,
     load_predictor,
     prediction_to_rig,
+    rows_of,
     run_predictor,
     truth_rig,
 )
@@ -74,9 +75,7 @@ def main() -> None:
     }
     if len(rows):
         pc = np.asarray(data["pair_crops"])[rows]
-        pos = np.full(data.num_crops, -1)
-        pos[crops] = np.arange(len(crops))
-        ma, mb = mono[pos[pc[:, 0]]], mono[pos[pc[:, 1]]]
+        ma, mb = mono[rows_of(crops, pc[:, 0])], mono[rows_of(crops, pc[:, 1])]
         ta, tb = crop_t_rig_cam(data, pc[:, 0]), crop_t_rig_cam(data, pc[:, 1])
         gt = truth_rig(data, pc[:, 0])
         stereo = prediction_to_rig(data, pc[:, 0], pkv)

@@ -1,8 +1,10 @@
 """Evaluation metrics (NumPy): Procrustes, AUC, the mono scale floor and known-shape modes."""
 
 import numpy as np
+import pytest
 from scipy.spatial.transform import Rotation
 
+from direg3d.train.evaluate import rows_of
 from direg3d.train.metrics import (
     auc,
     errors_mm,
@@ -75,3 +77,10 @@ def test_scale_floor_and_known_shape_modes(rng):
     by_pred = errors_mm(known_shape_correction(short, gt)[:, 0], gt[:, 0]).mean()
     by_prior = errors_mm(known_shape_prior_correction(short, gt, mean)[:, 0], gt[:, 0]).mean()
     assert by_prior < 1e-6 < by_pred
+
+
+def test_rows_of_finds_predictions_of_a_crop_subset():
+    crops = np.array([7, 2, 9, 4])  # the order run_predictor predicted them in
+    np.testing.assert_array_equal(rows_of(crops, np.array([4, 7, 7, 9])), [3, 0, 0, 2])
+    with pytest.raises(ValueError, match="wanted.*\\[5\\]"):
+        rows_of(crops, np.array([2, 5]))

@@ -91,14 +91,23 @@ def evaluate(
         a = np.asarray(data["pair_crops"])[pair_rows, 0]
         report["stereo"] = _report(data, a, pkv, with_floor=False)
         # the same hands, mono, from view a: the fair mono-vs-stereo comparison
-        pos = {c: i for i, c in enumerate(crops)}
         report["stereo"]["mono_same_hands_mkpe_mm"] = float(
-            errors_mm(
-                prediction_to_rig(data, a, kv[[pos[c] for c in a]]), truth_rig(data, a)
-            ).mean()
+            errors_mm(prediction_to_rig(data, a, kv[rows_of(crops, a)]), truth_rig(data, a)).mean()
         )
     report["pck_thresholds_mm"] = PCK_THRESHOLDS_MM.tolist()
     return report
+
+
+def rows_of(crops: np.ndarray, wanted: np.ndarray) -> np.ndarray:
+    """Row of each crop index in ``wanted`` within ``crops`` (the order of :func:`run_predictor`'s
+    predictions); every wanted crop must be among ``crops``."""
+    crops, wanted = np.asarray(crops), np.asarray(wanted)
+    pos = np.full(max(int(crops.max(initial=-1)), int(wanted.max(initial=-1))) + 1, -1)
+    pos[crops] = np.arange(len(crops))
+    rows = pos[wanted]
+    if (rows < 0).any():
+        raise ValueError(f"wanted: crops {wanted[rows < 0][:5].tolist()} were not predicted")
+    return rows
 
 
 def crop_t_rig_cam(data: SynthDataset, crops: np.ndarray) -> np.ndarray:
