@@ -15,6 +15,7 @@ import platform
 from pathlib import Path
 
 from direg3d.assets import MODEL_CARD
+from direg3d.train.loop import TrainConfig
 from direg3d.train.losses import LossWeights
 
 
@@ -75,6 +76,7 @@ def main() -> None:
         "test_card",
         "backbones",
         "breakdown",
+        "train_eval",
     ):
         p.add_argument(f"--{k.replace('_', '-')}", type=Path, default=None)
     p.add_argument(
@@ -102,6 +104,8 @@ def main() -> None:
         # an empty backbone with --init means the checkpoint's own (no flag given)
         backbone = f" --backbone {cfg['backbone']}" if cfg.get("backbone") else ""
         flags = _weight_flags(cfg.get("weights", {}))
+        if cfg.get("weight_decay", TrainConfig.weight_decay) != TrainConfig.weight_decay:
+            flags += f" --weight-decay {cfg['weight_decay']:g}"
         if cfg.get("max_minutes"):
             flags += f" --max-minutes {cfg['max_minutes']:g}"
         w_rel = cfg.get("weights", {}).get("keypoints_relative")
@@ -157,6 +161,25 @@ def main() -> None:
             lines.append(
                 f"- The stereo hands seen mono from their first view: {ev['stereo']['mono_same_hands_mkpe_mm']:.2f} mm."
             )
+    te = _load(a.train_eval)
+    if te and ev:
+        lines += [
+            "",
+            "## Generalisation gap",
+            "",
+            f"The same model on {'the first ' + str(te['first_frames']) if te.get('first_frames') else 'all'} frames of its training set (`direg3d-eval --first-frames`; about 97 % of them trained on, the rest the last stage's validation share) against the test set above. Where the training frames score much better, the network is fitting its training hands rather than generalising, and more varied data helps it more than more steps.",
+            "",
+            "| head | data | MKPE mm | AUC 0-50 | root-rel. MPJPE mm | PA-MPJPE mm | n |",
+            "| --- | --- | --- | --- | --- | --- | --- |",
+        ]
+        for head in ("mono", "stereo"):
+            for name, rep in (("training frames", te), ("test set", ev)):
+                if head in rep:
+                    lines.append(_row(f"{head} | {name}", rep[head]))
+        lines.append("")
+        lines.append(
+            f"- Mono scale floor on the training frames: {te['mono']['scale_floor_mm']:.2f} mm (test set: {ev['mono']['scale_floor_mm']:.2f} mm)."
+        )
     if ood:
         lines += [
             "",

@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # Turn a training run into the shipped default model and every measured figure about it:
-# slim checkpoint, eval (test and OOD rig), error breakdown, ablation rows, ONNX fp32/int8
+# slim checkpoint, eval (test, OOD rig, and the first TRAIN_EVAL_FRAMES training frames for the
+# generalisation gap), error breakdown, ablation rows, ONNX fp32/int8
 # export with its report, int8 variant table, 4-crop runtime bench, model card, demo picture.
 #
 #   RUN=runs/stage3 CKPT=runs/stage3/last.pt TRAIN=/work/data/train_mix \
@@ -33,6 +34,9 @@ cp "$R/eval_test/eval.json" "$R/eval_test.json"
 cp "$R/eval_test/pck.png" docs/images/pck_test.png
 "$BIN/direg3d-eval" --model "$A/direg3d_default.pt" --data "$OOD" --out "$R/eval_ood" | tee "$R/eval_ood.log"
 cp "$R/eval_ood/eval.json" "$R/eval_ood.json"
+"$BIN/direg3d-eval" --model "$A/direg3d_default.pt" --data "$TRAIN" --first-frames "${TRAIN_EVAL_FRAMES:-2000}" \
+    --out "$R/eval_train_frames" > "$R/eval_train_frames.log"
+cp "$R/eval_train_frames/eval.json" "$R/eval_train_frames.json"
 "$BIN/python" benchmarks/error_breakdown.py --model "$A/direg3d_default.pt" --data "$TEST" \
     --json "$R/error_breakdown.json" > out/error_breakdown.log
 
@@ -62,6 +66,7 @@ for v in ${VARIANT_EVALS:-}; do train_args+=(--variant-eval "$v"); done
 "$BIN/python" benchmarks/model_card.py "${train_args[@]}" --shipped "$SHIPPED" \
     --eval "$R/eval_test.json" --ood "$R/eval_ood.json" --export "$R/export_report.json" \
     --ablations "$R/ablations.json" --data-card "$TRAIN/card.json" --test-card "$TEST/card.json" \
-    --backbones "$R/backbone_variants.json" --breakdown "$R/error_breakdown.json"
+    --backbones "$R/backbone_variants.json" --breakdown "$R/error_breakdown.json" \
+    --train-eval "$R/eval_train_frames.json"
 "$BIN/direg3d-demo" --out out/demo
 cp out/demo/demo.png docs/images/demo.png

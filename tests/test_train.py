@@ -93,6 +93,26 @@ def test_bad_labels_flag_exits_with_message(capsys):
     assert "--labels" in capsys.readouterr().err
 
 
+def test_eval_of_the_first_frames_of_a_data_set(data_run, tmp_path):
+    import numpy as np
+
+    from direg3d.synth.dataset import SynthDataset
+    from direg3d.train.evaluate import main as eval_main
+
+    args = ["--model", str(data_run / "last.pt"), "--data", str(data_run / "data")]
+    eval_main([*args, "--out", str(tmp_path / "all")])
+    eval_main([*args, "--out", str(tmp_path / "first"), "--first-frames", "4"])
+    full = json.loads((tmp_path / "all" / "eval.json").read_text())
+    part = json.loads((tmp_path / "first" / "eval.json").read_text())
+    frames = np.asarray(SynthDataset(data_run / "data")["crop_frame"])
+    assert full["mono"]["count"] == len(frames)
+    assert part["mono"]["count"] == int((frames < 4).sum()) < len(frames)
+    assert part["first_frames"] == 4 and "first_frames" not in full
+    assert part["mono"]["scale_floor_mm"] > 0
+    with pytest.raises(SystemExit, match="first_frames: expected >= 0, got -1"):
+        eval_main([*args, "--out", str(tmp_path / "bad"), "--first-frames", "-1"])
+
+
 def test_ddp_two_processes(data_run, tmp_path):
     out = tmp_path / "ddp"
     cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2"]

@@ -190,6 +190,23 @@ class EvalConfig:
     out: Path = Path("out/eval")
     batch: int = 64
     zero_metadata: bool = False
+    first_frames: int = 0  # > 0: only the crops of the data set's first frames
+
+
+def first_frames_crops(data: SynthDataset, frames: int) -> np.ndarray | None:
+    """Crop indices of the first ``frames`` frames (``None``, all crops, for 0).
+
+    On a training set this measures the generalisation gap: the same model on frames it was
+    trained on (apart from the validation share) against the held-out test set.
+    """
+    if frames < 0:
+        raise ValueError(f"first_frames: expected >= 0, got {frames}")
+    if frames == 0:
+        return None
+    crops = np.nonzero(np.asarray(data["crop_frame"]) < frames)[0]
+    if len(crops) == 0:
+        raise ValueError(f"first_frames: the first {frames} frames of the data set have no crops")
+    return crops
 
 
 def load_predictor(path: Path, zero_metadata: bool = False) -> Predictor:
@@ -213,16 +230,25 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--out", type=Path, default=EvalConfig.out)
     p.add_argument("--batch", type=int, default=64)
     p.add_argument("--zero-metadata", action="store_true", help="ablation: metadata set to 0")
+    p.add_argument(
+        "--first-frames",
+        type=int,
+        default=0,
+        help="only the crops of the first N frames (e.g. of the training set: the generalisation gap)",
+    )
     a = p.parse_args(argv)
-    cfg = EvalConfig(a.model, a.data, a.out, a.batch, a.zero_metadata)
+    cfg = EvalConfig(a.model, a.data, a.out, a.batch, a.zero_metadata, a.first_frames)
     try:
         data = SynthDataset(cfg.data)
+        crops = first_frames_crops(data, cfg.first_frames)
         predict = load_predictor(cfg.model, cfg.zero_metadata)
     except ValueError as exc:
         raise SystemExit(f"direg3d-eval: {exc}") from None
-    report = evaluate(predict, data, batch=cfg.batch)
+    report = evaluate(predict, data, crops=crops, batch=cfg.batch)
     report["model"] = str(cfg.model)
     report["data"] = str(cfg.data)
+    if cfg.first_frames:
+        report["first_frames"] = cfg.first_frames
     cfg.out.mkdir(parents=True, exist_ok=True)
     (cfg.out / "eval.json").write_text(json.dumps(report, indent=1))
     plot_pck(report, cfg.out / "pck.png", str(cfg.model.name))
