@@ -41,6 +41,16 @@ def _weight_flags(weights: dict) -> str:
     )
 
 
+def _config_flags(cfg: dict) -> str:
+    """Flags of the optimiser and time-limit settings a stage set away from ``TrainConfig``'s
+    defaults (a setting the stage's config lacks did not exist then)."""
+    return "".join(
+        f" --{k.replace('_', '-')} {cfg[k]:g}"
+        for k in ("weight_decay", "max_minutes")
+        if k in cfg and cfg[k] != getattr(TrainConfig, k)
+    )
+
+
 def _data_line(dc: dict | None) -> str:
     if not dc:
         return "- Data: see the training summary."
@@ -103,11 +113,7 @@ def main() -> None:
         init = f" --init {cfg['init']}" if cfg.get("init") else ""
         # an empty backbone with --init means the checkpoint's own (no flag given)
         backbone = f" --backbone {cfg['backbone']}" if cfg.get("backbone") else ""
-        flags = _weight_flags(cfg.get("weights", {}))
-        if cfg.get("weight_decay", TrainConfig.weight_decay) != TrainConfig.weight_decay:
-            flags += f" --weight-decay {cfg['weight_decay']:g}"
-        if cfg.get("max_minutes"):
-            flags += f" --max-minutes {cfg['max_minutes']:g}"
+        flags = _weight_flags(cfg.get("weights", {})) + _config_flags(cfg)
         w_rel = cfg.get("weights", {}).get("keypoints_relative")
         rel = f"wrist-relative keypoint L1 weight {w_rel:g}" if w_rel else "no wrist-relative L1"
         last = train["history"][-1] if train.get("history") else {}
@@ -163,11 +169,16 @@ def main() -> None:
             )
     te = _load(a.train_eval)
     if te and ev:
+        val_share = (
+            stages[-1]["config"].get("val_fraction", TrainConfig.val_fraction)
+            if stages
+            else TrainConfig.val_fraction
+        )
         lines += [
             "",
             "## Generalisation gap",
             "",
-            f"The same model on {'the first ' + str(te['first_frames']) if te.get('first_frames') else 'all'} frames of its training set (`direg3d-eval --first-frames`; about 97 % of them trained on, the rest the last stage's validation share) against the test set above. Where the training frames score much better, the network is fitting its training hands rather than generalising, and more varied data helps it more than more steps.",
+            f"The same model on {'the first ' + str(te['first_frames']) if te.get('first_frames') else 'all'} frames of its training set (`direg3d-eval --first-frames`; about {100 * (1 - val_share):.0f} % of them trained on, the rest the last stage's validation share) against the test set above. Where the training frames score much better, the network is fitting its training hands rather than generalising, and more varied data helps it more than more steps.",
             "",
             "| head | data | MKPE mm | AUC 0-50 | root-rel. MPJPE mm | PA-MPJPE mm | n |",
             "| --- | --- | --- | --- | --- | --- | --- |",
