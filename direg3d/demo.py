@@ -4,6 +4,11 @@ Renders a synthetic stereo sequence of two moving hands with the default rig, tr
 ``HandTracker`` (the shipped int8 model by default; the detector simulation runs only where the
 tracker has no hand: detection-free tracking does the rest), prints MKPE and latency, and
 writes a PNG strip of both views with predicted (red) and true (green) skeletons.
+
+One sequence's MKPE swings by several millimetres with its two hands' sizes and poses; with
+``--sequences N`` the demo tracks N sequences (seeds ``seed`` .. ``seed + N - 1``, a fresh
+tracker for each) and prints the MKPE over all of them beside each sequence's own. The
+picture always shows the first sequence.
 """
 
 from __future__ import annotations
@@ -29,6 +34,7 @@ class DemoConfig:
     model: Path | None = None
     fps: float = 30.0
     strip: int = 4
+    sequences: int = 1
 
 
 def _sequence(rng, model, n: int):
@@ -61,28 +67,22 @@ def _sequence(rng, model, n: int):
     return out
 
 
-def run(config: DemoConfig) -> dict:
+def _track_sequence(config: DemoConfig, tracker, seed: int, picture: bool) -> dict:
+    """Render and track one sequence; per-hand-frame errors (mm), timings and picture rows."""
     from direg3d.handmodel import BONES, HandModel
-    from direg3d.runtime import Detection, HandTracker, HandTrackerOptions
+    from direg3d.runtime import Detection
     from direg3d.synth.background import sample_background
     from direg3d.synth.dataset import render_scene
     from direg3d.synth.render import Lighting, Skin
     from direg3d.synth.scene import RIG_MIRROR, DetectorSimulation, Scene, SceneHand
 
-    rng = np.random.default_rng(config.seed)
-    rig = default_rig()
+    rng = np.random.default_rng(seed)
+    rig = tracker.options.rig
     model = HandModel.default()
     seqs = _sequence(rng, model, config.frames)
     # a detector that misses 30 % of the time: detection-free tracking fills those frames
     detector = DetectorSimulation(miss_p=0.3, truncate_p=0.0)
-    opts = (
-        HandTrackerOptions(rig=rig)
-        if config.model is None
-        else HandTrackerOptions(model_path=config.model, rig=rig)
-    )
-    errors, stereo_errors, latency, pre_post = [], [], [], []
-    lost = 0
-    from_tracking = 0
+    out = {"mono": [], "stereo": [], "latency": [], "pre_post": [], "lost": 0, "tracking": 0}
     shots = []
     keep = set(np.linspace(0, config.frames - 1, config.strip).round().astype(int))
     # one scene: lights, skins and background stay fixed while the hands move
@@ -91,68 +91,112 @@ def run(config: DemoConfig) -> dict:
     noise = [s.variation * rng.standard_normal(model.num_vertices) for s in skins]
     cam0 = rig.cameras[0].camera
     background, _ = sample_background(rng, cam0.width + 64, cam0.height + 16, "clutter")
-    with HandTracker.create(opts) as tracker:
-        for f in range(config.frames):
-            hands = []
-            for side, seq in zip(("right", "left"), seqs, strict=True):
-                verts, kps = model.forward(**seq[f])
-                if side == "left":
-                    verts, kps = verts @ RIG_MIRROR, kps @ RIG_MIRROR
-                hands.append(SceneHand(side, seq[f], verts, kps))
-            scene = Scene(rig, hands)
-            views = render_scene(scene, model, rng, lighting, skins, background, noise)
-            frames = {rc.name: v.image for rc, v in zip(rig, views, strict=True)}
-            dets = []
-            for _k, (rc, view) in enumerate(zip(rig, views, strict=True)):
-                for h, hand in enumerate(hands):
-                    box = detector.detect(rng, view.hand_id == h)
-                    if box is not None:
-                        dets.append(Detection(rc.name, hand.side, tuple(box), 0.9))
-            res = tracker.track(frames, dets, f / config.fps)
-            lost += 2 - len(res.hands)
-            latency.append(res.timings.total_ms)
-            pre_post.append(res.timings.preprocess_ms + res.timings.postprocess_ms)
-            from_tracking += sum(not h.from_detection for h in res.hands)
-            for hr in res.hands:
-                gt = next(h for h in hands if h.side == hr.side).keypoints
-                e = 1000 * np.linalg.norm(hr.keypoints - gt, axis=1).mean()
-                (stereo_errors if hr.stereo else errors).append(e)
-            if f in keep:
-                panels = []
-                for rc, view in zip(rig, views, strict=True):
-                    img = cv2.cvtColor(view.image, cv2.COLOR_GRAY2BGR)
-                    for hand in hands:
-                        _draw(img, rc, hand.keypoints, (60, 220, 60), BONES)
-                    for hr in res.hands:
-                        _draw(img, rc, hr.keypoints, (40, 40, 255), BONES)
-                    cv2.putText(img, f"frame {f} {rc.name}", (8, 22), 0, 0.6, (255, 255, 255), 1)
-                    panels.append(img)
-                shots.append(np.concatenate(panels, axis=1))
+    for f in range(config.frames):
+        hands = []
+        for side, seq in zip(("right", "left"), seqs, strict=True):
+            verts, kps = model.forward(**seq[f])
+            if side == "left":
+                verts, kps = verts @ RIG_MIRROR, kps @ RIG_MIRROR
+            hands.append(SceneHand(side, seq[f], verts, kps))
+        scene = Scene(rig, hands)
+        views = render_scene(scene, model, rng, lighting, skins, background, noise)
+        frames = {rc.name: v.image for rc, v in zip(rig, views, strict=True)}
+        dets = []
+        for rc, view in zip(rig, views, strict=True):
+            for h, hand in enumerate(hands):
+                box = detector.detect(rng, view.hand_id == h)
+                if box is not None:
+                    dets.append(Detection(rc.name, hand.side, tuple(box), 0.9))
+        res = tracker.track(frames, dets, f / config.fps)
+        out["lost"] += 2 - len(res.hands)
+        out["latency"].append(res.timings.total_ms)
+        out["pre_post"].append(res.timings.preprocess_ms + res.timings.postprocess_ms)
+        out["tracking"] += sum(not h.from_detection for h in res.hands)
+        for hr in res.hands:
+            gt = next(h for h in hands if h.side == hr.side).keypoints
+            e = 1000 * np.linalg.norm(hr.keypoints - gt, axis=1).mean()
+            out["stereo" if hr.stereo else "mono"].append(float(e))
+        if picture and f in keep:
+            panels = []
+            for rc, view in zip(rig, views, strict=True):
+                img = cv2.cvtColor(view.image, cv2.COLOR_GRAY2BGR)
+                for hand in hands:
+                    _draw(img, rc, hand.keypoints, (60, 220, 60), BONES)
+                for hr in res.hands:
+                    _draw(img, rc, hr.keypoints, (40, 40, 255), BONES)
+                cv2.putText(img, f"frame {f} {rc.name}", (8, 22), 0, 0.6, (255, 255, 255), 1)
+                panels.append(img)
+            shots.append(np.concatenate(panels, axis=1))
+    out["shots"] = shots
+    return out
+
+
+def _mean(errors: list[float]) -> float | None:
+    return round(float(np.mean(errors)), 2) if errors else None
+
+
+def run(config: DemoConfig) -> dict:
+    """Track ``config.sequences`` sequences; the summary that ``direg3d-demo`` prints.
+
+    Returns
+    -------
+    dict
+        ``mkpe_mm``, ``mkpe_mono_mm``, ``mkpe_stereo_mm`` (mm, rig frame, mean over every tracked
+        hand-frame of every sequence; None where no hand-frame of that kind), hand-frame counts,
+        4-crop frame latency percentiles (ms, the first 5 frames of each sequence left out as
+        warm-up), ``per_sequence`` (seed and MKPE of each) and the picture's path.
+    """
+    from direg3d.runtime import HandTracker, HandTrackerOptions
+
+    if config.sequences < 1:
+        raise ValueError(f"sequences: expected >= 1, got {config.sequences}")
+    rig = default_rig()
+    opts = (
+        HandTrackerOptions(rig=rig)
+        if config.model is None
+        else HandTrackerOptions(model_path=config.model, rig=rig)
+    )
+    runs = []
+    for s in range(config.sequences):
+        # a fresh tracker per sequence (tracks, filters and latency budget): sequence k of N
+        # gives what a run of its own with seed + k gives
+        with HandTracker.create(opts) as tracker:
+            runs.append(_track_sequence(config, tracker, config.seed + s, picture=s == 0))
     config.out.mkdir(parents=True, exist_ok=True)
     path = config.out / "demo.png"
-    strip = np.concatenate(shots, axis=0)
+    strip = np.concatenate(runs[0]["shots"], axis=0)
     cv2.imwrite(
         str(path),
         cv2.resize(strip, (strip.shape[1] // 2, strip.shape[0] // 2), interpolation=cv2.INTER_AREA),
     )
-    lat = np.array(latency[5:] or latency)
-    all_err = errors + stereo_errors
-    return {
+    lat = np.concatenate([r["latency"][5:] or r["latency"] for r in runs])
+    mono = [e for r in runs for e in r["mono"]]
+    stereo = [e for r in runs for e in r["stereo"]]
+    summary = {
         "frames": config.frames,
+        "sequences": config.sequences,
         "model": str(tracker.options.model_path),
-        "hands_tracked": len(all_err),
-        "hand_frames_missed": lost,
-        "hand_frames_from_tracking_only": from_tracking,
-        "mkpe_mm": round(float(np.mean(all_err)), 2) if all_err else None,
-        "mkpe_mono_mm": round(float(np.mean(errors)), 2) if errors else None,
-        "mkpe_stereo_mm": round(float(np.mean(stereo_errors)), 2) if stereo_errors else None,
+        "hands_tracked": len(mono) + len(stereo),
+        "hand_frames_missed": sum(r["lost"] for r in runs),
+        "hand_frames_from_tracking_only": sum(r["tracking"] for r in runs),
+        "mkpe_mm": _mean(mono + stereo),
+        "mkpe_mono_mm": _mean(mono),
+        "mkpe_stereo_mm": _mean(stereo),
         "latency_ms": {
             "p50": round(float(np.median(lat)), 2),
             "p99": round(float(np.percentile(lat, 99)), 2),
         },
-        "pre_plus_post_ms_p50": round(float(np.median(pre_post)), 3),
+        "pre_plus_post_ms_p50": round(
+            float(np.median([p for r in runs for p in r["pre_post"]])), 3
+        ),
         "picture": str(path),
     }
+    if config.sequences > 1:
+        summary["per_sequence"] = [
+            {"seed": config.seed + s, "mkpe_mm": _mean(r["mono"] + r["stereo"])}
+            for s, r in enumerate(runs)
+        ]
+    return summary
 
 
 def _draw(img, rc, kps_rig, colour, bones) -> None:
@@ -171,14 +215,19 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--frames", type=int, default=d.frames)
     p.add_argument("--seed", type=int, default=d.seed)
     p.add_argument("--model", type=Path, default=None, help="ONNX model (default: shipped int8)")
+    p.add_argument(
+        "--sequences",
+        type=int,
+        default=d.sequences,
+        help="sequences to track (seeds seed, seed+1, ...); MKPE is over all of them",
+    )
     a = p.parse_args(argv)
     if a.frames < 2:
         p.error(f"--frames: expected >= 2, got {a.frames}")
-    print(
-        json.dumps(
-            run(DemoConfig(out=a.out, frames=a.frames, seed=a.seed, model=a.model)), indent=1
-        )
-    )
+    if a.sequences < 1:
+        p.error(f"--sequences: expected >= 1, got {a.sequences}")
+    cfg = DemoConfig(out=a.out, frames=a.frames, seed=a.seed, model=a.model, sequences=a.sequences)
+    print(json.dumps(run(cfg), indent=1))
 
 
 if __name__ == "__main__":

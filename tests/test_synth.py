@@ -1,6 +1,7 @@
 """Synthetic data: projections, visibility, mirroring, determinism, reader, crops/metadata."""
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -177,6 +178,33 @@ def test_merge_reads_like_the_union(dataset, tmp_path):
     with pytest.raises(SystemExit, match="has no card.json"):  # nothing linked before the check
         synth_main(["--out", str(tmp_path / "n"), "--merge", str(tmp_path / "b"), "--merge", "."])
     assert not (tmp_path / "n").exists()
+
+
+def test_reader_opens_one_array_name_at_a_time(tmp_path):
+    """A merged set of ~1000 shards failed with EMFILE: every memory map holds a descriptor."""
+    import subprocess
+    import sys
+
+    pytest.importorskip("resource")
+    if not Path("/proc/self/fd").is_dir():
+        pytest.skip("needs /proc/self/fd to count open descriptors")
+    run(SynthCommand(out=tmp_path / "d", frames=12, seed=8, workers=1, frames_per_shard=1))
+    names = {f.stem for f in (tmp_path / "d").glob("shard_*/*.npy")}
+    maps = 12 * len(names)
+    expected = SynthDataset(tmp_path / "d").num_crops
+    # in a child: allow the open descriptors plus 40 (12 shards' maps of one array fit, all
+    # shards' maps of all arrays do not)
+    code = f"""
+import os, resource
+from direg3d.synth.dataset import SynthDataset
+n = len(os.listdir("/proc/self/fd"))
+resource.setrlimit(resource.RLIMIT_NOFILE, (n + 40, resource.getrlimit(resource.RLIMIT_NOFILE)[1]))
+print(SynthDataset({str(tmp_path / "d")!r}).num_crops)
+"""
+    assert maps > 40 + 12, maps
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=False)
+    assert out.returncode == 0, out.stderr
+    assert int(out.stdout.strip()) == expected
 
 
 def test_fisheye_edges_are_straight_enough():

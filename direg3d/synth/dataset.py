@@ -330,27 +330,42 @@ class SynthDataset:
         if not shards:
             raise ValueError(f"{self.root}: no shard_* folders: not a direg3d-synth data set")
         self.card = json.loads(card.read_text()) if card.is_file() else {}
-        parts: dict[str, list[np.ndarray]] = {}
+        files: dict[str, list[Path]] = {}
         for shard in shards:
             for f in sorted(shard.glob("*.npy")):
-                try:
-                    parts.setdefault(f.stem, []).append(np.load(f, mmap_mode="r"))
-                except (OSError, ValueError) as exc:
-                    raise ValueError(f"{f}: corrupt shard array: {exc}") from None
+                files.setdefault(f.stem, []).append(f)
         # make per-shard indices global
         self._shard_sizes = [json.loads((s / "shard.json").read_text()) for s in shards]
+        offsets = {
+            key: np.cumsum([0] + [s[key] for s in self._shard_sizes])[:-1]
+            for key in ("frames", "hands", "crops")
+        }
+        index_of = {
+            "crop_frame": "frames",
+            "hand_frame": "frames",
+            "crop_hand": "hands",
+            "pair_crops": "crops",
+        }
         self.arrays = {}
-        for name, chunks in parts.items():
-            if name in ("crop_frame", "hand_frame", "crop_hand", "pair_crops"):
-                key = {
-                    "crop_frame": "frames",
-                    "hand_frame": "frames",
-                    "crop_hand": "hands",
-                    "pair_crops": "crops",
-                }[name]
-                offs = np.cumsum([0] + [s[key] for s in self._shard_sizes])[:-1]
+        # one array name at a time: a memory map holds a file descriptor until the chunks are
+        # concatenated, and a merged set of ~1000 shards x 26 arrays would pass the usual
+        # open-file limits if every shard's maps were held at once
+        for name, paths in files.items():
+            chunks = []
+            for f in paths:
+                try:
+                    chunks.append(np.load(f, mmap_mode="r"))
+                except (OSError, ValueError) as exc:
+                    raise ValueError(f"{f}: corrupt shard array: {exc}") from None
+            if name in index_of:
+                if len(chunks) != len(shards):
+                    raise ValueError(
+                        f"{self.root}: {name}.npy in {len(chunks)} of {len(shards)} shards"
+                    )
+                offs = offsets[index_of[name]]
                 chunks = [np.asarray(c) + o for c, o in zip(chunks, offs, strict=True)]
             self.arrays[name] = chunks[0] if len(chunks) == 1 else np.concatenate(chunks)
+            del chunks
 
     def __getitem__(self, name: str) -> np.ndarray:
         return self.arrays[name]

@@ -1,0 +1,59 @@
+"""direg3d-demo (the README's main job) on the shipped int8 model, kept short."""
+
+import json
+
+import cv2
+import pytest
+
+from direg3d.demo import DemoConfig, main, run
+from direg3d.geometry import default_rig
+
+
+@pytest.fixture(scope="module")
+def two_sequences(tmp_path_factory):
+    pytest.importorskip("numba")
+    out = tmp_path_factory.mktemp("demo")
+    return out, run(DemoConfig(out=out, frames=6, seed=5, strip=2, sequences=2))
+
+
+def test_summary_counts_and_picture(two_sequences):
+    out, s = two_sequences
+    assert s["sequences"] == 2 and len(s["per_sequence"]) == 2
+    assert [p["seed"] for p in s["per_sequence"]] == [5, 6]
+    # every hand-frame is either tracked or missed
+    assert s["hands_tracked"] + s["hand_frames_missed"] == 2 * 2 * 6
+    assert s["hands_tracked"] > 0
+    img = cv2.imread(s["picture"])
+    assert img is not None and s["picture"] == str(out / "demo.png")
+    # 2 strip rows of the first sequence, both views side by side, halved
+    c = default_rig().cameras[0].camera
+    assert img.shape[:2] == ((2 * c.height) // 2, (2 * c.width) // 2)
+    # the shipped model tracks the demo's hands to a few centimetres, not metres
+    assert 0 < s["mkpe_mm"] < 60
+    assert s["latency_ms"]["p50"] > 0
+
+
+def test_overall_mkpe_pools_the_sequences_and_first_matches_a_single_run(two_sequences, tmp_path):
+    _, s = two_sequences
+    one = run(DemoConfig(out=tmp_path, frames=6, seed=5, strip=2, sequences=1))
+    assert "per_sequence" not in one
+    # a fresh tracker per sequence: sequence 1 of 2 is the same as a run of its own
+    assert one["mkpe_mm"] == pytest.approx(s["per_sequence"][0]["mkpe_mm"], abs=0.02)
+    lo = min(p["mkpe_mm"] for p in s["per_sequence"])
+    hi = max(p["mkpe_mm"] for p in s["per_sequence"])
+    assert lo - 0.01 <= s["mkpe_mm"] <= hi + 0.01
+
+
+def test_rejects_bad_sequence_count(tmp_path, capsys):
+    with pytest.raises(ValueError, match="sequences: expected >= 1, got 0"):
+        run(DemoConfig(out=tmp_path, frames=3, sequences=0))
+    with pytest.raises(SystemExit):
+        main(["--out", str(tmp_path), "--sequences", "0"])
+    assert "--sequences: expected >= 1, got 0" in capsys.readouterr().err
+
+
+def test_cli_prints_the_summary_as_json(tmp_path, capsys):
+    pytest.importorskip("numba")
+    main(["--out", str(tmp_path), "--frames", "3", "--seed", "2"])
+    s = json.loads(capsys.readouterr().out)
+    assert s["frames"] == 3 and s["sequences"] == 1 and (tmp_path / "demo.png").exists()
