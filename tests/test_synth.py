@@ -207,6 +207,26 @@ print(SynthDataset({str(tmp_path / "d")!r}).num_crops)
     assert int(out.stdout.strip()) == expected
 
 
+def test_reader_errors_name_the_file(dataset, tmp_path, monkeypatch):
+    import errno
+    import shutil
+
+    import direg3d.synth.dataset as ds
+
+    bad = tmp_path / "bad"
+    shutil.copytree(dataset / "a", bad)
+    (bad / "shard_00001" / "crop_meta.npy").write_bytes(b"not an npy file")
+    with pytest.raises(ValueError, match=r"shard_00001/crop_meta.npy: corrupt shard array"):
+        SynthDataset(bad)
+
+    def emfile(*args, **kwargs):
+        raise OSError(errno.EMFILE, "Too many open files")
+
+    monkeypatch.setattr(ds.np, "load", emfile)
+    with pytest.raises(ValueError, match=r"out of file descriptors .* raise the open-file limit"):
+        SynthDataset(dataset / "a")
+
+
 def test_fisheye_edges_are_straight_enough():
     model = HandModel.default()
     cam = default_rig()["left"].camera

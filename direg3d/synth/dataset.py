@@ -35,6 +35,7 @@ pair_stereo                 (P, 12) f64       R_ab row-major, t_ab (mirrored spa
 
 from __future__ import annotations
 
+import errno
 import json
 from collections.abc import Iterator
 from dataclasses import dataclass, field
@@ -355,7 +356,15 @@ class SynthDataset:
             for f in paths:
                 try:
                     chunks.append(np.load(f, mmap_mode="r"))
-                except (OSError, ValueError) as exc:
+                except OSError as exc:
+                    if exc.errno in (errno.EMFILE, errno.ENFILE):
+                        # a ValueError like the others, so that the CLIs print it as one line
+                        raise ValueError(
+                            f"{f}: out of file descriptors while memory-mapping {len(paths)} "
+                            f"shards of {name}.npy: raise the open-file limit (ulimit -n)"
+                        ) from None
+                    raise ValueError(f"{f}: corrupt shard array: {exc}") from None
+                except ValueError as exc:
                     raise ValueError(f"{f}: corrupt shard array: {exc}") from None
             if name in index_of:
                 if len(chunks) != len(shards):
