@@ -36,6 +36,12 @@ class DemoConfig:
     strip: int = 4
     sequences: int = 1
 
+    def __post_init__(self) -> None:
+        if self.frames < 2:
+            raise ValueError(f"frames: expected >= 2, got {self.frames}")
+        if self.sequences < 1:
+            raise ValueError(f"sequences: expected >= 1, got {self.sequences}")
+
 
 def _sequence(rng, model, n: int):
     """Per-frame right-hand parameters of two hands moving between two sampled poses."""
@@ -67,9 +73,9 @@ def _sequence(rng, model, n: int):
     return out
 
 
-def _track_sequence(config: DemoConfig, tracker, seed: int, picture: bool) -> dict:
+def _track_sequence(config: DemoConfig, tracker, model, seed: int, picture: bool) -> dict:
     """Render and track one sequence; per-hand-frame errors (mm), timings and picture rows."""
-    from direg3d.handmodel import BONES, HandModel
+    from direg3d.handmodel import BONES
     from direg3d.runtime import Detection
     from direg3d.synth.background import sample_background
     from direg3d.synth.dataset import render_scene
@@ -78,7 +84,6 @@ def _track_sequence(config: DemoConfig, tracker, seed: int, picture: bool) -> di
 
     rng = np.random.default_rng(seed)
     rig = tracker.options.rig
-    model = HandModel.default()
     seqs = _sequence(rng, model, config.frames)
     # a detector that misses 30 % of the time: detection-free tracking fills those frames
     detector = DetectorSimulation(miss_p=0.3, truncate_p=0.0)
@@ -146,11 +151,11 @@ def run(config: DemoConfig) -> dict:
         4-crop frame latency percentiles (ms, the first 5 frames of each sequence left out as
         warm-up), ``per_sequence`` (seed and MKPE of each) and the picture's path.
     """
+    from direg3d.handmodel import HandModel
     from direg3d.runtime import HandTracker, HandTrackerOptions
 
-    if config.sequences < 1:
-        raise ValueError(f"sequences: expected >= 1, got {config.sequences}")
     rig = default_rig()
+    model = HandModel.default()
     opts = (
         HandTrackerOptions(rig=rig)
         if config.model is None
@@ -161,7 +166,7 @@ def run(config: DemoConfig) -> dict:
         # a fresh tracker per sequence (tracks, filters and latency budget): sequence k of N
         # gives what a run of its own with seed + k gives
         with HandTracker.create(opts) as tracker:
-            runs.append(_track_sequence(config, tracker, config.seed + s, picture=s == 0))
+            runs.append(_track_sequence(config, tracker, model, config.seed + s, s == 0))
     config.out.mkdir(parents=True, exist_ok=True)
     path = config.out / "demo.png"
     strip = np.concatenate(runs[0]["shots"], axis=0)
@@ -222,11 +227,12 @@ def main(argv: list[str] | None = None) -> None:
         help="sequences to track (seeds seed, seed+1, ...); MKPE is over all of them",
     )
     a = p.parse_args(argv)
-    if a.frames < 2:
-        p.error(f"--frames: expected >= 2, got {a.frames}")
-    if a.sequences < 1:
-        p.error(f"--sequences: expected >= 1, got {a.sequences}")
-    cfg = DemoConfig(out=a.out, frames=a.frames, seed=a.seed, model=a.model, sequences=a.sequences)
+    try:
+        cfg = DemoConfig(
+            out=a.out, frames=a.frames, seed=a.seed, model=a.model, sequences=a.sequences
+        )
+    except ValueError as exc:  # the config names the option; the CLI adds the dashes
+        p.error(f"--{exc}")
     print(json.dumps(run(cfg), indent=1))
 
 

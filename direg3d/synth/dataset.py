@@ -356,15 +356,13 @@ class SynthDataset:
             for f in paths:
                 try:
                     chunks.append(np.load(f, mmap_mode="r"))
-                except OSError as exc:
-                    if exc.errno in (errno.EMFILE, errno.ENFILE):
-                        # a ValueError like the others, so that the CLIs print it as one line
+                except (OSError, ValueError) as exc:
+                    # ValueErrors both, so that the CLIs print them as one line
+                    if getattr(exc, "errno", None) in (errno.EMFILE, errno.ENFILE):
                         raise ValueError(
                             f"{f}: out of file descriptors while memory-mapping {len(paths)} "
                             f"shards of {name}.npy: raise the open-file limit (ulimit -n)"
                         ) from None
-                    raise ValueError(f"{f}: corrupt shard array: {exc}") from None
-                except ValueError as exc:
                     raise ValueError(f"{f}: corrupt shard array: {exc}") from None
             if name in index_of:
                 if len(chunks) != len(shards):
@@ -374,7 +372,6 @@ class SynthDataset:
                 offs = offsets[index_of[name]]
                 chunks = [np.asarray(c) + o for c, o in zip(chunks, offs, strict=True)]
             self.arrays[name] = chunks[0] if len(chunks) == 1 else np.concatenate(chunks)
-            del chunks
 
     def __getitem__(self, name: str) -> np.ndarray:
         return self.arrays[name]
