@@ -233,3 +233,20 @@ def test_grow_refuses_networks_that_do_not_fit():
         from direg3d.model.backbone import ResNet
 
         ResNet((8, 16, 16, 32), (1, 1, 1, 1), stem=4, grid=2)
+
+
+def test_prefetching_stream_yields_the_sampled_batches(data):
+    norm = Normalizers.fit(data)
+    direct = Batcher(data, norm, 4)
+    stream = Batcher(data, norm, 4).stream(10, 3)
+    for _ in range(3):
+        want, got = direct.sample(10, 3), next(stream)
+        assert want.keys() == got.keys()
+        for k in want:
+            assert torch.equal(want[k], got[k]), k
+    stream.close()
+    # the batch's crops and meshes are the data set's (read lazily, by row)
+    idx = got["index"].numpy()
+    np.testing.assert_array_equal(
+        np.round(got["crops"][:, 0].numpy() * 255).astype(np.uint8), data["crop_image"][idx]
+    )

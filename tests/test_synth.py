@@ -199,12 +199,28 @@ import os, resource
 from direg3d.synth.dataset import SynthDataset
 n = len(os.listdir("/proc/self/fd"))
 resource.setrlimit(resource.RLIMIT_NOFILE, (n + 40, resource.getrlimit(resource.RLIMIT_NOFILE)[1]))
-print(SynthDataset({str(tmp_path / "d")!r}).num_crops)
+d = SynthDataset({str(tmp_path / "d")!r})
+assert d["crop_image"][::-1].shape[0] == d.num_crops  # lazy reads hold nothing open either
+print(d.num_crops)
 """
     assert maps > 40 + 12, maps
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=False)
     assert out.returncode == 0, out.stderr
     assert int(out.stdout.strip()) == expected
+
+
+def test_big_arrays_are_read_on_demand(dataset):
+    from direg3d.synth.sharded import ShardedArray
+
+    d = SynthDataset(dataset / "a")
+    shards = sorted((dataset / "a").glob("shard_*"))
+    for name in SynthDataset.LAZY_ARRAYS:
+        assert isinstance(d[name], ShardedArray), name
+        full = np.concatenate([np.load(s / f"{name}.npy") for s in shards])
+        assert d[name].shape == full.shape
+        rows = np.array([len(full) - 1, 0, len(full) // 2, 0])
+        np.testing.assert_array_equal(d[name][rows], full[rows])
+    assert isinstance(d["crop_meta"], np.ndarray) and not isinstance(d["crop_meta"], np.memmap)
 
 
 def test_reader_errors_name_the_file(dataset, tmp_path, monkeypatch):
@@ -217,6 +233,10 @@ def test_reader_errors_name_the_file(dataset, tmp_path, monkeypatch):
     shutil.copytree(dataset / "a", bad)
     (bad / "shard_00001" / "crop_meta.npy").write_bytes(b"not an npy file")
     with pytest.raises(ValueError, match=r"shard_00001/crop_meta.npy: corrupt shard array"):
+        SynthDataset(bad)
+    shutil.copy(dataset / "a" / "shard_00001" / "crop_meta.npy", bad / "shard_00001")
+    (bad / "shard_00001" / "crop_image.npy").write_bytes(b"not an npy file")
+    with pytest.raises(ValueError, match=r"shard_00001/crop_image.npy: corrupt shard array"):
         SynthDataset(bad)
 
     def emfile(*args, **kwargs):

@@ -83,7 +83,7 @@ class SynthCalibrationReader:
         d = self.data
         stereo = np.asarray(d["pair_stereo"])[rows] if len(rows) else np.zeros((0, 12))
         return {
-            "crops": np.asarray(d["crop_image"])[idx][:, None].copy(),
+            "crops": d["crop_image"][idx][:, None].copy(),
             "meta": np.asarray(d["crop_meta"])[idx].astype(np.float32),
             "pairs": np.asarray(local, np.int64).reshape(-1, 2),
             "stereo": stereo.astype(np.float32),

@@ -74,7 +74,7 @@ def data_inputs(data, n: int, p: int) -> dict[str, np.ndarray]:
     idx += [i for i in range(n + len(idx)) if i not in idx][: n - len(idx)]
     idx = np.array(idx[:n])
     return {
-        "crops": np.asarray(data["crop_image"])[idx][:, None],
+        "crops": data["crop_image"][idx][:, None],
         "meta": np.asarray(data["crop_meta"])[idx].astype(np.float32),
         "pairs": np.arange(2 * p, dtype=np.int64).reshape(p, 2),
         "stereo": np.asarray(data["pair_stereo"][:p], np.float32),

@@ -57,6 +57,7 @@ from direg3d.synth.scene import (
     SceneOptions,
     sample_scene,
 )
+from direg3d.synth.sharded import ShardedArray
 
 GENERATOR_VERSION = "direg3d-synth-1"
 #: A keypoint is visible where the rendered surface is at most this much nearer than the
@@ -322,7 +323,18 @@ def _shard_stats(arrays: dict) -> dict:
 
 # --------------------------------------------------------------------------- reading
 class SynthDataset:
-    """Read-only view of a generated data set (all shards concatenated, memory-mapped)."""
+    """Read-only view of a generated data set, all shards concatenated.
+
+    The small per-row arrays (labels, metadata, indices: about 3 kB a frame) are read into
+    memory; the big ones (``LAZY_ARRAYS``: crop images, hand meshes, raw frames) are
+    :class:`~direg3d.synth.sharded.ShardedArray` views that read the rows asked for, so a set
+    of any size opens in seconds and costs RAM only for what the page cache keeps. Index them
+    before converting (``data["crop_image"][idx]``): ``np.asarray`` of a lazy array reads all
+    of it.
+    """
+
+    #: arrays read on demand (row-indexable, not NumPy arrays)
+    LAZY_ARRAYS = ("crop_image", "hand_vertices_rig", "frame_images")
 
     def __init__(self, root: str | Path) -> None:
         self.root = Path(root)
@@ -347,11 +359,13 @@ class SynthDataset:
             "crop_hand": "hands",
             "pair_crops": "crops",
         }
-        self.arrays = {}
-        # one array name at a time: a memory map holds a file descriptor until the chunks are
-        # concatenated, and a merged set of ~1000 shards x 26 arrays would pass the usual
-        # open-file limits if every shard's maps were held at once
+        self.arrays: dict[str, np.ndarray | ShardedArray] = {}
         for name, paths in files.items():
+            if name in self.LAZY_ARRAYS:
+                self.arrays[name] = ShardedArray(paths)
+                continue
+            # one array name at a time: a memory map holds a file descriptor until the chunks
+            # are concatenated, and ~1000 shards x 23 arrays would pass the usual limits
             chunks = []
             for f in paths:
                 try:
@@ -371,9 +385,9 @@ class SynthDataset:
                     )
                 offs = offsets[index_of[name]]
                 chunks = [np.asarray(c) + o for c, o in zip(chunks, offs, strict=True)]
-            self.arrays[name] = chunks[0] if len(chunks) == 1 else np.concatenate(chunks)
+            self.arrays[name] = np.concatenate(chunks)  # a copy in RAM: the maps close
 
-    def __getitem__(self, name: str) -> np.ndarray:
+    def __getitem__(self, name: str) -> np.ndarray | ShardedArray:
         return self.arrays[name]
 
     @property

@@ -7,6 +7,8 @@ virtual camera frame (mirrored for left hands), as the network predicts them.
 
 from __future__ import annotations
 
+from collections.abc import Iterator
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import numpy as np
@@ -47,7 +49,7 @@ def crop_vertices_virtual(data: SynthDataset, crops: np.ndarray) -> np.ndarray:
     frame = np.asarray(data["crop_frame"])[crops]
     cam = np.asarray(data["crop_camera"])[crops].astype(np.int64)
     t = np.asarray(data["frame_T_rig_cam"])[frame, cam]  # (B, 4, 4)
-    v = np.asarray(data["hand_vertices_rig"])[hand].astype(np.float64)
+    v = data["hand_vertices_rig"][hand].astype(np.float64)
     pc = np.einsum("bvi,bij->bvj", v - t[:, None, :3, 3], t[:, :3, :3])
     left = np.asarray(data["crop_side"])[crops] == 1
     pc[left] = pc[left] @ MIRROR_CAMERA
@@ -93,6 +95,17 @@ class Batcher:
         local = np.stack([np.arange(len(p)), np.arange(len(p), 2 * len(p))], 1)
         return self.make(idx, local, p)
 
+    def stream(self, crops: int, pairs: int) -> Iterator[dict[str, torch.Tensor]]:
+        """Endless :meth:`sample` batches, each read in a background thread while the caller
+        trains on the one before (the same batches in the same order as calling ``sample``;
+        the lazy image and mesh reads release the GIL). ``close()`` it when done."""
+        with ThreadPoolExecutor(1, thread_name_prefix="direg3d-batcher") as pool:
+            ahead = pool.submit(self.sample, crops, pairs)
+            while True:
+                batch = ahead.result()
+                ahead = pool.submit(self.sample, crops, pairs)
+                yield batch
+
     def make(
         self, idx: np.ndarray, local_pairs: np.ndarray, pair_rows: np.ndarray
     ) -> dict[str, torch.Tensor]:
@@ -104,7 +117,7 @@ class Batcher:
         f32 = lambda a: torch.as_tensor(np.asarray(a), dtype=torch.float32)  # noqa: E731
         return {
             "index": torch.as_tensor(idx),
-            "crops": torch.as_tensor(np.asarray(d["crop_image"])[idx][:, None]).float() / 255.0,
+            "crops": torch.as_tensor(d["crop_image"][idx][:, None]).float() / 255.0,
             "meta": f32(self.norm.meta(meta_raw)),
             "meta_raw": f32(meta_raw),
             "pairs": torch.as_tensor(local_pairs, dtype=torch.long).reshape(-1, 2),

@@ -150,6 +150,7 @@ def train(cfg: TrainConfig) -> dict:
     if cfg.resume and start_step:
         opt.load_state_dict(ck["optimizer"])
     batcher = Batcher(data, norm, cfg.seed + start_step, train_idx, rank, world)
+    batches = batcher.stream(cfg.batch, cfg.pairs)
     gen = torch.Generator().manual_seed(cfg.seed + start_step)
     log_path = cfg.out / "log.csv"
     writer = None
@@ -177,7 +178,7 @@ def train(cfg: TrainConfig) -> dict:
     for step in bar:
         for g in opt.param_groups:
             g["lr"] = _lr(step, cfg)
-        b = batcher.sample(cfg.batch, cfg.pairs)
+        b = next(batches)
         crops = photometric_augment(b["crops"], gen) if cfg.augment else b["crops"]
         if cfg.channels_last:
             crops = crops.contiguous(memory_format=torch.channels_last)
@@ -283,6 +284,7 @@ def train(cfg: TrainConfig) -> dict:
             )
         if timed_out:
             break
+    batches.close()
     summary = {
         "steps": step + 1,
         "wall_s": round(wall_before + time.perf_counter() - t0, 1),  # over all resumes
