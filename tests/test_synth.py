@@ -96,6 +96,42 @@ def test_visible_keypoints_on_silhouette(dataset):
     np.testing.assert_array_equal(fr.views[0].image, d["frame_images"][0, 0, :480, :640])
 
 
+def test_box_centred_past_the_lens_is_a_missed_detection():
+    """Seed 7, shard 17 of direg3d-synth stopped with "boxes[3]: centre lies outside the lens'
+    valid angle": a jittered box of a hand at the image's rim. Such a box gives no crop."""
+    from dataclasses import dataclass
+
+    from direg3d.synth.dataset import SynthConfig, make_frame
+    from direg3d.synth.scene import DetectorSimulation
+
+    @dataclass(frozen=True)
+    class RimDetector(DetectorSimulation):
+        def detect(self, rng, mask):
+            box = super().detect(rng, mask)
+            if box is None or self.calls:
+                return box
+            self.calls.append(1)  # the first box moves far outside the image circle
+            return box + np.array([-5000.0, -5000.0, -5000.0, -5000.0])
+
+        calls: list = None
+
+    model = HandModel.default()
+    for seed in range(20):  # a frame with a hand seen in both views
+        ref = make_frame(np.random.default_rng(seed), model, SynthConfig())
+        if ref.pairs:
+            break
+    det = RimDetector(calls=[])
+    fr = make_frame(np.random.default_rng(seed), model, SynthConfig(detector=det))
+    assert det.calls == [1]
+    first = (ref.crops[0]["camera"], ref.crops[0]["hand"])
+    assert [(c["camera"], c["hand"]) for c in fr.crops] == [
+        (c["camera"], c["hand"]) for c in ref.crops[1:]
+    ], "only the bad box is dropped"
+    assert first not in [(c["camera"], c["hand"]) for c in fr.crops]
+    for a, b in zip(fr.crops, ref.crops[1:], strict=True):
+        np.testing.assert_array_equal(a["image"], b["image"])  # the random stream is unchanged
+
+
 def test_left_hand_render_is_mirror_of_mirrored_scene():
     model = HandModel.default()
     cam = default_rig()["left"].camera  # cx = 319.5: the mirror maps pixels onto pixels
