@@ -30,7 +30,7 @@ def test_indexing_matches_concatenation(parts):
         np.testing.assert_array_equal(s[key], full[key])
     for key in (slice(None), slice(3, 9), slice(None, None, -2), slice(20, 30), slice(4, 6)):
         np.testing.assert_array_equal(s[key], full[key])
-    for key in ([12, 0, 5, 5, 6], np.array([[1, 7], [11, 2]]), np.array([], int), [-1, -13]):
+    for key in ([12, 0, 5, 5, 6], np.array([[1, 7], [11, 2]]), np.array([], int), [], [-1, -13]):
         np.testing.assert_array_equal(s[key], full[key])
     mask = np.arange(13) % 3 == 0
     np.testing.assert_array_equal(s[mask], full[mask])

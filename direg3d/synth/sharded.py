@@ -109,6 +109,8 @@ class ShardedArray:
             out = self._rows(np.arange(len(self))[key])
         else:
             idx = np.asarray(key)
+            if idx.size == 0 and idx.dtype != bool:  # [] is float to NumPy, an index to us
+                idx = idx.astype(np.int64)
             if idx.dtype == bool:
                 if idx.shape != (len(self),):
                     raise IndexError(
