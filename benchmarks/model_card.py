@@ -1,10 +1,15 @@
 """Write ``direg3d/assets/MODEL_CARD.md`` from the measured results (nothing typed by hand).
 
-    python benchmarks/model_card.py --train runs/main/train_summary.json \
-        --train runs/long/train_summary.json \
+    python benchmarks/model_card.py --train benchmarks/results/stages/stage1.json \
+        --train benchmarks/results/stages/stage2.json \
         --eval benchmarks/results/eval_test.json --ood benchmarks/results/eval_ood.json \
         --export benchmarks/results/export_report.json --ablations benchmarks/results/ablations.json \
-        --data-card /work/data/train_s1/card.json --test-card /work/data/test_s999/card.json
+        --data-card train_s1=benchmarks/results/data_cards/train_s1.json \
+        --test-card benchmarks/results/data_card_test_s999.json
+
+Stage summaries (``train_summary.json`` of each run) and training-data cards are kept in
+``benchmarks/results/stages/`` and ``benchmarks/results/data_cards/`` so that a release does not
+depend on run folders of an earlier machine.
 """
 
 from __future__ import annotations
@@ -51,25 +56,44 @@ def _config_flags(cfg: dict) -> str:
     )
 
 
-def _data_line(dc: dict | None) -> str:
-    if not dc:
-        return "- Data: see the training summary."
+def _data_line(name: str, dc: dict) -> str:
+    """One line of the training-data section: the data set ``name`` (its folder, as the stages'
+    ``--data`` name it) and what its card says."""
     if "merged_from" in dc:
         parts = ", ".join(
             f"seed {m['seed']} ({m['frames']} frames, {m['crops']} crops)"
             for m in dc["merged_from"]
         )
         return (
-            f"- Data: `direg3d-synth --merge` of {parts}: {dc['frames']} frames, {dc['hands']} hands, "
-            f"{dc['crops']} crops, {dc['stereo_pairs']} stereo pairs (generator "
-            f"{dc['generator_version']}); 3 % of frames held out for validation. Each stage's "
-            "`--data` below says which it read."
+            f"- Data `{name}`: `direg3d-synth --merge` of {parts}: {dc['frames']} frames, "
+            f"{dc['hands']} hands, {dc['crops']} crops, {dc['stereo_pairs']} stereo pairs "
+            f"(generator {dc['generator_version']})."
         )
     return (
-        f"- Data: `direg3d-synth --frames {dc['frames']} --seed {dc['seed']}` ({dc['hands']} hands, "
-        f"{dc['crops']} crops, {dc['stereo_pairs']} stereo pairs; generator "
-        f"{dc['generator_version']}), 3 % of frames held out for validation."
+        f"- Data `{name}`: `direg3d-synth --frames {dc['frames']} --seed {dc['seed']}` "
+        f"({dc['hands']} hands, {dc['crops']} crops, {dc['stereo_pairs']} stereo pairs; generator "
+        f"{dc['generator_version']})."
     )
+
+
+def _data_lines(cards: list[str]) -> list[str]:
+    """The training-data section from ``NAME=CARD_JSON`` arguments (or ``CARD_JSON``: NAME is
+    then the folder of a data set's ``card.json``, else the file's stem)."""
+    lines = []
+    for arg in cards:
+        name, _, path = arg.rpartition("=")
+        dc = _load(Path(path))
+        if dc is None:
+            raise SystemExit(f"--data-card: expected a card JSON file, got {path!r}")
+        default = Path(path).parent.name if Path(path).name == "card.json" else Path(path).stem
+        lines.append(_data_line(name or default, dc))
+    if not lines:
+        return ["- Data: see the training summaries."]
+    return [
+        *lines,
+        "- 3 % of each data set's frames are held out for validation; each stage's `--data` "
+        "below names the data set it read (earlier sets are subsets of the larger merges).",
+    ]
 
 
 def main() -> None:
@@ -82,13 +106,18 @@ def main() -> None:
         "ood",
         "export",
         "ablations",
-        "data_card",
         "test_card",
         "backbones",
         "breakdown",
         "train_eval",
     ):
         p.add_argument(f"--{k.replace('_', '-')}", type=Path, default=None)
+    p.add_argument(
+        "--data-card",
+        action="append",
+        default=[],
+        help="NAME=CARD_JSON of a training data set the stages read (repeat for several)",
+    )
     p.add_argument(
         "--variant-eval",
         action="append",
@@ -105,7 +134,7 @@ def main() -> None:
     stages = [_load(t) for t in a.train]
     ev, ood = _load(a.eval), _load(a.ood)
     exp, abl = _load(a.export), _load(a.ablations)
-    dc, tc = _load(a.data_card), _load(a.test_card)
+    tc = _load(a.test_card)
     train_lines = []
     total_min = 0.0
     for i, train in enumerate(stages, 1):
@@ -140,7 +169,7 @@ def main() -> None:
         "",
         "## Training",
         "",
-        _data_line(dc),
+        *_data_lines(a.data_card),
         *train_lines,
         "- Loss curves: `docs/images/loss_curves.png`.",
         "",

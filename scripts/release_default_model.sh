@@ -4,23 +4,32 @@
 # generalisation gap), error breakdown, ablation rows, ONNX fp32/int8
 # export with its report, int8 variant table, 4-crop runtime bench, model card, demo picture.
 #
-#   RUN=runs/stage3 CKPT=runs/stage3/last.pt TRAIN=/work/data/train_mix \
+#   RUN=runs/stage8 STAGE=8 CKPT=runs/stage8/last.pt TRAIN=/work/data/train_s78 \
 #       TEST=/work/data/test_s999 OOD=/work/data/ood_s777 \
-#       STAGES="runs/main/train_summary.json runs/long/train_summary.json runs/stage3/train_summary.json" \
+#       PREVIOUS=stage7_s4 PREVIOUS_DESCRIPTION="stage-7 default model (resnet10_w16_s4, commit 8e853bb)" \
 #       VARIANT_EVALS="resnet10_w16=benchmarks/results/eval_test_resnet10_w16.json" \
 #       scripts/release_default_model.sh
 #
+# The run's train_summary.json is kept as benchmarks/results/stages/stage$STAGE.json and TRAIN's
+# card as benchmarks/results/data_cards/<TRAIN folder name>.json; the model card lists every kept
+# stage and data set, so a release needs no run folder of an earlier machine. PREVIOUS (optional)
+# keeps the replaced model's figures under that name (benchmarks/keep_previous_release.py).
 # The shipped network's own test eval is added to the backbone table under its backbone name.
 set -euo pipefail
 : "${RUN:?training run directory}" "${TRAIN:?training data set}" "${TEST:?test data set}"
-: "${OOD:?out-of-distribution rig data set}"
-STAGES=${STAGES:-$RUN/train_summary.json}
+: "${OOD:?out-of-distribution rig data set}" "${STAGE:?number of this training stage}"
 CKPT=${CKPT:-$RUN/best.pt}
 SHIPPED=${SHIPPED:-the best checkpoint of the last stage by validation mono MKPE}
 BIN=${BIN:-.venv/bin}
 R=benchmarks/results
 A=direg3d/assets
-mkdir -p out
+mkdir -p out "$R/stages" "$R/data_cards"
+if [ -n "${PREVIOUS:-}" ]; then
+    "$BIN/python" benchmarks/keep_previous_release.py --name "$PREVIOUS" \
+        --description "${PREVIOUS_DESCRIPTION:?how to describe the replaced model}"
+fi
+cp "$RUN/train_summary.json" "$R/stages/stage$STAGE.json"
+cp "$TRAIN/card.json" "$R/data_cards/$(basename "$TRAIN").json"
 
 "$BIN/python" -c "
 from direg3d.train.checkpoint import slim_checkpoint
@@ -56,7 +65,8 @@ cp out/export/export_report.json "$R/export_report.json"
 "$BIN/direg3d-bench" --crops 4 --frames 500 --json "$R/bench_4crops.json" --png "$R/latency_hist.png"
 
 train_args=()
-for s in $STAGES; do train_args+=(--train "$s"); done
+while read -r s; do train_args+=(--train "$s"); done < <(ls "$R"/stages/stage*.json | sort -V)
+for c in "$R"/data_cards/*.json; do train_args+=(--data-card "$c"); done
 shipped_backbone=$("$BIN/python" -c "
 import torch
 print(torch.load('$A/direg3d_default.pt', map_location='cpu', weights_only=False)['network']['backbone'])
@@ -65,7 +75,7 @@ train_args+=(--variant-eval "$shipped_backbone=$R/eval_test.json")
 for v in ${VARIANT_EVALS:-}; do train_args+=(--variant-eval "$v"); done
 "$BIN/python" benchmarks/model_card.py "${train_args[@]}" --shipped "$SHIPPED" \
     --eval "$R/eval_test.json" --ood "$R/eval_ood.json" --export "$R/export_report.json" \
-    --ablations "$R/ablations.json" --data-card "$TRAIN/card.json" --test-card "$TEST/card.json" \
+    --ablations "$R/ablations.json" --test-card "$TEST/card.json" \
     --backbones "$R/backbone_variants.json" --breakdown "$R/error_breakdown.json" \
     --train-eval "$R/eval_train_frames.json"
 "$BIN/direg3d-demo" --out out/demo

@@ -1,0 +1,87 @@
+"""The release scripts in benchmarks/: keeping the replaced model's rows, and the model card's
+training section built from the kept stage summaries and data cards."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+RESULTS = ROOT / "benchmarks" / "results"
+
+
+def _run(script: str, *args: str) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [sys.executable, str(ROOT / "benchmarks" / script), *args],
+        capture_output=True,
+        text=True,
+        cwd=ROOT,
+    )
+
+
+def test_keep_previous_release_renames_rows_and_copies_reports(tmp_path):
+    rows = {
+        "full": {"checkpoint": "a", "mono": 70.0},
+        "shipped": {"checkpoint": "direg3d/assets/direg3d_default.pt", "mono": 39.2},
+        "shipped+zero_meta": {"checkpoint": "direg3d/assets/direg3d_default.pt", "mono": 340.0},
+    }
+    (tmp_path / "ablations.json").write_text(json.dumps(rows))
+    (tmp_path / "eval_test.json").write_text(json.dumps({"mono": {"mkpe_mm": 39.2}}))
+    r = _run(
+        "keep_previous_release.py",
+        "--name",
+        "stage7_s4",
+        "--description",
+        "stage-7 model",
+        "--results",
+        str(tmp_path),
+    )
+    assert r.returncode == 0, r.stderr
+    kept = json.loads((tmp_path / "ablations.json").read_text())
+    assert list(kept) == ["full", "stage7_s4", "stage7_s4+zero_meta"]
+    assert kept["stage7_s4"] == {"checkpoint": "stage-7 model", "mono": 39.2}
+    assert kept["stage7_s4+zero_meta"]["mono"] == 340.0
+    assert (
+        json.loads((tmp_path / "eval_test_stage7_s4.json").read_text())["mono"]["mkpe_mm"] == 39.2
+    )
+    # a second run would lose the figures it kept: refused, naming the row
+    again = _run(
+        "keep_previous_release.py", "--name", "stage7_s4", "--description", "x",
+        "--results", str(tmp_path),
+    )  # fmt: skip
+    assert again.returncode != 0 and "stage7_s4" in again.stderr
+
+
+@pytest.mark.parametrize("name", ["shipped", "stage7", "7_s4"])
+def test_keep_previous_release_rejects_names_that_are_not_stage_rows(tmp_path, name):
+    (tmp_path / "ablations.json").write_text(json.dumps({"shipped": {"mono": 1.0}}))
+    r = _run(
+        "keep_previous_release.py", "--name", name, "--description", "x",
+        "--results", str(tmp_path),
+    )  # fmt: skip
+    assert r.returncode != 0 and "stage<N>_<backbone>" in r.stderr
+
+
+def test_model_card_lists_every_kept_stage_and_data_set(tmp_path):
+    stages = sorted((RESULTS / "stages").glob("stage*.json"), key=lambda p: int(p.stem[5:]))
+    cards = sorted((RESULTS / "data_cards").glob("*.json"))
+    assert len(stages) >= 7 and cards
+    out = tmp_path / "card.md"
+    args = [a for s in stages for a in ("--train", str(s))]
+    args += [a for c in cards for a in ("--data-card", str(c))]
+    r = _run("model_card.py", *args, "--out", str(out))
+    assert r.returncode == 0, r.stderr
+    text = out.read_text()
+    for i, s in enumerate(stages, 1):
+        summary = json.loads(s.read_text())
+        line = next(x for x in text.splitlines() if x.startswith(f"- Stage {i}: "))
+        assert f"{summary['steps']} steps" in line
+        assert f"--data {Path(summary['config']['data']).name} " in line
+    for c in cards:
+        assert f"- Data `{c.stem}`: " in text
+    bad = _run("model_card.py", "--data-card", f"x={tmp_path / 'missing.json'}", "--out", str(out))
+    assert bad.returncode != 0 and "missing.json" in bad.stderr
