@@ -20,6 +20,7 @@ import platform
 from pathlib import Path
 
 from direg3d.assets import MODEL_CARD
+from direg3d.synth.cli import SynthCommand
 from direg3d.train.loop import TrainConfig
 from direg3d.train.losses import LossWeights
 
@@ -56,6 +57,14 @@ def _config_flags(cfg: dict) -> str:
     )
 
 
+def _synth_flags(card: dict) -> str:
+    """The ``direg3d-synth`` flags that made a (not merged) data set: the random stream depends
+    on the shard size, so a set is reproduced only with the same ``--frames-per-shard``."""
+    fps = card.get("frames_per_shard")
+    shard = f" --frames-per-shard {fps}" if fps and fps != SynthCommand.frames_per_shard else ""
+    return f"--frames {card['frames']} --seed {card['seed']}{shard}"
+
+
 def _data_line(name: str, dc: dict) -> str:
     """One line of the training-data section: the data set ``name`` (its folder, as the stages'
     ``--data`` name it) and what its card says."""
@@ -70,7 +79,7 @@ def _data_line(name: str, dc: dict) -> str:
             f"(generator {dc['generator_version']})."
         )
     return (
-        f"- Data `{name}`: `direg3d-synth --frames {dc['frames']} --seed {dc['seed']}` "
+        f"- Data `{name}`: `direg3d-synth {_synth_flags(dc)}` "
         f"({dc['hands']} hands, {dc['crops']} crops, {dc['stereo_pairs']} stereo pairs; generator "
         f"{dc['generator_version']})."
     )
@@ -107,6 +116,7 @@ def main() -> None:
         "export",
         "ablations",
         "test_card",
+        "ood_card",
         "backbones",
         "breakdown",
         "train_eval",
@@ -175,7 +185,7 @@ def main() -> None:
         "",
         "## Test set",
         "",
-        f"`direg3d-synth --frames {tc['frames']} --seed {tc['seed']}` (seed never used in training): {tc['hands']} hands, {tc['crops']} crops, {tc['stereo_pairs']} stereo pairs."
+        f"`direg3d-synth {_synth_flags(tc)}` (seed never used in training): {tc['hands']} hands, {tc['crops']} crops, {tc['stereo_pairs']} stereo pairs."
         if tc
         else "",
         "",
@@ -225,6 +235,15 @@ def main() -> None:
             "",
             "## Out-of-distribution rig (800x600, f = 300 px, other lens)",
             "",
+        ]
+        oc = _load(a.ood_card)
+        if oc:
+            lines += [
+                f"`direg3d-synth {_synth_flags(oc)} --rig direg3d/assets/rig_ood_800x600.json`: "
+                f"{oc['hands']} hands, {oc['crops']} crops, {oc['stereo_pairs']} stereo pairs.",
+                "",
+            ]
+        lines += [
             "| head | MKPE mm | AUC 0-50 | root-rel. MPJPE mm | PA-MPJPE mm | n |",
             "| --- | --- | --- | --- | --- | --- |",
             _row("mono", ood["mono"]),

@@ -15,6 +15,11 @@
 # stage and data set, so a release needs no run folder of an earlier machine. PREVIOUS (optional)
 # keeps the replaced model's figures under that name (benchmarks/keep_previous_release.py).
 # The shipped network's own test eval is added to the backbone table under its backbone name.
+# The figures in benchmarks/results/ are on the sets made by
+#   direg3d-synth --out /work/data/test_s999 --frames 1500 --seed 999 --frames-per-shard 250
+#   direg3d-synth --out /work/data/ood_s777 --frames 500 --seed 777 --frames-per-shard 250 \
+#       --rig direg3d/assets/rig_ood_800x600.json
+# (the random stream depends on the shard size: another --frames-per-shard makes other hands).
 set -euo pipefail
 : "${RUN:?training run directory}" "${TRAIN:?training data set}" "${TEST:?test data set}"
 : "${OOD:?out-of-distribution rig data set}" "${STAGE:?number of this training stage}"
@@ -75,7 +80,7 @@ train_args+=(--variant-eval "$shipped_backbone=$R/eval_test.json")
 for v in ${VARIANT_EVALS:-}; do train_args+=(--variant-eval "$v"); done
 "$BIN/python" benchmarks/model_card.py "${train_args[@]}" --shipped "$SHIPPED" \
     --eval "$R/eval_test.json" --ood "$R/eval_ood.json" --export "$R/export_report.json" \
-    --ablations "$R/ablations.json" --test-card "$TEST/card.json" \
+    --ablations "$R/ablations.json" --test-card "$TEST/card.json" --ood-card "$OOD/card.json" \
     --backbones "$R/backbone_variants.json" --breakdown "$R/error_breakdown.json" \
     --train-eval "$R/eval_train_frames.json"
 "$BIN/direg3d-demo" --out out/demo
