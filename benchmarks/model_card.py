@@ -120,6 +120,7 @@ def main() -> None:
         "backbones",
         "breakdown",
         "train_eval",
+        "eval_int8",
     ):
         p.add_argument(f"--{k.replace('_', '-')}", type=Path, default=None)
     p.add_argument(
@@ -196,6 +197,9 @@ def main() -> None:
         lines.append(_row("mono", ev["mono"]))
         if "stereo" in ev:
             lines.append(_row("stereo", ev["stereo"]))
+        e8 = _load(a.eval_int8)
+        if e8:  # the model the runtime ships, on the same crops
+            lines += [_row(f"{h}, int8 ONNX", e8[h]) for h in ("mono", "stereo") if h in e8]
         m = ev["mono"]
         lines += [
             "",

@@ -62,6 +62,10 @@ cp "$R/eval_train_frames/eval.json" "$R/eval_train_frames.json"
 cp out/export/direg3d_fp32.onnx out/export/direg3d_fp32_fixed.onnx out/export/direg3d_int8.onnx "$A/"
 cp out/export/export_report.json "$R/export_report.json"
 
+"$BIN/direg3d-eval" --model "$A/direg3d_int8.onnx" --data "$TEST" --out "$R/eval_test_int8" \
+    > "$R/eval_test_int8.log"
+cp "$R/eval_test_int8/eval.json" "$R/eval_test_int8.json"
+
 "$BIN/python" benchmarks/int8_variants.py --checkpoint "$A/direg3d_default.pt" \
     --calibration "$TRAIN" --test-data "$TEST" --json "$R/int8_variants.json" > out/int8_variants.log
 
@@ -82,6 +86,6 @@ for v in ${VARIANT_EVALS:-}; do train_args+=(--variant-eval "$v"); done
     --eval "$R/eval_test.json" --ood "$R/eval_ood.json" --export "$R/export_report.json" \
     --ablations "$R/ablations.json" --test-card "$TEST/card.json" --ood-card "$OOD/card.json" \
     --backbones "$R/backbone_variants.json" --breakdown "$R/error_breakdown.json" \
-    --train-eval "$R/eval_train_frames.json"
+    --train-eval "$R/eval_train_frames.json" --eval-int8 "$R/eval_test_int8.json"
 "$BIN/direg3d-demo" --out out/demo
 cp out/demo/demo.png docs/images/demo.png

@@ -73,6 +73,8 @@ def test_model_card_lists_every_kept_stage_and_data_set(tmp_path):
     out = tmp_path / "card.md"
     args = [a for s in stages for a in ("--train", str(s))]
     args += [a for c in cards for a in ("--data-card", str(c))]
+    args += ["--eval", str(RESULTS / "eval_test.json")]
+    args += ["--eval-int8", str(RESULTS / "eval_test_int8.json")]
     r = _run("model_card.py", *args, "--out", str(out))
     assert r.returncode == 0, r.stderr
     text = out.read_text()
@@ -83,5 +85,7 @@ def test_model_card_lists_every_kept_stage_and_data_set(tmp_path):
         assert f"--data {Path(summary['config']['data']).name} " in line
     for c in cards:
         assert f"- Data `{c.stem}`: " in text
+    int8 = json.loads((RESULTS / "eval_test_int8.json").read_text())
+    assert f"| stereo, int8 ONNX | {int8['stereo']['mkpe_mm']:.2f} |" in text
     bad = _run("model_card.py", "--data-card", f"x={tmp_path / 'missing.json'}", "--out", str(out))
     assert bad.returncode != 0 and "missing.json" in bad.stderr
