@@ -24,6 +24,7 @@ from direg3d.export.onnx_export import export_onnx
 from direg3d.export.predictor import OnnxPredictor
 from direg3d.export.quantize import (
     FIRST_STAGE_PREFIX,
+    STEREO_FUSION_PREFIXES,
     QuantizationSettings,
     node_counts,
     quantize_int8,
@@ -33,15 +34,18 @@ from direg3d.train.checkpoint import load_checkpoint
 from direg3d.train.evaluate import evaluate
 
 VARIANTS = {
-    # shipped: backbone stages 2-4 + fusion int8; first stage, heads, stem and shape blend fp32
-    # arithmetic with int8 weights
+    # shipped: backbone stages 2-4 + metadata and fusion FC int8; first stage, stereo branch FC,
+    # heads, stem and shape blend fp32 arithmetic with int8 weights
     "shipped": QuantizationSettings(),
-    "int8_first_stage": QuantizationSettings(fp32_prefixes=()),
+    "int8_stereo_fusion": QuantizationSettings(fp32_prefixes=(FIRST_STAGE_PREFIX,)),
+    "int8_first_stage": QuantizationSettings(fp32_prefixes=STEREO_FUSION_PREFIXES),
     "fp32_first_two_stages": QuantizationSettings(
-        fp32_prefixes=(FIRST_STAGE_PREFIX, "/backbone/stages/stages.1/")
+        fp32_prefixes=(FIRST_STAGE_PREFIX, "/backbone/stages/stages.1/", *STEREO_FUSION_PREFIXES)
     ),
     "shipped_fp32_weights": QuantizationSettings(int8_float_weights=False),
-    "int8_stem_and_first_stage": QuantizationSettings(quantize_stem=True, fp32_prefixes=()),
+    "int8_stem_and_first_stage": QuantizationSettings(
+        quantize_stem=True, fp32_prefixes=STEREO_FUSION_PREFIXES
+    ),
     "all_fc": QuantizationSettings(quantize_heads=True, quantize_stem=True, fp32_prefixes=()),
     "shipped_no_reduce_range": QuantizationSettings(reduce_range=False),
     "shipped_percentile": QuantizationSettings(method="percentile"),

@@ -23,6 +23,7 @@ from direg3d.export.onnx_export import INPUTS, example_inputs, export_onnx, torc
 from direg3d.export.predictor import OnnxPredictor, make_session
 from direg3d.export.quantize import (
     FIRST_STAGE_PREFIX,
+    STEREO_FUSION_PREFIXES,
     QuantizationSettings,
     node_counts,
     quantize_int8,
@@ -42,6 +43,7 @@ class ExportConfig:
     quantize_stem: bool = False
     int8_float_weights: bool = True
     quantize_first_stage: bool = False
+    quantize_stereo_fusion: bool = False
     calibration_count: int = 256
     fixed: bool = False
     with_decoder: bool = False
@@ -124,7 +126,8 @@ def run(cfg: ExportConfig) -> dict:
             quantize_heads=cfg.quantize_heads,
             quantize_stem=cfg.quantize_stem,
             int8_float_weights=cfg.int8_float_weights,
-            fp32_prefixes=() if cfg.quantize_first_stage else (FIRST_STAGE_PREFIX,),
+            fp32_prefixes=(() if cfg.quantize_first_stage else (FIRST_STAGE_PREFIX,))
+            + (() if cfg.quantize_stereo_fusion else STEREO_FUSION_PREFIXES),
         )
         reader = SynthCalibrationReader(
             SynthDataset(cfg.calibration),
@@ -190,6 +193,11 @@ def main(argv: list[str] | None = None) -> None:
         help="quantize the first residual stage too (slower than fp32 on AVX2 without VNNI)",
     )
     p.add_argument(
+        "--int8-stereo-fusion",
+        action="store_true",
+        help="quantize the stereo branch's FC layers too (costs stereo accuracy, no speed)",
+    )
+    p.add_argument(
         "--fp32-float-weights",
         action="store_true",
         help="keep fp32 weights in the float nodes (default: int8 weights, fp32 arithmetic)",
@@ -211,6 +219,7 @@ def main(argv: list[str] | None = None) -> None:
         quantize_stem=a.int8_stem,
         int8_float_weights=not a.fp32_float_weights,
         quantize_first_stage=a.int8_first_stage,
+        quantize_stereo_fusion=a.int8_stereo_fusion,
         calibration_count=a.calibration_count,
         fixed=a.fixed,
         with_decoder=a.with_decoder,

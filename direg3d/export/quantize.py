@@ -35,6 +35,10 @@ STEM_PREFIX = "/backbone/stem/"
 #: the first residual stage (16 channels at 32x32): its int8 convolutions cost more than its
 #: fp32 ones on AVX2 without VNNI (4 crops: 4.16 ms all int8 vs 4.01 ms with it fp32, fp32 3.78)
 FIRST_STAGE_PREFIX = "/backbone/stages/stages.0/"
+#: the stereo branch's FC layers (extrinsics FC and stereo fusion): int8 there cost the stage-8
+#: model +0.51 mm stereo MKPE over fp32 on 1200 test crops, fp32 arithmetic (int8 weights)
+#: +0.16 mm, at the same 4-crop latency (2.95 ms) and a smaller file
+STEREO_FUSION_PREFIXES = ("/stereo_meta/", "/stereo_fusion/")
 WEIGHT_ONLY_OPS = ("Conv", "Gemm", "MatMul")
 WEIGHT_ONLY_MIN_ELEMENTS = 1024
 QUANTIZED_OPS = ("Conv", "Gemm", "MatMul", "Add", "Relu", "GlobalAveragePool", "Flatten", "Concat")
@@ -51,7 +55,8 @@ class QuantizationSettings:
     quantize_heads: bool = False
     quantize_stem: bool = False
     int8_float_weights: bool = True
-    fp32_prefixes: tuple[str, ...] = (FIRST_STAGE_PREFIX,)  # kept float besides stem/heads
+    # kept float besides stem/heads
+    fp32_prefixes: tuple[str, ...] = (FIRST_STAGE_PREFIX, *STEREO_FUSION_PREFIXES)
 
     def selected(self, name: str) -> bool:
         """Whether a node (by its exported name) is quantized under these settings."""
