@@ -9,7 +9,11 @@ pytest.importorskip("torch")
 
 from direg3d.export.onnx_export import INPUTS, example_inputs, read_metadata, torch_reference  # noqa: E402
 from direg3d.export.predictor import make_session  # noqa: E402
-from direg3d.export.quantize import node_counts  # noqa: E402
+from direg3d.export.quantize import (  # noqa: E402
+    FIRST_STAGE_PREFIX,
+    QuantizationSettings,
+    node_counts,
+)
 
 
 @pytest.mark.parametrize("n, p", [(1, 0), (2, 1), (3, 1), (4, 0), (4, 2)])
@@ -182,3 +186,22 @@ def test_int8_weights_only_matches_rounded_weights(rng):
     for a, b in zip(got[:3], ref[:3], strict=True):
         rel = np.linalg.norm(a - b) / np.linalg.norm(b)
         assert rel < 0.01, rel
+
+
+def test_default_split_keeps_stereo_branch_and_first_stage_float():
+    """The shipped split: mono backbone stages 2-4 and mono FC layers int8; the stereo branch's
+    FC layers, the first stage, stem and heads float (the CLI flags bring each back)."""
+    s = QuantizationSettings()
+    quantized = ["/backbone/stages/stages.1/conv1/Conv", "/meta/0/Gemm", "/fusion/0/Gemm"]
+    float_ = [
+        "/stereo_fusion/0/Gemm",
+        "/stereo_meta/0/Gemm",
+        "/backbone/stages/stages.0/conv1/Conv",
+        "/backbone/stem/0/Conv",
+        "/heads/rot/Gemm",
+    ]
+    assert all(s.selected(n) for n in quantized)
+    assert not any(s.selected(n) for n in float_)
+    old = QuantizationSettings(fp32_prefixes=(FIRST_STAGE_PREFIX,))  # --int8-stereo-fusion
+    assert old.selected("/stereo_fusion/0/Gemm") and old.selected("/stereo_meta/0/Gemm")
+    assert not old.selected("/backbone/stages/stages.0/conv1/Conv")
