@@ -210,6 +210,18 @@ def test_bad_detections_skipped(setup):
         assert len(tracker.track(setup["frames"], setup["dets"], 0.2).hands) == 2
 
 
+def test_box_centred_past_the_lens_skips_that_box_only(setup):
+    """A box that reaches into the image but centres past the lens' valid angle has no virtual
+    camera: that detection is skipped, the frame's other hands are still tracked."""
+    rim = Detection("left", "right", (-3000.0, -3000.0, 10.0, 10.0), 0.99)
+    others = [d for d in setup["dets"] if (d.camera, d.side) != ("left", "right")]
+    with make(setup, detection_free=False) as tracker:
+        res = tracker.track(setup["frames"], [rim, *others], 0.0)
+        assert len(res.skipped) == 1 and "valid angle" in res.skipped[0]
+        assert res.skipped[0].startswith("detections[0] (left, right)")
+        assert len(res.hands) == 2  # the right hand is still seen by the right camera
+
+
 def test_detection_free_tracking(setup):
     with make(setup) as tracker:
         tracker.track(setup["frames"], setup["dets"], 0.0)

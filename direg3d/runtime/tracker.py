@@ -8,7 +8,8 @@ Euro filter -> confidence gating -> results.
 
 Bad input: a frame of the wrong dtype, shape or size, or an unknown camera, raises
 ``ValueError`` naming the argument before any state changes. A detection with NaN, a degenerate
-box or a box entirely off the image is skipped (listed in ``result.skipped``); of duplicate
+box, a box entirely off the image or one centred past the lens' valid angle is skipped (listed
+in ``result.skipped``; the frame's other detections are still tracked); of duplicate
 detections of one hand in one camera the higher score is kept. The tracker stays usable after
 any of these.
 """
@@ -213,6 +214,8 @@ class HandTracker:
                 why = "box is degenerate (x1 <= x0 or y1 <= y0)"
             elif box[2] < 0 or box[3] < 0 or box[0] >= cam.width or box[1] >= cam.height:
                 why = "box is entirely off the image"
+            elif not cam.unproject(0.5 * (box[:2] + box[2:]))[1]:
+                why = "box centre lies outside the lens' valid angle (no virtual camera there)"
             elif images[k] is None:
                 why = f"no frame for camera {d.camera!r}"
             elif not math.isfinite(d.score):
@@ -252,6 +255,8 @@ class HandTracker:
         p = pix[inside]
         lo, hi = p.min(0), p.max(0)
         c = 0.5 * (lo + hi)
+        if not cam.unproject(c)[1]:  # no virtual camera for a centre past the valid angle
+            return None
         half = 0.5 * self.options.tracking_padding * (hi - lo).max()
         return np.array([c[0] - half, c[1] - half, c[0] + half, c[1] + half])
 
@@ -282,7 +287,7 @@ class HandTracker:
             views = prepare_views(
                 self.cameras, idx, boxes, mirror, self.options.box_scale, params=self._params
             )
-        except ValueError as exc:  # a box centre outside the lens' valid angle
+        except ValueError as exc:  # _collect skips such boxes; this guards rounding at the edge
             skipped.append(f"frame: {exc}")
             total = (time.perf_counter() - t0) * 1e3
             return HandTrackerResult(

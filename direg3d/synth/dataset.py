@@ -150,11 +150,11 @@ def make_frame(rng: np.random.Generator, model: HandModel, config: SynthConfig) 
             # a jittered box of a hand at the image's rim can centre past the lens' valid
             # angle, where no virtual camera exists: the runtime skips such a box, so the
             # data set has no crop for it (a missed detection; the random stream is unchanged)
-            centre = 0.5 * (box[:2] + box[2:]) if box is not None else None
-            if box is not None and cams[k].unproject(centre[None])[1][0]:
-                det_boxes.append(box)
-                det_cam.append(k)
-                det_hand.append(h)
+            if box is None or not cams[k].unproject(0.5 * (box[:2] + box[2:]))[1]:
+                continue
+            det_boxes.append(box)
+            det_cam.append(k)
+            det_hand.append(h)
     pairs: list[tuple[int, int, np.ndarray]] = []
     if det_boxes:
         boxes = np.array(det_boxes)
