@@ -4,7 +4,7 @@
         --train benchmarks/results/stages/stage2.json \
         --eval benchmarks/results/eval_test.json --ood benchmarks/results/eval_ood.json \
         --export benchmarks/results/export_report.json --ablations benchmarks/results/ablations.json \
-        --data-card train_s1=benchmarks/results/data_cards/train_s1.json \
+        --data-card benchmarks/results/data_cards/train_huge.json \
         --test-card benchmarks/results/data_card_test_s999.json
 
 Stage summaries (``train_summary.json`` of each run) and training-data cards are kept in
@@ -85,17 +85,15 @@ def _data_line(name: str, dc: dict) -> str:
     )
 
 
-def _data_lines(cards: list[str]) -> list[str]:
-    """The training-data section from ``NAME=CARD_JSON`` arguments (or ``CARD_JSON``: NAME is
-    then the folder of a data set's ``card.json``, else the file's stem)."""
+def _data_lines(cards: list[Path]) -> list[str]:
+    """The training-data section, one line per card; a data set is named by the folder of its
+    ``card.json``, or by the stem of a kept card (``data_cards/<name>.json``)."""
     lines = []
-    for arg in cards:
-        name, _, path = arg.rpartition("=")
-        dc = _load(Path(path))
+    for path in cards:
+        dc = _load(path)
         if dc is None:
-            raise SystemExit(f"--data-card: expected a card JSON file, got {path!r}")
-        default = Path(path).parent.name if Path(path).name == "card.json" else Path(path).stem
-        lines.append(_data_line(name or default, dc))
+            raise SystemExit(f"--data-card: expected a card JSON file, got {str(path)!r}")
+        lines.append(_data_line(path.parent.name if path.name == "card.json" else path.stem, dc))
     if not lines:
         return ["- Data: see the training summaries."]
     return [
@@ -125,9 +123,10 @@ def main() -> None:
         p.add_argument(f"--{k.replace('_', '-')}", type=Path, default=None)
     p.add_argument(
         "--data-card",
+        type=Path,
         action="append",
         default=[],
-        help="NAME=CARD_JSON of a training data set the stages read (repeat for several)",
+        help="card JSON of a training data set the stages read (repeat for several)",
     )
     p.add_argument(
         "--variant-eval",

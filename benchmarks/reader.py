@@ -1,6 +1,6 @@
 """What the data set reader costs: opening a set, memory, and reading training batches.
 
-    python benchmarks/reader.py --data /work/data/train_xl --batches 200 \
+    python benchmarks/reader.py --data /work/data/train_s789 --batches 200 \
         --json benchmarks/results/reader.json
 
 Opens the set with ``SynthDataset`` (small arrays into RAM, crop images, meshes and frames

@@ -41,7 +41,6 @@ from direg3d.train.checkpoint import slim_checkpoint
 slim_checkpoint('$CKPT', '$A/direg3d_default.pt', {'note': 'direg3d default model, see MODEL_CARD.md'})
 "
 cp "$RUN/loss_curves.png" docs/images/loss_curves.png
-cp "$RUN/train_summary.json" "$R/train_summary.json"
 
 "$BIN/direg3d-eval" --model "$A/direg3d_default.pt" --data "$TEST" --out "$R/eval_test" | tee "$R/eval_test.log"
 cp "$R/eval_test/eval.json" "$R/eval_test.json"

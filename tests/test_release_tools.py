@@ -87,5 +87,5 @@ def test_model_card_lists_every_kept_stage_and_data_set(tmp_path):
         assert f"- Data `{c.stem}`: " in text
     int8 = json.loads((RESULTS / "eval_test_int8.json").read_text())
     assert f"| stereo, int8 ONNX | {int8['stereo']['mkpe_mm']:.2f} |" in text
-    bad = _run("model_card.py", "--data-card", f"x={tmp_path / 'missing.json'}", "--out", str(out))
+    bad = _run("model_card.py", "--data-card", str(tmp_path / "missing.json"), "--out", str(out))
     assert bad.returncode != 0 and "missing.json" in bad.stderr
