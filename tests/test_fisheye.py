@@ -108,6 +108,18 @@ def test_validity_mask():
     assert np.isnan(rays[0]).all()
 
 
+@pytest.mark.parametrize(
+    "k", [(0.0, 0.0, 0.0, 0.0), (-0.3, 0.0, 0.0, 0.0), (0.05, -0.01, 0.0, 0.0)]
+)
+def test_in_lens_agrees_with_unproject(rng, k):
+    cam = FisheyeCamera(200, 210, 320, 240, k, 640, 480)
+    pix = rng.uniform(-1500, 2000, (4000, 2))
+    in_lens = cam.in_lens(pix)
+    assert in_lens.any() and not in_lens.all()
+    np.testing.assert_array_equal(in_lens, cam.unproject(pix)[1])
+    assert cam.in_lens(np.array([cam.cx, cam.cy])) and cam.in_lens(pix).shape == (4000,)
+
+
 def test_monotonic_limit_caps_valid_angle():
     k = (-0.3, 0.0, 0.0, 0.0)  # slope 1 - 0.9 theta^2 falls to 0.1 at 1 rad
     assert monotonic_theta_limit(k) == pytest.approx(1.0, abs=1e-3)

@@ -309,6 +309,14 @@ class FisheyeCamera:
         u, v = pixels[..., 0], pixels[..., 1]
         return (u >= -0.5) & (u < self.width - 0.5) & (v >= -0.5) & (v < self.height - 0.5)
 
+    def in_lens(self, pixels: np.ndarray) -> np.ndarray:
+        """Whether pixels (..., 2) lie within :attr:`valid_theta` of the optical axis, where
+        :meth:`unproject` has a ray (the same test, without solving for the angle); shape (...)."""
+        pixels = np.asarray(pixels, dtype=np.float64)
+        a = (pixels[..., 0] - self.cx) / self.fx
+        b = (pixels[..., 1] - self.cy) / self.fy
+        return np.sqrt(a * a + b * b) <= self._table[0][-1]  # theta_d(valid_theta)
+
     def with_intrinsics(
         self, fx: float, fy: float, cx: float, cy: float, width: int, height: int
     ) -> FisheyeCamera:

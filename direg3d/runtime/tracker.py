@@ -214,7 +214,7 @@ class HandTracker:
                 why = "box is degenerate (x1 <= x0 or y1 <= y0)"
             elif box[2] < 0 or box[3] < 0 or box[0] >= cam.width or box[1] >= cam.height:
                 why = "box is entirely off the image"
-            elif not cam.unproject(0.5 * (box[:2] + box[2:]))[1]:
+            elif not cam.in_lens(0.5 * (box[:2] + box[2:])):
                 why = "box centre lies outside the lens' valid angle (no virtual camera there)"
             elif images[k] is None:
                 why = f"no frame for camera {d.camera!r}"
@@ -255,7 +255,7 @@ class HandTracker:
         p = pix[inside]
         lo, hi = p.min(0), p.max(0)
         c = 0.5 * (lo + hi)
-        if not cam.unproject(c)[1]:  # no virtual camera for a centre past the valid angle
+        if not cam.in_lens(c):  # no virtual camera for a centre past the valid angle
             return None
         half = 0.5 * self.options.tracking_padding * (hi - lo).max()
         return np.array([c[0] - half, c[1] - half, c[0] + half, c[1] + half])

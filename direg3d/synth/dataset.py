@@ -150,7 +150,7 @@ def make_frame(rng: np.random.Generator, model: HandModel, config: SynthConfig) 
             # a jittered box of a hand at the image's rim can centre past the lens' valid
             # angle, where no virtual camera exists: the runtime skips such a box, so the
             # data set has no crop for it (a missed detection; the random stream is unchanged)
-            if box is None or not cams[k].unproject(0.5 * (box[:2] + box[2:]))[1]:
+            if box is None or not cams[k].in_lens(0.5 * (box[:2] + box[2:])):
                 continue
             det_boxes.append(box)
             det_cam.append(k)
