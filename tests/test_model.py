@@ -219,13 +219,54 @@ def test_grown_network_computes_what_the_trained_one_did():
         assert (dst(x, meta, pairs, stereo)[0]["keypoints"] - a[0]["keypoints"]).abs().max() > 1e-4
 
 
+def test_wider_grown_network_computes_what_the_trained_one_did_and_trains():
+    import dataclasses
+
+    from direg3d.model.transfer import grow_network
+
+    torch.manual_seed(4)
+    cfg = NetworkConfig(backbone="resnet6_w8", fused=64, latent=16)
+    src = Direg3dNet(HandModel.default(), cfg).eval()
+    with torch.no_grad():
+        for p in src.parameters():
+            p.add_(0.05 * torch.randn_like(p))
+        for m in src.modules():  # trained-looking batch-norm statistics too
+            if isinstance(m, torch.nn.BatchNorm2d):
+                m.running_mean.normal_(0, 0.1)
+                m.running_var.uniform_(0.5, 2.0)
+    # 8-16-16-32 -> 16-32-64-128 channels, and the averaged map -> flattened 4x4 cells
+    dst = Direg3dNet(HandModel.default(), dataclasses.replace(cfg, backbone="resnet10_w16_s4"))
+    grow_network(src, dst)
+    x = torch.rand(4, 1, 128, 128)
+    meta, stereo = torch.randn(4, 28), torch.randn(2, 12)
+    pairs = torch.tensor([[0, 1], [2, 3]])
+    for train_mode in (False, True):  # per-channel batch statistics: equal in training too
+        src.train(train_mode), dst.train(train_mode)
+        with torch.no_grad():
+            a, b = src(x, meta, pairs, stereo), dst(x, meta, pairs, stereo)
+        for key in ("keypoints", "keypoints_param", "vertices", "logvar"):
+            torch.testing.assert_close(a[0][key], b[0][key], atol=2e-5, rtol=0)
+            torch.testing.assert_close(a[1][key], b[1][key], atol=2e-5, rtol=0)
+    # the new channels are live (not all zero) and silent only through zero weights, which the
+    # first backward pass already moves
+    conv = dst.backbone.stages[3][0].conv2.weight
+    assert conv[32:].abs().sum() > 0 and conv[:32, 32:].abs().sum() == 0
+    dst.train()
+    dst(x, meta, pairs, stereo)[0]["keypoints"].square().sum().backward()
+    assert conv.grad[:32, 32:].abs().sum() > 0
+    assert dst.fusion[0].weight.grad[:, 32 * 16 : 128 * 16].abs().sum() > 0
+
+
 def test_grow_refuses_networks_that_do_not_fit():
     from direg3d.model.transfer import grow_network
 
     small = Direg3dNet(HandModel.default(), NetworkConfig(backbone="resnet6_w8", fused=64))
-    other = Direg3dNet(HandModel.default(), NetworkConfig(backbone="resnet10_w16_s4", fused=64))
+    wide = Direg3dNet(HandModel.default(), NetworkConfig(backbone="resnet10_w16", fused=64))
+    with pytest.raises(ValueError, match="at least the trained one's channels"):
+        grow_network(wide, small)  # narrowing is not a growth
+    other = Direg3dNet(HandModel.default(), NetworkConfig(backbone="resnet6_w8", fused=32))
     with pytest.raises(ValueError, match="source shape"):
-        grow_network(small, other)
+        grow_network(small, other)  # the heads differ
     grown = Direg3dNet(HandModel.default(), NetworkConfig(backbone="resnet6_w8_s4", fused=64))
     with pytest.raises(ValueError, match="src: expected a backbone with grid 1 or 1"):
         grow_network(grown, small)

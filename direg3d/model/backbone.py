@@ -107,6 +107,13 @@ def resnet10_w24() -> ResNet:
     return ResNet((24, 48, 96, 192), (1, 1, 1, 1), stem=12)
 
 
+@register("resnet10_w24_s4")
+def resnet10_w24_s4() -> ResNet:
+    """resnet10_w24 with the last 4x4 map flattened (3072-D feature); a trained
+    ``resnet10_w16_s4`` grows into it (``direg3d.model.transfer``)."""
+    return ResNet((24, 48, 96, 192), (1, 1, 1, 1), stem=12, grid=4)
+
+
 @register("resnet10_w32")
 def resnet10_w32() -> ResNet:
     return ResNet((32, 64, 128, 256), (1, 1, 1, 1), stem=16)
