@@ -7,7 +7,11 @@ Per head (mono: every crop; stereo: every pair, in view a), mean keypoint errors
 removing more and more of the global pose: none (MKPE), the wrist (root-relative), the centroid,
 the centroid and the best scale, the centroid and the best rotation, all three (PA-MPJPE); the
 angle of that best rotation; predicted / true hand size; the wrist's error along the axes of
-the (first) camera. For pairs, also fusions of the two mono predictions done in geometry rather
+the (first) camera; and the distance part, in that camera's frame: the error left after the best
+scale about the camera centre (which moves every keypoint along its own ray, so it is the error
+of a model with this one's rays and the true distance), the spread of log(predicted / true
+centroid distance), that spread once the mono scale ambiguity (log true / mean hand size) is
+taken out, and the mean angle between predicted and true rays. For pairs, also fusions of the two mono predictions done in geometry rather
 than by the stereo head: their mean in the rig frame, their triangulation (midpoint of the two
 cameras' rays through each predicted keypoint), and the stereo head's wrist with its
 root-relative pose averaged with the two mono ones.
@@ -22,6 +26,7 @@ from pathlib import Path
 import numpy as np
 
 from direg3d.geometry.stereo import triangulate_midpoints
+from direg3d.handmodel import HandModel
 from direg3d.handmodel.skeleton import hand_size
 from direg3d.synth.dataset import SynthDataset
 from direg3d.train.evaluate import (
@@ -56,6 +61,38 @@ def breakdown(pred: np.ndarray, gt: np.ndarray, t_rig_cam: np.ndarray) -> dict:
         "rotation_error_deg": {"mean": float(rot.mean()), "median": float(np.median(rot))},
         "size_ratio": {"mean": float(ratio.mean()), "sd": float(ratio.std())},
         "wrist_error_camera_axes_mm": (1000 * np.abs(wrist_cam).mean(0)).round(2).tolist(),
+        "distance": distance_parts(pred, gt, t_rig_cam),
+    }
+
+
+def distance_parts(pred: np.ndarray, gt: np.ndarray, t_rig_cam: np.ndarray) -> dict:
+    """How far off the hand's distance from the camera is, and what the rest would be.
+
+    Parameters
+    ----------
+    pred, gt : np.ndarray
+        (N, 21, 3) keypoints, rig frame, metres.
+    t_rig_cam : np.ndarray
+        (N, 4, 4) the camera each distance is measured from (camera -> rig).
+    """
+
+    def to_cam(p: np.ndarray) -> np.ndarray:
+        return np.einsum("nki,nij->nkj", p - t_rig_cam[:, None, :3, 3], t_rig_cam[:, :3, :3])
+
+    pc, gc = to_cam(pred), to_cam(gt)
+    k = (pc * gc).sum((1, 2)) / (pc * pc).sum((1, 2))  # least-squares scale along the rays
+    log_d = np.log(np.linalg.norm(pc.mean(1), axis=1) / np.linalg.norm(gc.mean(1), axis=1))
+    log_s = np.log(hand_size(gc) / HandModel.default().mean_hand_size())
+    up = pc / np.linalg.norm(pc, axis=-1, keepdims=True)
+    ug = gc / np.linalg.norm(gc, axis=-1, keepdims=True)
+    ray = np.degrees(np.arccos(np.clip((up * ug).sum(-1), -1.0, 1.0)))
+    return {
+        "mkpe_true_distance_mm": float(errors_mm(pc * k[:, None, None], gc).mean()),
+        "log_distance_ratio": {"mean": float(log_d.mean()), "sd": float(log_d.std())},
+        "log_distance_ratio_sd_without_hand_size": float((log_d + log_s).std()),
+        "corr_log_distance_ratio_true_size": float(np.corrcoef(log_d, log_s)[0, 1]),
+        "ray_error_deg": {"mean": float(ray.mean()), "median": float(np.median(ray))},
+        "mean_distance_m": float(np.linalg.norm(gc.mean(1), axis=1).mean()),
     }
 
 

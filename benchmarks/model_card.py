@@ -285,6 +285,19 @@ def main() -> None:
             lines.append(
                 f"| {name} | {r['mkpe_mm']:.2f} | {r['wrist_relative_mm']:.2f} | {r['centroid_relative_mm']:.2f} | {r['centroid_scale_mm']:.2f} | {r['centroid_rotation_mm']:.2f} | {r['pa_mpjpe_mm']:.2f} | {r['rotation_error_deg']['mean']:.1f} | {r['size_ratio']['mean']:.3f} / {r['size_ratio']['sd']:.3f} |"
             )
+        if all("distance" in r for _, r in rows):
+            lines += [
+                "",
+                "The distance from the camera, in the (first) camera's frame: the error left with this model's rays and the true distance (the best scale about the camera centre), the spread of log(predicted / true distance), that spread without the mono scale ambiguity (log true / mean hand size added back; what an exact hand size would leave), its correlation with log true size, and the mean angle between predicted and true rays.",
+                "",
+                "| head | MKPE | MKPE at true distance | log distance ratio SD | SD without hand size | corr. with true size | ray error deg (mean) |",
+                "| --- | --- | --- | --- | --- | --- | --- |",
+            ]
+            for name, r in rows:
+                d = r["distance"]
+                lines.append(
+                    f"| {name} | {r['mkpe_mm']:.2f} | {d['mkpe_true_distance_mm']:.2f} | {d['log_distance_ratio']['sd']:.3f} | {d['log_distance_ratio_sd_without_hand_size']:.3f} | {d['corr_log_distance_ratio_true_size']:.2f} | {d['ray_error_deg']['mean']:.2f} |"
+                )
     bb = _load(a.backbones)
     trained = {}
     for item in a.variant_eval:

@@ -8,6 +8,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -89,3 +90,27 @@ def test_model_card_lists_every_kept_stage_and_data_set(tmp_path):
     assert f"| stereo, int8 ONNX | {int8['stereo']['mkpe_mm']:.2f} |" in text
     bad = _run("model_card.py", "--data-card", str(tmp_path / "missing.json"), "--out", str(out))
     assert bad.returncode != 0 and "missing.json" in bad.stderr
+
+
+def test_error_breakdown_distance_parts_separate_distance_from_rays():
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location(
+        "error_breakdown", ROOT / "benchmarks" / "error_breakdown.py"
+    )
+    eb = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(eb)
+    rng = np.random.default_rng(0)
+    t = np.tile(np.eye(4), (50, 1, 1))
+    t[:, :3, 3] = rng.normal(0, 0.05, (50, 3))  # camera centres in the rig
+    gt = t[:, None, :3, 3] + rng.normal([0, 0, 0.5], [0.04, 0.04, 0.02], (50, 21, 3))
+    # every keypoint 10 % farther along its own ray: right rays, wrong distance
+    far = t[:, None, :3, 3] + 1.1 * (gt - t[:, None, :3, 3])
+    d = eb.distance_parts(far, gt, t)
+    assert d["mkpe_true_distance_mm"] < 1e-6 and d["ray_error_deg"]["mean"] < 1e-4
+    assert abs(d["log_distance_ratio"]["mean"] - np.log(1.1)) < 1e-9
+    assert d["log_distance_ratio"]["sd"] < 1e-9
+    # moved sideways: the rays are wrong, and no distance fixes that
+    side = gt + np.array([0.02, 0.0, 0.0])
+    s = eb.distance_parts(side, gt, t)
+    assert s["ray_error_deg"]["mean"] > 1.0 and s["mkpe_true_distance_mm"] > 10.0
