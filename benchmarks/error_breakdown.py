@@ -11,8 +11,8 @@ the (first) camera; and the distance part, in that camera's frame: the error lef
 scale about the camera centre (which moves every keypoint along its own ray, so it is the error
 of a model with this one's rays and the true distance), the spread of log(predicted / true
 centroid distance), that spread once the mono scale ambiguity (log true / mean hand size) is
-taken out, and the mean angle between predicted and true rays. For pairs, also fusions of the two mono predictions done in geometry rather
-than by the stereo head: their mean in the rig frame, their triangulation (midpoint of the two
+taken out, and the mean angle between predicted and true rays. For pairs, also fusions of the
+two mono predictions done in geometry rather than by the stereo head: their mean in the rig frame, their triangulation (midpoint of the two
 cameras' rays through each predicted keypoint), and the stereo head's wrist with its
 root-relative pose averaged with the two mono ones.
 """
@@ -33,6 +33,7 @@ from direg3d.train.evaluate import (
     crop_t_rig_cam,
     load_predictor,
     prediction_to_rig,
+    rig_to_crop_camera,
     rows_of,
     run_predictor,
     truth_rig,
@@ -40,8 +41,9 @@ from direg3d.train.evaluate import (
 from direg3d.train.metrics import errors_mm, procrustes_align, rotation_error_deg, summarise
 
 
-def breakdown(pred: np.ndarray, gt: np.ndarray, t_rig_cam: np.ndarray) -> dict:
-    """Error parts of predictions (N, 21, 3) vs truth, rig frame, metres -> mm figures."""
+def breakdown(pred: np.ndarray, gt: np.ndarray, t_rig_cam: np.ndarray, mean_size: float) -> dict:
+    """Error parts of predictions (N, 21, 3) vs truth, rig frame, metres -> mm figures;
+    ``mean_size`` (m) is the hand model's mean hand size (:func:`distance_parts`)."""
 
     def mean_mm(p: np.ndarray) -> float:
         return float(errors_mm(p, gt).mean())
@@ -61,11 +63,13 @@ def breakdown(pred: np.ndarray, gt: np.ndarray, t_rig_cam: np.ndarray) -> dict:
         "rotation_error_deg": {"mean": float(rot.mean()), "median": float(np.median(rot))},
         "size_ratio": {"mean": float(ratio.mean()), "sd": float(ratio.std())},
         "wrist_error_camera_axes_mm": (1000 * np.abs(wrist_cam).mean(0)).round(2).tolist(),
-        "distance": distance_parts(pred, gt, t_rig_cam),
+        "distance": distance_parts(pred, gt, t_rig_cam, mean_size),
     }
 
 
-def distance_parts(pred: np.ndarray, gt: np.ndarray, t_rig_cam: np.ndarray) -> dict:
+def distance_parts(
+    pred: np.ndarray, gt: np.ndarray, t_rig_cam: np.ndarray, mean_size: float
+) -> dict:
     """How far off the hand's distance from the camera is, and what the rest would be.
 
     Parameters
@@ -74,15 +78,13 @@ def distance_parts(pred: np.ndarray, gt: np.ndarray, t_rig_cam: np.ndarray) -> d
         (N, 21, 3) keypoints, rig frame, metres.
     t_rig_cam : np.ndarray
         (N, 4, 4) the camera each distance is measured from (camera -> rig).
+    mean_size : float
+        The hand model's mean hand size, metres (the size a mono crop's scale is read against).
     """
-
-    def to_cam(p: np.ndarray) -> np.ndarray:
-        return np.einsum("nki,nij->nkj", p - t_rig_cam[:, None, :3, 3], t_rig_cam[:, :3, :3])
-
-    pc, gc = to_cam(pred), to_cam(gt)
+    pc, gc = rig_to_crop_camera(pred, t_rig_cam), rig_to_crop_camera(gt, t_rig_cam)
     k = (pc * gc).sum((1, 2)) / (pc * pc).sum((1, 2))  # least-squares scale along the rays
     log_d = np.log(np.linalg.norm(pc.mean(1), axis=1) / np.linalg.norm(gc.mean(1), axis=1))
-    log_s = np.log(hand_size(gc) / HandModel.default().mean_hand_size())
+    log_s = np.log(hand_size(gc) / mean_size)
     up = pc / np.linalg.norm(pc, axis=-1, keepdims=True)
     ug = gc / np.linalg.norm(gc, axis=-1, keepdims=True)
     ray = np.degrees(np.arccos(np.clip((up * ug).sum(-1), -1.0, 1.0)))
@@ -105,10 +107,11 @@ def main() -> None:
     data = SynthDataset(a.data)
     crops, kv, rows, pkv = run_predictor(load_predictor(a.model), data)
     mono = prediction_to_rig(data, crops, kv)
+    mean_size = HandModel.default().mean_hand_size()  # loaded once, for every head
     report = {
         "model": str(a.model),
         "data": str(a.data),
-        "mono": breakdown(mono, truth_rig(data, crops), crop_t_rig_cam(data, crops)),
+        "mono": breakdown(mono, truth_rig(data, crops), crop_t_rig_cam(data, crops), mean_size),
     }
     if len(rows):
         pc = np.asarray(data["pair_crops"])[rows]
@@ -123,7 +126,7 @@ def main() -> None:
             "triangulated_mono_views": triangulate_midpoints(ta[:, :3, 3], ma, tb[:, :3, 3], mb),
             "stereo_wrist_mean_relative_pose": stereo[:, :1] + rel_mean,
         }
-        report["stereo"] = {name: breakdown(f, gt, ta) for name, f in fusions.items()}
+        report["stereo"] = {name: breakdown(f, gt, ta, mean_size) for name, f in fusions.items()}
     text = json.dumps(report, indent=1)
     print(text)
     if a.json:

@@ -106,11 +106,11 @@ def test_error_breakdown_distance_parts_separate_distance_from_rays():
     gt = t[:, None, :3, 3] + rng.normal([0, 0, 0.5], [0.04, 0.04, 0.02], (50, 21, 3))
     # every keypoint 10 % farther along its own ray: right rays, wrong distance
     far = t[:, None, :3, 3] + 1.1 * (gt - t[:, None, :3, 3])
-    d = eb.distance_parts(far, gt, t)
+    d = eb.distance_parts(far, gt, t, 0.18)
     assert d["mkpe_true_distance_mm"] < 1e-6 and d["ray_error_deg"]["mean"] < 1e-4
     assert abs(d["log_distance_ratio"]["mean"] - np.log(1.1)) < 1e-9
     assert d["log_distance_ratio"]["sd"] < 1e-9
     # moved sideways: the rays are wrong, and no distance fixes that
     side = gt + np.array([0.02, 0.0, 0.0])
-    s = eb.distance_parts(side, gt, t)
+    s = eb.distance_parts(side, gt, t, 0.18)
     assert s["ray_error_deg"]["mean"] > 1.0 and s["mkpe_true_distance_mm"] > 10.0

@@ -55,7 +55,7 @@ def _grow_fusion(old: torch.Tensor, src: Direg3dNet, dst: Direg3dNet) -> torch.T
     if gs != gd:  # grid 1 -> g: spread each averaged column over the cells
         image = image.repeat_interleave(cells, dim=1) / cells
     # channel-major layout: the trained channels' columns come first, new channels' are zero
-    new_image = torch.zeros(old.shape[0], c_dst * cells, dtype=old.dtype)
+    new_image = old.new_zeros(old.shape[0], c_dst * cells)
     new_image[:, : c_src * cells] = image
     return torch.cat([new_image, meta], 1)
 

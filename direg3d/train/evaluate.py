@@ -117,6 +117,11 @@ def crop_t_rig_cam(data: SynthDataset, crops: np.ndarray) -> np.ndarray:
     return np.asarray(data["frame_T_rig_cam"])[f, k]
 
 
+def rig_to_crop_camera(points: np.ndarray, t_rig_cam: np.ndarray) -> np.ndarray:
+    """Points (N, K, 3) in the rig frame -> each row's camera frame, given T_rig_cam (N, 4, 4)."""
+    return np.einsum("nki,nij->nkj", points - t_rig_cam[:, None, :3, 3], t_rig_cam[:, :3, :3])
+
+
 def prediction_to_rig(data: SynthDataset, crops: np.ndarray, kv: np.ndarray) -> np.ndarray:
     """Keypoints (N, 21, 3) in the crops' virtual camera frames -> rig frame, metres."""
     left = np.asarray(data["crop_side"])[crops] == 1
@@ -143,7 +148,7 @@ def _report(data: SynthDataset, crops: np.ndarray, kv: np.ndarray, with_floor: b
         pc = np.einsum("nkj,nji->nki", kv, rot)
         pc = np.where(left[:, None, None], pc @ MIRROR_CAMERA, pc)
         t = crop_t_rig_cam(data, crops)
-        gc = np.einsum("nki,nij->nkj", gt - t[:, None, :3, 3], t[:, :3, :3])
+        gc = rig_to_crop_camera(gt, t)
         from direg3d.handmodel import HandModel
 
         mean_size = HandModel.default().mean_hand_size()
