@@ -93,6 +93,44 @@ def test_bad_labels_flag_exits_with_message(capsys):
     assert "--labels" in capsys.readouterr().err
 
 
+def test_schedule_flag_errors_name_the_flag(capsys):
+    with pytest.raises(SystemExit):
+        main(["--schedule", "epochs"])
+    assert "--schedule: expected 'steps' or 'time', got 'epochs'" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        main(["--schedule", "time"])  # no --max-minutes: nothing to spread the schedule over
+    assert "--max-minutes: expected > 0 with schedule 'time', got 0.0" in capsys.readouterr().err
+
+
+def test_time_schedule_follows_the_wall_clock():
+    from direg3d.train.loop import TrainConfig, _lr
+
+    cfg = TrainConfig(lr=1e-3, warmup=10, steps=1_000_000, schedule="time", max_minutes=2.0)
+    assert _lr(0, cfg, 0.0) == pytest.approx(1e-4)  # warm-up by steps
+    # after it, the cosine follows the elapsed share of the budget, whatever the step
+    assert _lr(50, cfg, 0.0) == pytest.approx(1e-3)
+    assert _lr(50, cfg, 60.0) == pytest.approx(0.5e-3) == _lr(5000, cfg, 60.0)
+    assert _lr(50, cfg, 120.0) == pytest.approx(0.0, abs=1e-12)
+    assert _lr(50, cfg, 500.0) == pytest.approx(0.0, abs=1e-12)  # clipped past the budget
+    by_steps = TrainConfig(lr=1e-3, warmup=10, steps=110)
+    assert _lr(60, by_steps, 1e9) == pytest.approx(0.5e-3)  # the clock is ignored
+
+
+def test_time_boxed_run_stops_on_its_budget_and_anneals(data_run, tmp_path):
+    out = tmp_path / "timed"
+    main(
+        ["--data", str(data_run / "data"), "--out", str(out), "--steps", "100000"]
+        + ["--schedule", "time", "--max-minutes", "0.05", "--val-every", "100000", *TINY]
+    )
+    rows = [r for r in csv.DictReader((out / "log.csv").open()) if r["loss"]]
+    summary = json.loads((out / "train_summary.json").read_text())
+    assert 1 < summary["steps"] < 100000 and (out / "last.pt").is_file()
+    lrs = [float(r["lr"]) for r in rows]
+    peak = max(lrs)
+    assert lrs[-1] < 0.5 * peak  # the last logged steps are far down the cosine
+    assert all(b <= a + 1e-12 for a, b in zip(lrs[2:], lrs[3:], strict=False))  # after warm-up
+
+
 def test_eval_of_the_first_frames_of_a_data_set(data_run, tmp_path):
     import numpy as np
 
