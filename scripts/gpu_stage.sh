@@ -3,7 +3,8 @@
 # that fits its 10-minute limit: fresh synthetic data made on that machine's cores, training from
 # the shipped default model with the learning-rate schedule spread over a wall-time budget
 # (`--schedule time`), then direg3d-eval on a test set of the usual seed. Everything to keep comes
-# back under $OUT (at most 8 files): the slim checkpoint, its eval, the training log and summary.
+# back under $OUT (8 files, the most that come back): the slim checkpoint, its eval and PCK curve,
+# the training log, summary and loss curves, the training data's card and this script's log.
 #
 #   run: PYTHONUNBUFFERED=1 scripts/gpu_stage.sh          (device tool, timeout_s 600)
 #   here (CPU smoke, a few minutes): OUT=/tmp/gpu_out FRAMES=60 TEST_FRAMES=40 TRAIN_MINUTES=0.5 \
@@ -54,5 +55,6 @@ slim_checkpoint('$WORK/run/last.pt', '$OUT/gpu_stage.pt', {'note': 'scripts/gpu_
     date -u
 } 2>&1 | tr '\r' '\n' | tee "$log"
 cp "$WORK/run/train_summary.json" "$WORK/run/log.csv" "$WORK/run/loss_curves.png" "$OUT/"
+cp "$WORK/train/card.json" "$OUT/gpu_stage_data_card.json"
 cp "$WORK/eval/eval.json" "$OUT/gpu_stage_eval.json"
 cp "$WORK/eval/pck.png" "$OUT/gpu_stage_pck.png"
