@@ -66,20 +66,20 @@ class TorchPredictor:
 
     @torch.no_grad()
     def __call__(self, crops, meta_raw, pairs, stereo_raw):
-        meta = torch.as_tensor(self.norm.meta(meta_raw), dtype=torch.float32)
+        dev = next(self.net.parameters()).device  # inputs go where the network is (a GPU too)
+        meta = torch.as_tensor(self.norm.meta(meta_raw), dtype=torch.float32, device=dev)
         if self.zero:
             meta = torch.zeros_like(meta)
         stereo = (
-            torch.as_tensor(self.norm.stereo(stereo_raw), dtype=torch.float32)
+            torch.as_tensor(self.norm.stereo(stereo_raw), dtype=torch.float32, device=dev)
             if len(pairs)
-            else torch.zeros(0, 12)
+            else torch.zeros(0, 12, device=dev)
         )
-        x = torch.as_tensor(np.asarray(crops)).float() / 255.0
-        mono, pair = self.net(
-            x, meta, torch.as_tensor(pairs, dtype=torch.long).reshape(-1, 2), stereo
-        )
-        pk = pair["keypoints"].numpy() if pair is not None else np.zeros((0, 21, 3))
-        return mono["keypoints"].numpy(), pk
+        x = torch.as_tensor(np.asarray(crops), device=dev).float() / 255.0
+        pairs_t = torch.as_tensor(pairs, dtype=torch.long, device=dev).reshape(-1, 2)
+        mono, pair = self.net(x, meta, pairs_t, stereo)
+        pk = pair["keypoints"].cpu().numpy() if pair is not None else np.zeros((0, 21, 3))
+        return mono["keypoints"].cpu().numpy(), pk
 
 
 def slim_checkpoint(src: Path, dst: Path, note: dict | None = None) -> Path:
