@@ -13,7 +13,9 @@
 # The test set here is the release's (seed 999, 250 frames per shard), TEST_FRAMES long; its crops
 # are the same as those of the committed test figures only when TEST_FRAMES is 1500. The image of
 # that machine holds torch, OpenCV, onnxruntime, tqdm and tensorboard, so nothing is installed:
-# the package runs from this checkout (PYTHONPATH). Knobs, with their defaults:
+# the package runs from this checkout (PYTHONPATH). Not yet run on a GPU (no session so far was
+# lent one): BATCH and LR below are a guess (4x the CPU stages' batch, sqrt-scaled rate); the log's
+# steps/s and the loss curves say whether to change them. Knobs, with their defaults:
 set -euo pipefail
 : "${OUT:?the folder whose files come back (set by the device tool)}"
 FRAMES=${FRAMES:-60000}           # fresh training frames (about 30 frames/s per worker)
