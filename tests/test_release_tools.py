@@ -114,3 +114,21 @@ def test_error_breakdown_distance_parts_separate_distance_from_rays():
     side = gt + np.array([0.02, 0.0, 0.0])
     s = eb.distance_parts(side, gt, t, 0.18)
     assert s["ray_error_deg"]["mean"] > 1.0 and s["mkpe_true_distance_mm"] > 10.0
+
+
+def test_val_compare_scores_the_held_out_frames_and_ships_only_a_better_candidate(
+    small_export, tmp_path
+):
+    out = tmp_path / "compare.json"
+    ck = str(small_export["checkpoint"])
+    r = _run(
+        "val_compare.py", "--data", str(small_export["data"].root), "--val-fraction", "0.3",
+        "--model", f"previous={ck}", "--model", f"candidate={ck}", "--json", str(out),
+    )  # fmt: skip
+    assert r.returncode == 3, r.stderr  # the same model is not better than itself
+    report = json.loads(out.read_text())
+    assert report["val_crops"] > 0 and report["ship"] is False
+    assert report["previous"]["mono"] == report["candidate"]["mono"]
+    assert report["previous"]["mono"]["mkpe_mm"] > 0
+    bad = _run("val_compare.py", "--data", "x", "--model", "only-a-path.pt")
+    assert bad.returncode == 2 and "NAME=PATH" in bad.stderr

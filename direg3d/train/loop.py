@@ -74,8 +74,11 @@ _VAL_COLUMNS = {
 }
 
 
-def _split(data: SynthDataset, fraction: float, seed: int) -> tuple[np.ndarray, np.ndarray]:
-    """Validation = whole frames (so pairs stay together), a fixed random share."""
+def split_validation(
+    data: SynthDataset, fraction: float, seed: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """(training, validation) crop indices, int64: validation is whole frames (so pairs stay
+    together), a fixed random share ``fraction`` drawn from ``seed`` (``TrainConfig.seed``)."""
     frames = np.asarray(data["crop_frame"])
     n_f = int(frames.max()) + 1 if len(frames) else 0
     rng = np.random.default_rng([seed, 99])
@@ -141,7 +144,7 @@ def train(cfg: TrainConfig) -> dict:
     if data_path is None:
         raise ValueError("data: give --data DIR (a direg3d-synth data set) or --synth-frames N")
     data = SynthDataset(data_path)
-    train_idx, val_idx = _split(data, cfg.val_fraction, cfg.seed)
+    train_idx, val_idx = split_validation(data, cfg.val_fraction, cfg.seed)
     model = HandModel.default()
     start_step = 0
     wall_before = 0.0  # training wall time before a resume, seconds
