@@ -11,10 +11,12 @@ the (first) camera; and the distance part, in that camera's frame: the error lef
 scale about the camera centre (which moves every keypoint along its own ray, so it is the error
 of a model with this one's rays and the true distance), the spread of log(predicted / true
 centroid distance), that spread once the mono scale ambiguity (log true / mean hand size) is
-taken out, and the mean angle between predicted and true rays. For pairs, also fusions of the
-two mono predictions done in geometry rather than by the stereo head: their mean in the rig frame, their triangulation (midpoint of the two
-cameras' rays through each predicted keypoint), and the stereo head's wrist with its
-root-relative pose averaged with the two mono ones.
+taken out, and the mean angle between predicted and true rays; for mono, that last spread and
+its mean in eight equal-count bins of the crop scale (box side / 128) and of the true distance.
+For pairs, also fusions of the two mono predictions done in geometry rather than by the stereo
+head: their mean in the rig frame, their triangulation (midpoint of the two cameras' rays
+through each predicted keypoint), and the stereo head's wrist with its root-relative pose
+averaged with the two mono ones.
 """
 
 from __future__ import annotations
@@ -25,6 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
+from direg3d.geometry.metadata import SLICE_SCALE
 from direg3d.geometry.stereo import triangulate_midpoints
 from direg3d.handmodel import HandModel
 from direg3d.handmodel.skeleton import hand_size
@@ -98,6 +101,42 @@ def distance_parts(
     }
 
 
+def distance_bins(
+    pred: np.ndarray,
+    gt: np.ndarray,
+    t_rig_cam: np.ndarray,
+    mean_size: float,
+    by: np.ndarray,
+    bins: int = 8,
+) -> list[dict]:
+    """The distance error without the hand-size part (log predicted / true distance + log true /
+    mean size), in equal-count bins of ``by`` (N,): its mean (a bias a parameterisation or a
+    correction could remove) and SD (noise it could not) per bin.
+
+    Parameters are those of :func:`distance_parts`, plus ``by`` (N,), float, the quantity to bin
+    by (the crop scale, the true distance). Returns one dict per bin: ``low``, ``high``,
+    ``count``, ``mean``, ``sd``.
+    """
+    pc, gc = rig_to_crop_camera(pred, t_rig_cam), rig_to_crop_camera(gt, t_rig_cam)
+    log_d = np.log(np.linalg.norm(pc.mean(1), axis=1) / np.linalg.norm(gc.mean(1), axis=1))
+    e = log_d + np.log(hand_size(gc) / mean_size)
+    edges = np.quantile(by, np.linspace(0, 1, bins + 1))
+    which = np.clip(np.searchsorted(edges, by, side="right") - 1, 0, bins - 1)
+    out = []
+    for b in range(bins):
+        m = which == b
+        out.append(
+            {
+                "low": float(edges[b]),
+                "high": float(edges[b + 1]),
+                "count": int(m.sum()),
+                "mean": float(e[m].mean()) if m.any() else float("nan"),
+                "sd": float(e[m].std()) if m.any() else float("nan"),
+            }
+        )
+    return out
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--model", type=Path, required=True, help="checkpoint .pt or .onnx")
@@ -108,11 +147,20 @@ def main() -> None:
     crops, kv, rows, pkv = run_predictor(load_predictor(a.model), data)
     mono = prediction_to_rig(data, crops, kv)
     mean_size = HandModel.default().mean_hand_size()  # loaded once, for every head
+    gt_mono, t_mono = truth_rig(data, crops), crop_t_rig_cam(data, crops)
     report = {
         "model": str(a.model),
         "data": str(a.data),
-        "mono": breakdown(mono, truth_rig(data, crops), crop_t_rig_cam(data, crops), mean_size),
+        "mono": breakdown(mono, gt_mono, t_mono, mean_size),
     }
+    true_distance = np.linalg.norm(rig_to_crop_camera(gt_mono, t_mono).mean(1), axis=1)
+    crop_scale = np.asarray(data["crop_meta"])[crops][:, SLICE_SCALE][:, 0]
+    report["mono"]["distance_by_crop_scale"] = distance_bins(
+        mono, gt_mono, t_mono, mean_size, crop_scale
+    )
+    report["mono"]["distance_by_true_distance_m"] = distance_bins(
+        mono, gt_mono, t_mono, mean_size, true_distance
+    )
     if len(rows):
         pc = np.asarray(data["pair_crops"])[rows]
         ma, mb = mono[rows_of(crops, pc[:, 0])], mono[rows_of(crops, pc[:, 1])]

@@ -114,6 +114,17 @@ def test_error_breakdown_distance_parts_separate_distance_from_rays():
     side = gt + np.array([0.02, 0.0, 0.0])
     s = eb.distance_parts(side, gt, t, 0.18)
     assert s["ray_error_deg"]["mean"] > 1.0 and s["mkpe_true_distance_mm"] > 10.0
+    # binned: a distance bias that depends on the binned quantity shows in the bins' means
+    by = np.linspace(0.5, 2.0, 50)
+    k = np.where(by < 1.25, 1.05, 0.95)[:, None, None]
+    biased = t[:, None, :3, 3] + k * (gt - t[:, None, :3, 3])
+    size_part = np.log(eb.hand_size(eb.rig_to_crop_camera(gt, t)) / 0.18)
+    bins = eb.distance_bins(biased, gt, t, 0.18, by, bins=2)
+    assert [b["count"] for b in bins] == [25, 25]
+    assert bins[0]["low"] == 0.5 and bins[1]["high"] == 2.0
+    for b, half, lk in zip(bins, (slice(0, 25), slice(25, 50)), np.log([1.05, 0.95]), strict=True):
+        assert abs(b["mean"] - (lk + size_part[half].mean())) < 1e-9
+        assert abs(b["sd"] - size_part[half].std()) < 1e-9
 
 
 def test_val_compare_scores_the_held_out_frames_and_ships_only_a_better_candidate(
