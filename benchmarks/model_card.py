@@ -50,11 +50,14 @@ def _weight_flags(weights: dict) -> str:
 def _config_flags(cfg: dict) -> str:
     """Flags of the optimiser and time-limit settings a stage set away from ``TrainConfig``'s
     defaults (a setting the stage's config lacks did not exist then)."""
-    return "".join(
+    flags = "".join(
         f" --{k.replace('_', '-')} {cfg[k]:g}"
         for k in ("weight_decay", "max_minutes")
         if k in cfg and cfg[k] != getattr(TrainConfig, k)
     )
+    if cfg.get("schedule", TrainConfig.schedule) != TrainConfig.schedule:
+        flags += f" --schedule {cfg['schedule']}"
+    return flags
 
 
 def _synth_flags(card: dict) -> str:
@@ -99,7 +102,7 @@ def _data_lines(cards: list[Path]) -> list[str]:
     return [
         *lines,
         "- 3 % of each data set's frames are held out for validation; each stage's `--data` "
-        "below names the data set it read (earlier sets are subsets of the larger merges).",
+        "below names the data set it read.",
     ]
 
 
@@ -258,7 +261,7 @@ def main() -> None:
             "",
             "## Ablations",
             "",
-            "`full`, `no_metadata`, `no_decoder`: trained for 1000 steps of the 8000-step stage-1 schedule (same data, seed), each with one part removed; `stageN_<backbone>`: the default model after stage N (an earlier release; its backbone after the underscore: `w16` = resnet10_w16, `s4` = resnet10_w16_s4); `shipped`: this model; `+zero_meta` rows are a model evaluated with its metadata input set to zero.",
+            "`full`, `no_metadata`, `no_decoder`: trained for 1000 steps of the 8000-step stage-1 schedule (same data, seed), each with one part removed; `stageN_<backbone>`: the default model after stage N (an earlier release; its backbone after the underscore: `w16` = resnet10_w16, `s4` = resnet10_w16_s4, `w24_s4` = resnet10_w24_s4); `shipped`: this model; `+zero_meta` rows are a model evaluated with its metadata input set to zero.",
             "",
             "| model | test mono MKPE mm | test stereo MKPE mm | OOD mono MKPE mm | OOD stereo MKPE mm |",
             "| --- | --- | --- | --- | --- |",

@@ -84,6 +84,8 @@ def test_model_card_lists_every_kept_stage_and_data_set(tmp_path):
         line = next(x for x in text.splitlines() if x.startswith(f"- Stage {i}: "))
         assert f"{summary['steps']} steps" in line
         assert f"--data {Path(summary['config']['data']).name} " in line
+        schedule = summary["config"].get("schedule", "steps")
+        assert (f"--schedule {schedule}" in line) == (schedule != "steps")
     for c in cards:
         assert f"- Data `{c.stem}`: " in text
     int8 = json.loads((RESULTS / "eval_test_int8.json").read_text())
