@@ -57,7 +57,20 @@ def _config_flags(cfg: dict) -> str:
     )
     if cfg.get("schedule", TrainConfig.schedule) != TrainConfig.schedule:
         flags += f" --schedule {cfg['schedule']}"
+    if cfg.get("preload"):
+        flags += " --preload"
     return flags
+
+
+def _machine(train: dict) -> str:
+    """Where a stage trained, as its summary recorded it (``direg3d.machine``), or ''."""
+    m = train.get("machine")
+    if not m:
+        return ""
+    device = m.get("device", "cpu")
+    isa = ", ".join(m.get("isa", [])) or "no ISA flags read"
+    where = f"{m['cpu']}, {m['cores']} cores ({isa})"
+    return f" on {where}" + ("" if device == "cpu" else f" with {device}")
 
 
 def _synth_flags(card: dict) -> str:
@@ -167,13 +180,20 @@ def main() -> None:
         )
         total_min += train["wall_s"] / 60
         train_lines += [
-            f"- Stage {i}: `direg3d-train --data {Path(str(cfg.get('data'))).name} --steps {cfg.get('steps')} --batch {cfg.get('batch')} --pairs {cfg.get('pairs')} --lr {cfg.get('lr')} --warmup {cfg.get('warmup')}{backbone} --seed {cfg.get('seed')}{init}{flags}` (mesh decoder on {cfg.get('decoder_rows', 0) or 'all'} crops per batch; {rel}): {train['steps']} steps, {train['wall_s'] / 60:.1f} min, best validation mono MKPE {train['best_val_mono_mkpe_mm']:.2f} mm{rr}.",
+            f"- Stage {i}: `direg3d-train --data {Path(str(cfg.get('data'))).name} --steps {cfg.get('steps')} --batch {cfg.get('batch')} --pairs {cfg.get('pairs')} --lr {cfg.get('lr')} --warmup {cfg.get('warmup')}{backbone} --seed {cfg.get('seed')}{init}{flags}` (mesh decoder on {cfg.get('decoder_rows', 0) or 'all'} crops per batch; {rel}): {train['steps']} steps, {train['wall_s'] / 60:.1f} min{_machine(train)}, best validation mono MKPE {train['best_val_mono_mkpe_mm']:.2f} mm{rr}.",
         ]
         if train.get("wall_note"):
             train_lines.append(f"  ({train['wall_note']}.)")
     if stages:
+        unrecorded = [str(i) for i, t in enumerate(stages, 1) if not t.get("machine")]
+        gpu = any(t.get("machine", {}).get("device", "cpu") != "cpu" for t in stages)
+        where = (
+            f"; stages {', '.join(unrecorded)} did not record their machine (2-core {platform.machine()} CPUs)"
+            if unrecorded
+            else ""
+        )
         train_lines.append(
-            f"- Total wall time {total_min:.1f} min on {platform.machine()} CPU, 2 cores (torch {__import__('torch').__version__}); no GPU. Checkpoint shipped: {a.shipped}."
+            f"- Total wall time {total_min:.1f} min (torch {__import__('torch').__version__}){where}; {'a GPU for some stages' if gpu else 'no GPU'}. Checkpoint shipped: {a.shipped}."
         )
     lines = [
         "# direg3d default model",

@@ -11,8 +11,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import platform
 import resource
 import time
 from dataclasses import dataclass
@@ -21,6 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from direg3d.geometry import default_rig
+from direg3d.machine import cpu_description
 from direg3d.runtime.budget import BudgetSettings
 from direg3d.runtime.results import Detection
 from direg3d.runtime.tracker import HandTracker, HandTrackerOptions
@@ -232,7 +231,7 @@ def run(cfg: BenchConfig) -> dict:
             "frames": cfg.frames,
             "models": [{k: v for k, v in r.items() if k != "_samples"} for r in results],
             "torch_eager": torch_res,
-            "machine": {"cpu": platform.processor() or platform.machine(), "cores": os.cpu_count()},
+            "machine": cpu_description(),
             "histogram": str(cfg.png) if cfg.png else None,
         }
         if len(results) > 1:

@@ -86,6 +86,8 @@ def test_model_card_lists_every_kept_stage_and_data_set(tmp_path):
         assert f"--data {Path(summary['config']['data']).name} " in line
         schedule = summary["config"].get("schedule", "steps")
         assert (f"--schedule {schedule}" in line) == (schedule != "steps")
+        if "machine" in summary:  # recorded since stage 10
+            assert f" on {summary['machine']['cpu']}, " in line
     for c in cards:
         assert f"- Data `{c.stem}`: " in text
     int8 = json.loads((RESULTS / "eval_test_int8.json").read_text())

@@ -259,6 +259,18 @@ def test_big_arrays_are_read_on_demand(dataset):
     assert isinstance(d["crop_meta"], np.ndarray) and not isinstance(d["crop_meta"], np.memmap)
 
 
+def test_preload_reads_lazy_arrays_into_ram_unchanged(dataset):
+    lazy, d = SynthDataset(dataset / "a"), SynthDataset(dataset / "a")
+    n = d.preload()
+    assert n == d["crop_image"].nbytes + d["hand_vertices_rig"].nbytes > 0
+    for name in ("crop_image", "hand_vertices_rig"):
+        assert type(d[name]) is np.ndarray, name
+        np.testing.assert_array_equal(d[name], np.asarray(lazy[name]))
+    assert d.preload() == 0  # already in RAM
+    with pytest.raises(ValueError, match="crop_meta"):
+        d.preload(("crop_meta",))
+
+
 def test_reader_errors_name_the_file(dataset, tmp_path, monkeypatch):
     import errno
     import shutil

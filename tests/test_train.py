@@ -60,8 +60,9 @@ def test_two_d_labels_fine_tuning(data_run, tmp_path):
     out = tmp_path / "ft"
     main(
         ["--data", str(data_run / "data"), "--out", str(out), "--init", str(data_run / "best.pt")]
-        + ["--labels", "2d", "--steps", "3", "--val-every", "3", *TINY]
+        + ["--labels", "2d", "--steps", "3", "--val-every", "3", "--preload", *TINY]
     )
+    assert json.loads((out / "train_summary.json").read_text())["config"]["preload"] is True
     logged = [r for r in csv.DictReader((out / "log.csv").open()) if r["loss"]]
     assert logged and all(not r.get("mono/keypoints") for r in logged)  # no 3D term used
     assert all(float(r["mono/projection_2d"]) > 0 for r in logged)

@@ -394,6 +394,25 @@ class SynthDataset:
     def __getitem__(self, name: str) -> np.ndarray | ShardedArray:
         return self.arrays[name]
 
+    def preload(self, names: tuple[str, ...] = ("crop_image", "hand_vertices_rig")) -> int:
+        """Read lazy arrays into RAM once (training reads random rows of them at every step,
+        and where the page cache is reclaimed those reads go to disk). Returns the bytes read.
+
+        Raises
+        ------
+        ValueError
+            When a name is not one of :attr:`LAZY_ARRAYS`.
+        """
+        total = 0
+        for name in names:
+            if name not in self.LAZY_ARRAYS:
+                raise ValueError(f"names: expected some of {self.LAZY_ARRAYS}, got {name!r}")
+            arr = self.arrays.get(name)
+            if isinstance(arr, ShardedArray):
+                self.arrays[name] = np.asarray(arr)
+                total += self.arrays[name].nbytes
+        return total
+
     @property
     def num_crops(self) -> int:
         return int(self.arrays["crop_frame"].shape[0])

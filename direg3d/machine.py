@@ -1,0 +1,39 @@
+"""The host a figure was measured on: CPU model, cores and the instruction sets int8 depends on.
+
+Latency and training-speed figures are only comparable on the same kind of CPU, and int8
+settings depend on it: without VNNI, onnxruntime's u8s8 products can saturate unless weights
+use ``reduce_range`` (docs/ARCHITECTURE.md, "int8 and QNN").
+"""
+
+from __future__ import annotations
+
+import os
+import platform
+from pathlib import Path
+
+#: instruction-set flags (as /proc/cpuinfo names them) that decide int8 and fp32 speed
+ISA_FLAGS = ("avx2", "fma", "avx512f", "avx512_vnni", "avx_vnni", "amx_int8")
+
+
+def cpu_description(cpuinfo: Path = Path("/proc/cpuinfo")) -> dict:
+    """``{"cpu": model name, "cores": logical CPUs, "isa": [flags of ISA_FLAGS it has]}``.
+
+    Where ``cpuinfo`` cannot be read (not Linux), ``cpu`` falls back to
+    :func:`platform.processor` or the architecture and ``isa`` is empty.
+    """
+    model, flags = "", set()
+    try:
+        for line in cpuinfo.read_text().splitlines():
+            key, _, value = line.partition(":")
+            key = key.strip()
+            if key == "model name" and not model:
+                model = value.strip()
+            elif key == "flags" and not flags:
+                flags = set(value.split())
+    except OSError:
+        pass
+    return {
+        "cpu": model or platform.processor() or platform.machine(),
+        "cores": os.cpu_count(),
+        "isa": [f for f in ISA_FLAGS if f in flags],
+    }
