@@ -29,6 +29,7 @@ from direg3d.export.quantize import (
     node_counts,
     quantize_int8,
 )
+from direg3d.machine import cpu_description
 from direg3d.synth.dataset import SynthDataset
 from direg3d.train.checkpoint import load_checkpoint
 from direg3d.train.evaluate import evaluate
@@ -95,7 +96,12 @@ def main() -> None:
         r["size_ratio"] = r["size_bytes"] / base["size_bytes"]
         r["latency_ratio"] = r["latency_4crops_ms"]["p50"] / base["latency_4crops_ms"]["p50"]
         r["mkpe_mono_delta_mm"] = r["mkpe_mono_mm"] - base["mkpe_mono_mm"]
-    out = {"checkpoint": str(a.checkpoint), "test_crops": int(len(crops)), "variants": rows}
+    out = {
+        "checkpoint": str(a.checkpoint),
+        "test_crops": int(len(crops)),
+        "machine": cpu_description(),  # latency ranks, and whether int8 pays, depend on it
+        "variants": rows,
+    }
     print(json.dumps(out, indent=1))
     if a.json:
         a.json.parent.mkdir(parents=True, exist_ok=True)
