@@ -70,6 +70,16 @@ def breakdown(pred: np.ndarray, gt: np.ndarray, t_rig_cam: np.ndarray, mean_size
     }
 
 
+def _log_distance(
+    pc: np.ndarray, gc: np.ndarray, mean_size: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Camera-frame keypoints (N, 21, 3) -> log(predicted / true centroid distance), log(true /
+    mean hand size) and the true centroid distance (m), each (N,)."""
+    true_d = np.linalg.norm(gc.mean(1), axis=1)
+    log_d = np.log(np.linalg.norm(pc.mean(1), axis=1) / true_d)
+    return log_d, np.log(hand_size(gc) / mean_size), true_d
+
+
 def distance_parts(
     pred: np.ndarray, gt: np.ndarray, t_rig_cam: np.ndarray, mean_size: float
 ) -> dict:
@@ -86,8 +96,7 @@ def distance_parts(
     """
     pc, gc = rig_to_crop_camera(pred, t_rig_cam), rig_to_crop_camera(gt, t_rig_cam)
     k = (pc * gc).sum((1, 2)) / (pc * pc).sum((1, 2))  # least-squares scale along the rays
-    log_d = np.log(np.linalg.norm(pc.mean(1), axis=1) / np.linalg.norm(gc.mean(1), axis=1))
-    log_s = np.log(hand_size(gc) / mean_size)
+    log_d, log_s, true_d = _log_distance(pc, gc, mean_size)
     up = pc / np.linalg.norm(pc, axis=-1, keepdims=True)
     ug = gc / np.linalg.norm(gc, axis=-1, keepdims=True)
     ray = np.degrees(np.arccos(np.clip((up * ug).sum(-1), -1.0, 1.0)))
@@ -97,7 +106,7 @@ def distance_parts(
         "log_distance_ratio_sd_without_hand_size": float((log_d + log_s).std()),
         "corr_log_distance_ratio_true_size": float(np.corrcoef(log_d, log_s)[0, 1]),
         "ray_error_deg": {"mean": float(ray.mean()), "median": float(np.median(ray))},
-        "mean_distance_m": float(np.linalg.norm(gc.mean(1), axis=1).mean()),
+        "mean_distance_m": float(true_d.mean()),
     }
 
 
@@ -106,7 +115,7 @@ def distance_bins(
     gt: np.ndarray,
     t_rig_cam: np.ndarray,
     mean_size: float,
-    by: np.ndarray,
+    by: np.ndarray | str,
     bins: int = 8,
 ) -> list[dict]:
     """The distance error without the hand-size part (log predicted / true distance + log true /
@@ -114,12 +123,13 @@ def distance_bins(
     correction could remove) and SD (noise it could not) per bin.
 
     Parameters are those of :func:`distance_parts`, plus ``by`` (N,), float, the quantity to bin
-    by (the crop scale, the true distance). Returns one dict per bin: ``low``, ``high``,
-    ``count``, ``mean``, ``sd``.
+    by (the crop scale, say), or ``"true_distance"`` for the true centroid distance (m). Returns
+    one dict per bin: ``low``, ``high``, ``count``, ``mean``, ``sd``.
     """
     pc, gc = rig_to_crop_camera(pred, t_rig_cam), rig_to_crop_camera(gt, t_rig_cam)
-    log_d = np.log(np.linalg.norm(pc.mean(1), axis=1) / np.linalg.norm(gc.mean(1), axis=1))
-    e = log_d + np.log(hand_size(gc) / mean_size)
+    log_d, log_s, true_d = _log_distance(pc, gc, mean_size)
+    e = log_d + log_s
+    by = true_d if isinstance(by, str) and by == "true_distance" else np.asarray(by)
     edges = np.quantile(by, np.linspace(0, 1, bins + 1))
     which = np.clip(np.searchsorted(edges, by, side="right") - 1, 0, bins - 1)
     out = []
@@ -153,13 +163,12 @@ def main() -> None:
         "data": str(a.data),
         "mono": breakdown(mono, gt_mono, t_mono, mean_size),
     }
-    true_distance = np.linalg.norm(rig_to_crop_camera(gt_mono, t_mono).mean(1), axis=1)
     crop_scale = np.asarray(data["crop_meta"])[crops][:, SLICE_SCALE][:, 0]
     report["mono"]["distance_by_crop_scale"] = distance_bins(
         mono, gt_mono, t_mono, mean_size, crop_scale
     )
     report["mono"]["distance_by_true_distance_m"] = distance_bins(
-        mono, gt_mono, t_mono, mean_size, true_distance
+        mono, gt_mono, t_mono, mean_size, "true_distance"
     )
     if len(rows):
         pc = np.asarray(data["pair_crops"])[rows]

@@ -7,8 +7,7 @@ The frames are the ones ``direg3d-train --data TRAIN --seed SEED --val-fraction 
 (the same random draw), so a candidate trained on TRAIN never saw them; a previous model that
 never read TRAIN did not either. The candidate is worth shipping when it is better on both
 heads: the script exits 0 then, 3 otherwise (1 stays a crash's), so a release script can
-wait on it. The test set
-stays for reporting and is not used to choose.
+wait on it. The test set stays for reporting and is not used to choose.
 """
 
 from __future__ import annotations

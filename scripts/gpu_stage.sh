@@ -19,7 +19,7 @@
 set -euo pipefail
 : "${OUT:?the folder whose files come back (set by the device tool)}"
 FRAMES=${FRAMES:-60000}           # fresh training frames (about 30 frames/s per worker)
-SEED=${SEED:-12}                  # a data seed no earlier stage used (see the model card)
+SEED=${SEED:-13}                  # a data seed no earlier stage used (model card; 11-12: stage 10)
 TEST_FRAMES=${TEST_FRAMES:-1500}
 TRAIN_MINUTES=${TRAIN_MINUTES:-5.5}
 STEPS=${STEPS:-200000}            # an upper bound: the schedule follows TRAIN_MINUTES
