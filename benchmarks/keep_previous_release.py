@@ -4,7 +4,7 @@
         --description "stage-7 default model (resnet10_w16_s4, commit 8e853bb)"
 
 Before ``scripts/release_default_model.sh`` overwrites ``eval_test.json``, ``eval_test_int8.json``,
-``error_breakdown.json`` and ``eval_train_frames.json`` in ``benchmarks/results/``, this copies each to ``<stem>_<name>.json``
+``eval_test_int8_vnni.json``, ``error_breakdown.json`` and ``eval_train_frames.json`` in ``benchmarks/results/``, this copies each to ``<stem>_<name>.json``
 and renames the ablation rows ``shipped`` and ``shipped+zero_meta`` to ``<name>`` and
 ``<name>+zero_meta`` (their checkpoint described as ``--description``), so the model card keeps
 the earlier release's rows beside the new one's.
@@ -20,7 +20,13 @@ from dataclasses import dataclass
 from pathlib import Path
 
 RESULTS = Path("benchmarks/results")
-KEPT = ("eval_test", "eval_test_int8", "error_breakdown", "eval_train_frames")
+KEPT = (
+    "eval_test",
+    "eval_test_int8",
+    "eval_test_int8_vnni",
+    "error_breakdown",
+    "eval_train_frames",
+)
 
 
 @dataclass(frozen=True)

@@ -135,6 +135,7 @@ def main() -> None:
         "breakdown",
         "train_eval",
         "eval_int8",
+        "eval_int8_vnni",
     ):
         p.add_argument(f"--{k.replace('_', '-')}", type=Path, default=None)
     p.add_argument(
@@ -222,9 +223,23 @@ def main() -> None:
         e8 = _load(a.eval_int8)
         if e8:  # the model the runtime ships, on the same crops
             lines += [_row(f"{h}, int8 ONNX", e8[h]) for h in ("mono", "stereo") if h in e8]
+        e8v = _load(a.eval_int8_vnni)
+        if e8v:  # the build the runtime picks on VNNI CPUs, measured on one
+            lines += [
+                _row(f"{h}, int8 ONNX, VNNI build", e8v[h]) for h in ("mono", "stereo") if h in e8v
+            ]
         m = ev["mono"]
+        lines += [""]
+        if e8v:
+            host = e8v.get("machine", {})
+            lines.append(
+                "- int8 ONNX: `direg3d_int8.onnx` (7-bit weights, `reduce_range`), what the runtime "
+                "runs on CPUs without VNNI, where 8-bit u8s8 products can saturate; VNNI build: "
+                "`direg3d_int8_vnni.onnx` (8-bit weights), what it runs on CPUs with VNNI "
+                f"(measured on {host.get('cpu', 'a host not recorded')}, "
+                f"{', '.join(host.get('isa', [])) or 'ISA not recorded'})."
+            )
         lines += [
-            "",
             f"- Mono scale floor (oracle knowing the hand in the image, assuming a mean-size hand): {m['scale_floor_mm']:.2f} mm on the same crops (mean wrist distance from the camera {m['mean_wrist_distance_m']:.2f} m).",
             f"- Mono MKPE with the true hand scale (known-shape mode, scaled about the camera centre by true / predicted hand size): {m['mkpe_known_shape_mm']:.2f} mm; by true / mean hand size (what `HandTrackerOptions.hand_size_m` does): {m.get('mkpe_known_shape_prior_mm', float('nan')):.2f} mm.",
         ]
@@ -362,6 +377,8 @@ def main() -> None:
                         "latency_ratio_int8_fp32",
                         "mkpe_mm",
                         "mkpe_int8_minus_fp32_mm",
+                        "mkpe_int8_vnni_minus_fp32_mm",
+                        "machine",
                         "fp32_vs_torch_max_abs_m",
                         "quantization",
                     )

@@ -1,4 +1,4 @@
-"""``direg3d-bench --crops 4 [--model int8|fp32|PATH] [--threads N] [--frames N] [--json FILE]``.
+"""``direg3d-bench --crops 4 [--model int8|fp32|PATH ...] [--threads N] [--frames N] [--json F]``.
 
 End-to-end ``HandTracker.track`` latency on synthetic frames with ``--crops`` detections (two
 hands x two cameras for 4), per stage p50/p90/p99/max, the share of frames within the budget,
@@ -40,9 +40,17 @@ class BenchConfig:
 
 
 def _resolve(model: str) -> Path:
-    from direg3d.assets import DEFAULT_FP32, DEFAULT_INT8
+    """``int8``: the shipped int8 build the tracker picks for this CPU; ``int8_reduce_range`` /
+    ``int8_vnni``: one build by name; ``fp32``; anything else: a path."""
+    from direg3d.assets import DEFAULT_FP32, DEFAULT_INT8, DEFAULT_INT8_VNNI, shipped_int8_model
 
-    return {"int8": DEFAULT_INT8, "fp32": DEFAULT_FP32}.get(model, Path(model))
+    named = {
+        "int8": shipped_int8_model(),
+        "int8_reduce_range": DEFAULT_INT8,
+        "int8_vnni": DEFAULT_INT8_VNNI,
+        "fp32": DEFAULT_FP32,
+    }
+    return named.get(model, Path(model))
 
 
 def _rss_mb() -> float:
@@ -254,7 +262,8 @@ def main(argv: list[str] | None = None) -> None:
         "--model",
         action="append",
         default=None,
-        help="int8, fp32 or a path (repeatable); default: int8 and fp32",
+        help="int8 (the build the tracker picks for this CPU), int8_reduce_range, int8_vnni, "
+        "fp32 or a path (repeatable); default: int8 and fp32",
     )
     p.add_argument("--threads", type=int, default=d.threads)
     p.add_argument("--frames", type=int, default=d.frames)

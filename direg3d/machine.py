@@ -37,3 +37,17 @@ def cpu_description(cpuinfo: Path = Path("/proc/cpuinfo")) -> dict:
         "cores": os.cpu_count(),
         "isa": [f for f in ISA_FLAGS if f in flags],
     }
+
+
+#: flags whose presence makes onnxruntime's x86 u8s8 kernels use VNNI dot products (32-bit
+#: accumulation, no saturation), so 8-bit weights without ``reduce_range`` are safe
+VNNI_FLAGS = ("avx512_vnni", "avx_vnni", "amx_int8")
+
+
+def has_vnni(description: dict | None = None) -> bool:
+    """Whether the host (``description`` as :func:`cpu_description` gives it; None: this host)
+    has a VNNI instruction set, i.e. whether the int8 model built without ``reduce_range`` is the
+    accurate one here. AVX2-only and AVX-512 CPUs without VNNI (AMD Zen 1-3, Intel Skylake) and
+    non-x86 hosts give False: on the x86 ones 8-bit u8s8 products can saturate."""
+    isa = (description or cpu_description())["isa"]
+    return any(f in isa for f in VNNI_FLAGS)

@@ -2,7 +2,7 @@
 # Turn a training run into the shipped default model and every measured figure about it:
 # slim checkpoint, eval (test, OOD rig, and the first TRAIN_EVAL_FRAMES training frames for the
 # generalisation gap), error breakdown, ablation rows, ONNX fp32/int8
-# export with its report, int8 variant table, 4-crop runtime bench, model card, demo picture.
+# export (both int8 builds) with its report, int8 variant table, 4-crop runtime bench, model card, demo picture.
 #
 #   RUN=runs/stage8 STAGE=8 CKPT=runs/stage8/last.pt TRAIN=/work/data/train_s78 \
 #       TEST=/work/data/test_s999 OOD=/work/data/ood_s777 \
@@ -56,14 +56,19 @@ cp "$R/eval_train_frames/eval.json" "$R/eval_train_frames.json"
 "$BIN/python" benchmarks/ablations.py --test "$TEST" --ood "$OOD" --json "$R/ablations.json" --update \
     --run "shipped=$A/direg3d_default.pt" --run "shipped+zero_meta=$A/direg3d_default.pt"
 
-"$BIN/direg3d-export" --int8 --fixed --checkpoint "$A/direg3d_default.pt" \
+"$BIN/direg3d-export" --int8 --vnni-variant --fixed --checkpoint "$A/direg3d_default.pt" \
     --calibration "$TRAIN" --test-data "$TEST" --out out/export > out/export.log
-cp out/export/direg3d_fp32.onnx out/export/direg3d_fp32_fixed.onnx out/export/direg3d_int8.onnx "$A/"
+cp out/export/direg3d_fp32.onnx out/export/direg3d_fp32_fixed.onnx out/export/direg3d_int8.onnx \
+    out/export/direg3d_int8_vnni.onnx "$A/"
 cp out/export/export_report.json "$R/export_report.json"
 
-"$BIN/direg3d-eval" --model "$A/direg3d_int8.onnx" --data "$TEST" --out "$R/eval_test_int8" \
-    > "$R/eval_test_int8.log"
-cp "$R/eval_test_int8/eval.json" "$R/eval_test_int8.json"
+# both int8 builds on the whole test set; the VNNI build's figure is only meaningful where this
+# host has VNNI (its eval JSON records the machine)
+for build in int8 int8_vnni; do
+    "$BIN/direg3d-eval" --model "$A/direg3d_$build.onnx" --data "$TEST" --out "$R/eval_test_$build" \
+        > "$R/eval_test_$build.log"
+    cp "$R/eval_test_$build/eval.json" "$R/eval_test_$build.json"
+done
 
 "$BIN/python" benchmarks/int8_variants.py --checkpoint "$A/direg3d_default.pt" \
     --calibration "$TRAIN" --test-data "$TEST" --json "$R/int8_variants.json" > out/int8_variants.log
@@ -85,6 +90,7 @@ for v in ${VARIANT_EVALS:-}; do train_args+=(--variant-eval "$v"); done
     --eval "$R/eval_test.json" --ood "$R/eval_ood.json" --export "$R/export_report.json" \
     --ablations "$R/ablations.json" --test-card "$TEST/card.json" --ood-card "$OOD/card.json" \
     --backbones "$R/backbone_variants.json" --breakdown "$R/error_breakdown.json" \
-    --train-eval "$R/eval_train_frames.json" --eval-int8 "$R/eval_test_int8.json"
+    --train-eval "$R/eval_train_frames.json" --eval-int8 "$R/eval_test_int8.json" \
+    --eval-int8-vnni "$R/eval_test_int8_vnni.json"
 "$BIN/direg3d-demo" --out out/demo
 cp out/demo/demo.png docs/images/demo.png

@@ -9,7 +9,12 @@ import pytest
 
 pytest.importorskip("torch")
 
-from direg3d.assets import DEFAULT_CHECKPOINT, DEFAULT_FP32, DEFAULT_INT8  # noqa: E402
+from direg3d.assets import (  # noqa: E402
+    DEFAULT_CHECKPOINT,
+    DEFAULT_FP32,
+    DEFAULT_INT8,
+    DEFAULT_INT8_VNNI,
+)
 from direg3d.export.cli import data_inputs  # noqa: E402
 from direg3d.export.onnx_export import (  # noqa: E402
     INPUTS,
@@ -45,10 +50,13 @@ def test_shipped_onnx_files_are_the_default_checkpoint(default_model, small_expo
     ref = torch_reference(net, norm, feed)
     fp32 = make_session(DEFAULT_FP32).run(None, feed)
     assert float(np.abs(fp32[0] - ref[0]).max()) <= 1e-4  # the shipped fp32 is this checkpoint
-    int8 = make_session(DEFAULT_INT8).run(None, feed)
-    diff_mm = 1000 * np.linalg.norm(int8[0] - fp32[0], axis=-1).mean()
-    print(f"shipped int8 vs fp32 on 4 rendered crops: {diff_mm:.2f} mm mean keypoint difference")
-    assert diff_mm < 5.0
-    assert DEFAULT_INT8.stat().st_size <= DEFAULT_FP32.stat().st_size / 3
-    q = json.loads(read_metadata(DEFAULT_INT8)["quantization"])
-    assert q["reduce_range"] is True and q["format"] == "QDQ"
+    # the VNNI build is checked for agreement here too: on a host without VNNI its 8-bit u8s8
+    # products may saturate, which this bound would catch as well as a broken file
+    for path, reduce_range in ((DEFAULT_INT8, True), (DEFAULT_INT8_VNNI, False)):
+        int8 = make_session(path).run(None, feed)
+        diff_mm = 1000 * np.linalg.norm(int8[0] - fp32[0], axis=-1).mean()
+        print(f"shipped {path.name} vs fp32 on 4 rendered crops: {diff_mm:.2f} mm mean difference")
+        assert diff_mm < 5.0, path.name
+        assert path.stat().st_size <= DEFAULT_FP32.stat().st_size / 3
+        q = json.loads(read_metadata(path)["quantization"])
+        assert q["reduce_range"] is reduce_range and q["format"] == "QDQ"

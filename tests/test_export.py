@@ -105,6 +105,38 @@ def test_corrupt_files_clear_errors(tmp_path, small_export):
         )
 
 
+def test_vnni_variant_is_the_same_split_with_8_bit_weights(tmp_path, small_export):
+    """--vnni-variant writes a second int8 file that differs from the default one only in
+    reduce_range, and reports its size, latency and MKPE next to the default build's."""
+    from direg3d.export.cli import ExportConfig, run
+
+    cfg = ExportConfig(
+        checkpoint=small_export["checkpoint"],
+        out=tmp_path / "o",
+        int8=True,
+        vnni_variant=True,
+        calibration=small_export["root"] / "data",
+        calibration_count=32,
+        test_data=small_export["root"] / "data",
+        test_crops=16,
+    )
+    report = run(cfg)
+    assert report["files"]["int8_vnni"] == "direg3d_int8_vnni.onnx"
+    default = json.loads(read_metadata(tmp_path / "o" / "direg3d_int8.onnx")["quantization"])
+    vnni = json.loads(read_metadata(tmp_path / "o" / "direg3d_int8_vnni.onnx")["quantization"])
+    assert default["reduce_range"] is True and vnni["reduce_range"] is False
+    assert {k: v for k, v in vnni.items() if k != "reduce_range"} == {
+        k: v for k, v in default.items() if k != "reduce_range"
+    }
+    assert report["quantization_int8_vnni"] == vnni
+    assert set(report["mkpe_int8_vnni_minus_fp32_mm"]) == {"mono", "stereo"}
+    assert report["latency_4crops_ms"]["int8_vnni"]["p50"] > 0
+    assert report["machine"]["cores"] >= 1
+    both = ExportConfig(**{**cfg.__dict__, "reduce_range": False})
+    with pytest.raises(ValueError, match="vnni_variant: .*got both"):
+        run(both)
+
+
 def test_export_cli_exit_code(tmp_path):
     import subprocess
     import sys

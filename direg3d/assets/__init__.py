@@ -1,5 +1,5 @@
-"""Shipped assets: the built-in hand, the default model (torch checkpoint, fp32 and int8 ONNX),
-its model card, and rig files. Paths only; nothing is loaded on import."""
+"""Shipped assets: the built-in hand, the default model (torch checkpoint, fp32 ONNX and two int8
+ONNX builds), its model card, and rig files. Paths only; nothing is loaded on import."""
 
 from pathlib import Path
 
@@ -7,6 +7,20 @@ ASSETS = Path(__file__).resolve().parent
 BUILTIN_HAND = ASSETS / "builtin_hand_v1.npz"
 DEFAULT_CHECKPOINT = ASSETS / "direg3d_default.pt"
 DEFAULT_FP32 = ASSETS / "direg3d_fp32.onnx"
+#: int8 with 7-bit weights (``reduce_range``): safe on every x86 CPU (u8s8 cannot saturate)
 DEFAULT_INT8 = ASSETS / "direg3d_int8.onnx"
+#: int8 with 8-bit weights, for hosts with VNNI, where it is closer to fp32 than DEFAULT_INT8
+DEFAULT_INT8_VNNI = ASSETS / "direg3d_int8_vnni.onnx"
 MODEL_CARD = ASSETS / "MODEL_CARD.md"
 OOD_RIG = ASSETS / "rig_ood_800x600.json"
+
+
+def shipped_int8_model(cpu: dict | None = None) -> Path:
+    """The shipped int8 build for a host (``cpu`` as ``direg3d.machine.cpu_description()``
+    gives it; None: this host): DEFAULT_INT8_VNNI where the host has VNNI and the file is
+    shipped, else DEFAULT_INT8 (docs/ARCHITECTURE.md, "int8 and QNN")."""
+    from direg3d.machine import has_vnni
+
+    if has_vnni(cpu) and DEFAULT_INT8_VNNI.exists():
+        return DEFAULT_INT8_VNNI
+    return DEFAULT_INT8

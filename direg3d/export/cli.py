@@ -2,8 +2,9 @@
 
 Exports the fp32 inference graph (and with ``--fixed`` the static 4-crop/2-pair variant),
 verifies it (``onnx.checker`` full check; onnxruntime vs torch on the same inputs), quantizes it
-to int8 with calibration crops from a ``direg3d-synth`` data set, and prints one report: file
-sizes, fp32 vs int8 latency for 4 crops, MKPE fp32 vs int8 on a test set, node counts.
+to int8 with calibration crops from a ``direg3d-synth`` data set (with ``--vnni-variant`` also
+the 8-bit-weight build for VNNI CPUs), and prints one report: file sizes, fp32 vs int8 latency
+for 4 crops, MKPE fp32 vs int8 on a test set, node counts, the machine it was measured on.
 """
 
 from __future__ import annotations
@@ -11,7 +12,7 @@ from __future__ import annotations
 import argparse
 import json
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -28,6 +29,7 @@ from direg3d.export.quantize import (
     node_counts,
     quantize_int8,
 )
+from direg3d.machine import cpu_description
 
 
 @dataclass(frozen=True)
@@ -45,6 +47,9 @@ class ExportConfig:
     quantize_first_stage: bool = False
     quantize_stereo_fusion: bool = False
     calibration_count: int = 256
+    # also write {name}_int8_vnni.onnx: the same settings with 8-bit weights (no reduce_range),
+    # the accurate build for VNNI hosts (the runtime picks it there, ``shipped_int8_model``)
+    vnni_variant: bool = False
     fixed: bool = False
     with_decoder: bool = False
     threads: int = 2
@@ -145,12 +150,28 @@ def run(cfg: ExportConfig) -> dict:
         )
         report["node_counts"] = {"int8": node_counts(int8), "fp32": node_counts(fp32)}
         report["quantization"] = json.loads(settings.to_json())
+        if cfg.vnni_variant:
+            if not cfg.reduce_range:
+                raise ValueError(
+                    "vnni_variant: the main int8 file already has 8-bit weights "
+                    "(--no-reduce-range); expected one of the two flags, got both"
+                )
+            vnni_settings = replace(settings, reduce_range=False)
+            reader.rewind()
+            vnni = quantize_int8(
+                fp32, cfg.out / f"{cfg.name}_int8_vnni.onnx", reader, vnni_settings
+            )
+            report["files"]["int8_vnni"] = vnni.name
+            report["size_bytes"]["int8_vnni"] = vnni.stat().st_size
+            report["latency_4crops_ms"]["int8_vnni"] = latency_ms(vnni, cfg.threads)
+            report["quantization_int8_vnni"] = json.loads(vnni_settings.to_json())
+        report["machine"] = cpu_description()
         steps.update()
     if cfg.test_data is not None:
         test = SynthDataset(cfg.test_data)
         crops = np.arange(min(cfg.test_crops, test.num_crops))
         report["mkpe_mm"] = {}
-        for key in ("fp32", "int8"):
+        for key in ("fp32", "int8", "int8_vnni"):
             if key in report["files"]:
                 rep = evaluate(
                     OnnxPredictor(cfg.out / report["files"][key], cfg.threads), test, crops
@@ -159,12 +180,13 @@ def run(cfg: ExportConfig) -> dict:
                     "mono": rep["mono"]["mkpe_mm"],
                     "stereo": rep.get("stereo", {}).get("mkpe_mm"),
                 }
-        if "int8" in report["mkpe_mm"]:
-            report["mkpe_int8_minus_fp32_mm"] = {
-                k: report["mkpe_mm"]["int8"][k] - report["mkpe_mm"]["fp32"][k]
-                for k in ("mono", "stereo")
-                if report["mkpe_mm"]["int8"][k] is not None
-            }
+        for key in ("int8", "int8_vnni"):
+            if key in report["mkpe_mm"]:
+                report[f"mkpe_{key}_minus_fp32_mm"] = {
+                    k: report["mkpe_mm"][key][k] - report["mkpe_mm"]["fp32"][k]
+                    for k in ("mono", "stereo")
+                    if report["mkpe_mm"][key][k] is not None
+                }
     steps.close()
     (cfg.out / "export_report.json").write_text(json.dumps(report, indent=1))
     return report
@@ -181,6 +203,11 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--method", choices=[m.value for m in CalibrationMethod], default=d.method.value)
     p.add_argument("--no-reduce-range", action="store_true", help="8-bit weights (VNNI CPUs)")
     p.add_argument("--calibration-count", type=int, default=d.calibration_count)
+    p.add_argument(
+        "--vnni-variant",
+        action="store_true",
+        help="also write NAME_int8_vnni.onnx with 8-bit weights, for VNNI CPUs",
+    )
     p.add_argument(
         "--int8-heads", action="store_true", help="quantize the heads' FC layers (activations too)"
     )
@@ -221,6 +248,7 @@ def main(argv: list[str] | None = None) -> None:
         quantize_first_stage=a.int8_first_stage,
         quantize_stereo_fusion=a.int8_stereo_fusion,
         calibration_count=a.calibration_count,
+        vnni_variant=a.vnni_variant,
         fixed=a.fixed,
         with_decoder=a.with_decoder,
         threads=a.threads,

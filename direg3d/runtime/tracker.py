@@ -39,17 +39,18 @@ CONFIDENCE_SCALE_M = 0.05
 
 
 def _default_model() -> Path:
-    from direg3d.assets import DEFAULT_INT8
+    from direg3d.assets import shipped_int8_model
 
-    return DEFAULT_INT8
+    return shipped_int8_model()
 
 
 @dataclass(frozen=True)
 class HandTrackerOptions:
     """Options of a ``HandTracker``; invalid or conflicting values fail at creation.
 
-    model_path: ONNX model (default: the shipped int8 model); rig: the headset (default:
-    ``default_rig()``); threads: onnxruntime intra-op threads; budget: latency budget and shed
+    model_path: ONNX model (default: the shipped int8 build for this CPU,
+    ``direg3d.assets.shipped_int8_model()``); rig: the headset (default: ``default_rig()``);
+    threads: onnxruntime intra-op threads; budget: latency budget and shed
     policy; filter: One Euro settings; detection_free: predict next boxes from the tracked 3D
     hand; min_confidence: hands whose mean keypoint confidence falls below are dropped, and so
     are hands whose wrist is farther than max_distance_m from the rig origin (a lost track);

@@ -18,6 +18,7 @@ import numpy as np
 from tqdm import tqdm
 
 from direg3d.geometry.mirror import MIRROR_CAMERA
+from direg3d.machine import cpu_description
 from direg3d.synth.dataset import SynthDataset
 from direg3d.train.metrics import (
     PCK_THRESHOLDS_MM,
@@ -252,6 +253,7 @@ def main(argv: list[str] | None = None) -> None:
     report = evaluate(predict, data, crops=crops, batch=cfg.batch)
     report["model"] = str(cfg.model)
     report["data"] = str(cfg.data)
+    report["machine"] = cpu_description()  # int8 results depend on the CPU's instruction set
     if cfg.first_frames:
         report["first_frames"] = cfg.first_frames
     cfg.out.mkdir(parents=True, exist_ok=True)
