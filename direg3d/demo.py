@@ -9,13 +9,19 @@ One sequence's MKPE swings by several millimetres with its two hands' sizes and 
 ``--sequences N`` the demo tracks N sequences (seeds ``seed`` .. ``seed + N - 1``, a fresh
 tracker for each) and prints the MKPE over all of them beside each sequence's own. The
 picture always shows the first sequence.
+
+With ``--mono-from F`` the second camera's frames are withheld from the fraction F of each
+sequence on (a camera that drops out, or hands that leave its view), so the hands are tracked
+mono from then on; the tracker's mono scale, learnt from the stereo frames before
+(``runtime/scale.py``), is what keeps their depth, and ``--no-mono-scale`` turns it off to show
+what it is worth.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import cv2
@@ -35,8 +41,12 @@ class DemoConfig:
     fps: float = 30.0
     strip: int = 4
     sequences: int = 1
+    mono_from: float = 1.0  # fraction of each sequence after which camera 2 is withheld
+    mono_scale: bool = True  # the tracker's online mono scale calibration
 
     def __post_init__(self) -> None:
+        if not 0 <= self.mono_from <= 1:
+            raise ValueError(f"mono_from: expected a fraction in [0, 1], got {self.mono_from}")
         if self.frames < 2:
             raise ValueError(f"frames: expected >= 2, got {self.frames}")
         if self.sequences < 1:
@@ -96,6 +106,8 @@ def _track_sequence(config: DemoConfig, tracker, model, seed: int, picture: bool
     noise = [s.variation * rng.standard_normal(model.num_vertices) for s in skins]
     cam0 = rig.cameras[0].camera
     background, _ = sample_background(rng, cam0.width + 64, cam0.height + 16, "clutter")
+    withheld = rig.names[1] if len(rig) > 1 else None
+    mono_start = int(round(config.mono_from * config.frames))
     for f in range(config.frames):
         hands = []
         for side, seq in zip(("right", "left"), seqs, strict=True):
@@ -112,6 +124,9 @@ def _track_sequence(config: DemoConfig, tracker, model, seed: int, picture: bool
                 box = detector.detect(rng, view.hand_id == h)
                 if box is not None:
                     dets.append(Detection(rc.name, hand.side, tuple(box), 0.9))
+        if f >= mono_start and withheld is not None:
+            frames.pop(withheld)
+            dets = [d for d in dets if d.camera != withheld]
         res = tracker.track(frames, dets, f / config.fps)
         out["lost"] += 2 - len(res.hands)
         out["latency"].append(res.timings.total_ms)
@@ -152,15 +167,13 @@ def run(config: DemoConfig) -> dict:
         warm-up), ``per_sequence`` (seed and MKPE of each) and the picture's path.
     """
     from direg3d.handmodel import HandModel
-    from direg3d.runtime import HandTracker, HandTrackerOptions
+    from direg3d.runtime import HandTracker, HandTrackerOptions, MonoScaleSettings
 
     rig = default_rig()
     model = HandModel.default()
-    opts = (
-        HandTrackerOptions(rig=rig)
-        if config.model is None
-        else HandTrackerOptions(model_path=config.model, rig=rig)
-    )
+    opts = HandTrackerOptions(rig=rig, mono_scale=MonoScaleSettings(enabled=config.mono_scale))
+    if config.model is not None:
+        opts = replace(opts, model_path=config.model)
     runs = []
     for s in range(config.sequences):
         # a fresh tracker per sequence (tracks, filters and latency budget): sequence k of N
@@ -181,7 +194,10 @@ def run(config: DemoConfig) -> dict:
         "frames": config.frames,
         "sequences": config.sequences,
         "model": str(tracker.options.model_path),
+        "mono_from": config.mono_from,
+        "mono_scale": config.mono_scale,
         "hands_tracked": len(mono) + len(stereo),
+        "hands_tracked_mono": len(mono),
         "hand_frames_missed": sum(r["lost"] for r in runs),
         "hand_frames_from_tracking_only": sum(r["tracking"] for r in runs),
         "mkpe_mm": _mean(mono + stereo),
@@ -198,7 +214,11 @@ def run(config: DemoConfig) -> dict:
     }
     if config.sequences > 1:
         summary["per_sequence"] = [
-            {"seed": config.seed + s, "mkpe_mm": _mean(r["mono"] + r["stereo"])}
+            {
+                "seed": config.seed + s,
+                "mkpe_mm": _mean(r["mono"] + r["stereo"]),
+                "mkpe_mono_mm": _mean(r["mono"]),
+            }
             for s, r in enumerate(runs)
         ]
     return summary
@@ -219,20 +239,40 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--out", type=Path, default=d.out)
     p.add_argument("--frames", type=int, default=d.frames)
     p.add_argument("--seed", type=int, default=d.seed)
-    p.add_argument("--model", type=Path, default=None, help="ONNX model (default: shipped int8)")
+    p.add_argument(
+        "--model", type=Path, default=None, help="ONNX model (default: the shipped int8 build)"
+    )
     p.add_argument(
         "--sequences",
         type=int,
         default=d.sequences,
         help="sequences to track (seeds seed, seed+1, ...); MKPE is over all of them",
     )
+    p.add_argument(
+        "--mono-from",
+        type=float,
+        default=d.mono_from,
+        help="withhold the second camera from this fraction of each sequence on (mono tracking)",
+    )
+    p.add_argument(
+        "--no-mono-scale",
+        action="store_true",
+        help="turn off the tracker's mono scale learnt from stereo frames",
+    )
     a = p.parse_args(argv)
     try:
         cfg = DemoConfig(
-            out=a.out, frames=a.frames, seed=a.seed, model=a.model, sequences=a.sequences
+            out=a.out,
+            frames=a.frames,
+            seed=a.seed,
+            model=a.model,
+            sequences=a.sequences,
+            mono_from=a.mono_from,
+            mono_scale=not a.no_mono_scale,
         )
     except ValueError as exc:  # the config names the option; the CLI adds the dashes
-        p.error(f"--{exc}")
+        name, _, why = str(exc).partition(":")
+        p.error(f"--{name.replace('_', '-')}:{why}")
     print(json.dumps(run(cfg), indent=1))
 
 

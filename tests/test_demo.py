@@ -57,3 +57,22 @@ def test_cli_prints_the_summary_as_json(tmp_path, capsys):
     main(["--out", str(tmp_path), "--frames", "3", "--seed", "2"])
     s = json.loads(capsys.readouterr().out)
     assert s["frames"] == 3 and s["sequences"] == 1 and (tmp_path / "demo.png").exists()
+
+
+def test_mono_from_withholds_the_second_camera_and_mono_scale_only_moves_mono(tmp_path):
+    """--mono-from 0.5: the second half of the sequence is tracked mono; the online mono scale
+    learnt in the first half changes only the mono hand-frames."""
+    pytest.importorskip("numba")
+    on = run(DemoConfig(out=tmp_path / "on", frames=12, seed=5, strip=2, mono_from=0.5))
+    off = run(
+        DemoConfig(
+            out=tmp_path / "off", frames=12, seed=5, strip=2, mono_from=0.5, mono_scale=False
+        )
+    )
+    assert on["hands_tracked"] == off["hands_tracked"] > 0
+    # at most the 2 x 6 hand-frames of the first half can be stereo
+    assert on["hands_tracked_mono"] >= on["hands_tracked"] - 12
+    assert on["mkpe_stereo_mm"] == off["mkpe_stereo_mm"]
+    assert on["mkpe_mono_mm"] != off["mkpe_mono_mm"]
+    with pytest.raises(ValueError, match=r"mono_from: expected a fraction in \[0, 1\], got 1.5"):
+        DemoConfig(mono_from=1.5)

@@ -10,6 +10,8 @@ from direg3d.runtime import (
     HandTracker,
     HandTrackerOptions,
     LatencyBudget,
+    MonoScaleCalibration,
+    MonoScaleSettings,
     OneEuroFilter,
     OneEuroSettings,
 )
@@ -163,6 +165,89 @@ def test_calibrated_hand_size_scales_mono_about_camera(setup):
         np.testing.assert_allclose(sb.hand(ha.side).keypoints, ha.keypoints, atol=1e-6)
     with pytest.raises(ValueError, match="hand_size_m"):
         HandTrackerOptions(model_path=setup["fp32"], hand_size_m=83.0)
+
+
+def test_mono_scale_learnt_from_stereo_frames(setup):
+    """Stereo frames teach the tracker each side's mono -> metric scale (least squares about each
+    view's camera centre, median of the logs); later mono results are scaled by it about their
+    camera centre, stereo ones never; hand_size_m, where given, wins."""
+    loose = MonoScaleSettings(min_samples=4, max_log_ratio=5.0)  # random weights: any ratio
+    left = [d for d in setup["dets"] if d.camera == "left"]
+    right = [d for d in setup["dets"] if d.camera == "right"]
+    rig = setup["rig"]
+    with (
+        make(setup, detection_free=False, mono_scale=loose) as c,
+        make(setup, detection_free=False, mono_scale=MonoScaleSettings(enabled=False)) as r,
+    ):
+        assert c.mono_scale("right") is None  # nothing learnt yet
+        stereo_c = [c.track(setup["frames"], setup["dets"], t) for t in (0.0, 0.1)]
+        empty = c.track(setup["frames"], [], 0.2)  # drops the tracks (and their filters)
+        assert not empty.hands
+        mono_c = c.track(setup["frames"], left, 0.3)
+        stereo_r = r.track(setup["frames"], setup["dets"], 0.0)
+        mono_left = r.track(setup["frames"], left, 0.1)
+        mono_right = r.track(setup["frames"], right, 0.2)
+    for hand in stereo_c[1].hands:
+        np.testing.assert_allclose(hand.keypoints, stereo_r.hand(hand.side).keypoints, atol=1e-6)
+        assert hand.mono_scale == 1.0
+    assert mono_c.hands
+    for hand in mono_c.hands:
+        # the expected scale from the reference tracker's results, in the rig frame (a rotation
+        # of each virtual frame about the same centre, so the same least-squares scale)
+        p = stereo_r.hand(hand.side).keypoints
+        logs = []
+        for name, mono in (("left", mono_left), ("right", mono_right)):
+            o = rig[name].T_rig_cam[:3, 3]
+            m = mono.hand(hand.side).keypoints - o
+            logs.append(np.log(float((m * (p - o)).sum() / (m * m).sum())))
+        want = float(np.exp(np.mean(logs)))  # median of [a, a, b, b]
+        assert c.mono_scale(hand.side) == pytest.approx(want, rel=1e-4)
+        assert hand.mono_scale == pytest.approx(want, rel=1e-4)
+        o = rig["left"].T_rig_cam[:3, 3]
+        np.testing.assert_allclose(
+            hand.keypoints - o, want * (mono_left.hand(hand.side).keypoints - o), atol=1e-5
+        )
+    from direg3d.handmodel import HandModel
+
+    fixed = 1.05
+    size = fixed * HandModel.default().mean_hand_size()
+    with make(setup, detection_free=False, mono_scale=loose, hand_size_m=size) as h:
+        h.track(setup["frames"], setup["dets"], 0.0)
+        h.track(setup["frames"], setup["dets"], 0.1)
+        assert h.mono_scale("left") == pytest.approx(fixed)
+        assert h.scale_calibration.samples("left") == 4  # learnt, but the user's size wins
+    with pytest.raises(ValueError, match="side: expected 'left' or 'right', got 'both'"):
+        h.mono_scale("both")
+
+
+def test_mono_scale_calibration_median_outliers_and_fallback():
+    rng = np.random.default_rng(0)
+    mono = rng.normal(0, 0.03, (21, 3)) + [0.0, 0.0, 0.45]
+    cal = MonoScaleCalibration(MonoScaleSettings(min_samples=5, max_log_ratio=0.3))
+    for _ in range(4):
+        assert cal.add("right", mono, 1.08 * mono)
+        assert cal.scale("right") is None  # fewer than min_samples
+    assert not cal.add("right", mono, 1.5 * mono)  # |log 1.5| = 0.41 > 0.3: a broken result
+    assert not cal.add("right", np.zeros((21, 3)), mono)
+    assert cal.add("right", mono, 1.10 * mono + 1e-4)
+    assert cal.samples("right") == 5
+    assert cal.scale("right") == pytest.approx(1.08, rel=1e-3)  # the median, not the mean
+    assert cal.scale("left") == pytest.approx(1.08, rel=1e-3)  # borrows the other hand's
+    for _ in range(5):
+        cal.add("left", mono, 0.95 * mono)
+    assert cal.scale("left") == pytest.approx(0.95) and cal.scale("right") == pytest.approx(1.08)
+    cal.reset()
+    assert cal.scale("right") is None and cal.samples("left") == 0
+    off = MonoScaleCalibration(MonoScaleSettings(enabled=False, min_samples=1))
+    off.add("right", mono, mono)
+    assert off.scale("right") is None
+    for kw, match in (
+        ({"window": 0}, "window: expected >= 1"),
+        ({"min_samples": 20, "window": 10}, r"min_samples: expected in \[1, window=10\], got 20"),
+        ({"max_log_ratio": 0.0}, "max_log_ratio: expected > 0"),
+    ):
+        with pytest.raises(ValueError, match=match):
+            MonoScaleSettings(**kw)
 
 
 def test_more_than_four_and_no_detections(setup):

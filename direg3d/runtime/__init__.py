@@ -3,6 +3,7 @@
 from direg3d.runtime.budget import BudgetSettings, LatencyBudget
 from direg3d.runtime.filters import OneEuroFilter, OneEuroSettings
 from direg3d.runtime.results import Detection, FrameTimings, HandResult, HandTrackerResult
+from direg3d.runtime.scale import MonoScaleCalibration, MonoScaleSettings
 from direg3d.runtime.session import ModelSession
 from direg3d.runtime.tracker import HandTracker, HandTrackerOptions
 
@@ -16,6 +17,8 @@ __all__ = [
     "HandTrackerResult",
     "LatencyBudget",
     "ModelSession",
+    "MonoScaleCalibration",
+    "MonoScaleSettings",
     "OneEuroFilter",
     "OneEuroSettings",
 ]

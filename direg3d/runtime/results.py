@@ -43,7 +43,9 @@ class HandResult:
     the predicted variance; pose (45,) and shape (10,) of the hand model (a left hand's are
     those of the right hand it mirrors); global_rotation (3, 3) the hand frame in the rig frame
     (for a left hand, of the mirrored right hand, with the mirror applied: det = -1);
-    views: camera names whose crops were used (two: fused by the stereo head).
+    views: camera names whose crops were used (two: fused by the stereo head); mono_scale: the
+    factor a mono result was scaled by about its camera centre (``HandTracker.mono_scale``; 1
+    for stereo results and uncalibrated mono ones).
     """
 
     side: str
@@ -56,6 +58,7 @@ class HandResult:
     views: tuple[str, ...]
     stereo: bool
     from_detection: bool = True
+    mono_scale: float = 1.0
 
 
 @dataclass(frozen=True, eq=False)

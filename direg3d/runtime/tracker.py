@@ -31,6 +31,7 @@ from direg3d.geometry.views import camera_params, prepare_views, warp_crops
 from direg3d.runtime.budget import BudgetSettings, LatencyBudget
 from direg3d.runtime.filters import OneEuroFilter, OneEuroSettings
 from direg3d.runtime.results import Detection, FrameTimings, HandResult, HandTrackerResult
+from direg3d.runtime.scale import MonoScaleCalibration, MonoScaleSettings
 from direg3d.runtime.session import ModelSession
 
 SIDES = ("right", "left")
@@ -59,7 +60,9 @@ class HandTrackerOptions:
     built-in hand is about 0.83): one camera sees a hand's angular size only, so the network
     places a mono hand as if it were the mean hand; with this set, mono results are scaled
     about their camera's centre by hand_size_m / mean size (stereo results are metric already
-    and are left alone). None: no correction.
+    and are left alone). None: mono_scale decides. mono_scale: without hand_size_m, the scale
+    of mono results is learnt online from the frames where both cameras see the hand
+    (``runtime/scale.py``); ``MonoScaleSettings(enabled=False)``: no correction.
     """
 
     model_path: Path = field(default_factory=_default_model)
@@ -74,6 +77,7 @@ class HandTrackerOptions:
     max_distance_m: float = 1.0
     warmup_runs: int = 10
     hand_size_m: float | None = None
+    mono_scale: MonoScaleSettings = field(default_factory=MonoScaleSettings)
 
     def __post_init__(self) -> None:
         if self.hand_size_m is not None and not 0.5 <= self.hand_size_m <= 1.2:
@@ -130,7 +134,8 @@ class HandTracker:
         self.budget = LatencyBudget(o.budget)
         self._filters = {s: OneEuroFilter(o.filter) for s in SIDES}
         self._last: dict[str, HandResult] = {}
-        self._mono_scale = 1.0
+        self._mono_scale = None  # hand_size_m's fixed factor; None: the online estimate
+        self.scale_calibration = MonoScaleCalibration(o.mono_scale)
         if o.hand_size_m is not None:
             from direg3d.handmodel import HandModel
 
@@ -153,6 +158,16 @@ class HandTracker:
 
     def close(self) -> None:
         self.model.session = None  # releases onnxruntime's memory
+
+    def mono_scale(self, side: str) -> float | None:
+        """The factor a mono result of ``side`` is scaled by about its camera centre now:
+        hand_size_m / mean size where given, else the online estimate (None until enough frames
+        have seen that hand, or the other, in stereo)."""
+        if side not in SIDES:
+            raise ValueError(f"side: expected 'left' or 'right', got {side!r}")
+        if self._mono_scale is not None:
+            return self._mono_scale
+        return self.scale_calibration.scale(side)
 
     @property
     def tracked_sides(self) -> tuple[str, ...]:
@@ -300,7 +315,7 @@ class HandTracker:
         t1 = time.perf_counter()
         out = self.model.run(self._crops[:n], self._meta[:n], pairs, stereo)
         t2 = time.perf_counter()
-        hands = self._postprocess(crops, views.rotations, out, pair_sides, pairs, timestamp)
+        hands = self._postprocess(crops, views.rotations, out, pair_sides, pairs, stereo, timestamp)
         t3 = time.perf_counter()
         total = (t3 - t0) * 1e3
         self.budget.update(total, True)
@@ -337,7 +352,9 @@ class HandTracker:
         s = np.array(stereo, np.float32).reshape(-1, 12)
         return p, s, sides
 
-    def _postprocess(self, crops, rotations, out, pair_sides, pairs, timestamp) -> list[HandResult]:
+    def _postprocess(
+        self, crops, rotations, out, pair_sides, pairs, stereo, timestamp
+    ) -> list[HandResult]:
         hands = []
         for side in SIDES:
             mine = [i for i, c in enumerate(crops) if c.side == side]
@@ -365,8 +382,9 @@ class HandTracker:
                 to_cam = MIRROR_CAMERA @ to_cam
             t = self._t_rig_cam[k]
             r = t[:3, :3] @ to_cam
-            # a calibrated hand size fixes a mono hand's depth (scale about the camera centre)
-            f = self._mono_scale if not pre else 1.0
+            # a calibrated hand size, or the scale learnt from stereo frames, fixes a mono
+            # hand's depth (scale about the camera centre)
+            f = 1.0 if pre else (self.mono_scale(side) or 1.0)
             kps = (f * out[pre + "keypoints"][row]) @ r.T + t[:3, 3]
             verts = (f * out[pre + "vertices"][row]) @ r.T + t[:3, 3]
             sigma = np.exp(0.5 * out[pre + "logvar"][row])
@@ -376,6 +394,8 @@ class HandTracker:
                 self._last.pop(side, None)
                 self._filters[side].reset()
                 continue
+            if pre:  # both views' mono predictions against the metric stereo result
+                self._learn_scale(side, out, int(pairs[p, 0]), int(pairs[p, 1]), p, stereo[p])
             kps = self._filters[side](kps, timestamp)
             hand = HandResult(
                 side=side,
@@ -388,10 +408,19 @@ class HandTracker:
                 views=views,
                 stereo=pre == "pair_",
                 from_detection=any(crops[j].from_detection for j in mine),
+                mono_scale=f,
             )
             self._last[side] = hand
             hands.append(hand)
         return hands
+
+    def _learn_scale(self, side: str, out, a: int, b: int, p: int, stereo_ab: np.ndarray) -> None:
+        """Virtual frames a and b have the camera centres as origins, so the stereo keypoints
+        (view a's frame) in view b's frame are ``R_ab x + t_ab`` (the pair's stereo vector)."""
+        pk = out["pair_keypoints"][p]
+        r_ab, t_ab = stereo_ab[:9].reshape(3, 3), stereo_ab[9:12]
+        self.scale_calibration.add(side, out["keypoints"][a], pk)
+        self.scale_calibration.add(side, out["keypoints"][b], pk @ r_ab.T + t_ab)
 
     def _timings(self, pre: float, inf: float, post: float, total: float) -> FrameTimings:
         p50, p99 = self.budget.percentiles()
