@@ -17,6 +17,7 @@ from __future__ import annotations
 import argparse
 import json
 import platform
+import re
 from pathlib import Path
 
 from direg3d.assets import MODEL_CARD
@@ -119,6 +120,12 @@ def _data_lines(cards: list[Path]) -> list[str]:
     ]
 
 
+def _stage_number(path: Path, default: int) -> int:
+    """N of a ``stageN.json`` stage summary; ``default`` (its place in the list) otherwise."""
+    m = re.fullmatch(r"stage(\d+)", Path(path).stem)
+    return int(m.group(1)) if m else default
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument(
@@ -159,12 +166,20 @@ def main() -> None:
     )
     a = p.parse_args()
     stages = [_load(t) for t in a.train]
+    # a stage is numbered by its file (stages/stageN.json); gaps are stages that did not ship
+    numbers = [_stage_number(t, i) for i, t in enumerate(a.train, 1)]
     ev, ood = _load(a.eval), _load(a.ood)
     exp, abl = _load(a.export), _load(a.ablations)
     tc = _load(a.test_card)
     train_lines = []
     total_min = 0.0
-    for i, train in enumerate(stages, 1):
+    for k, (i, train) in enumerate(zip(numbers, stages, strict=True)):
+        skipped = range(numbers[k - 1] + 1 if k else i, i)
+        for n in skipped:
+            train_lines.append(
+                f"- Stage {n}: trained, not shipped (its validation did not beat the stage before; "
+                "`benchmarks/results/not_shipped/`); the next stage starts from the one before it."
+            )
         cfg = train["config"]
         init = f" --init {cfg['init']}" if cfg.get("init") else ""
         # an empty backbone with --init means the checkpoint's own (no flag given)
@@ -186,7 +201,7 @@ def main() -> None:
         if train.get("wall_note"):
             train_lines.append(f"  ({train['wall_note']}.)")
     if stages:
-        unrecorded = [str(i) for i, t in enumerate(stages, 1) if not t.get("machine")]
+        unrecorded = [str(i) for i, t in zip(numbers, stages, strict=True) if not t.get("machine")]
         gpu = any(t.get("machine", {}).get("device", "cpu") != "cpu" for t in stages)
         where = (
             f"; stages {', '.join(unrecorded)} did not record their machine (2-core {platform.machine()} CPUs)"
@@ -194,7 +209,7 @@ def main() -> None:
             else ""
         )
         train_lines.append(
-            f"- Total wall time {total_min:.1f} min (torch {__import__('torch').__version__}){where}; {'a GPU for some stages' if gpu else 'no GPU'}. Checkpoint shipped: {a.shipped}."
+            f"- Total wall time of the stages above {total_min:.1f} min (torch {__import__('torch').__version__}){where}; {'a GPU for some stages' if gpu else 'no GPU'}. Checkpoint shipped: {a.shipped}."
         )
     lines = [
         "# direg3d default model",

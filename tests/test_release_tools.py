@@ -79,7 +79,10 @@ def test_model_card_lists_every_kept_stage_and_data_set(tmp_path):
     r = _run("model_card.py", *args, "--out", str(out))
     assert r.returncode == 0, r.stderr
     text = out.read_text()
-    for i, s in enumerate(stages, 1):
+    numbers = [int(s.stem[5:]) for s in stages]
+    for n in set(range(1, max(numbers) + 1)) - set(numbers):  # a stage that did not ship
+        assert f"- Stage {n}: trained, not shipped" in text
+    for i, s in zip(numbers, stages, strict=True):
         summary = json.loads(s.read_text())
         line = next(x for x in text.splitlines() if x.startswith(f"- Stage {i}: "))
         assert f"{summary['steps']} steps" in line
