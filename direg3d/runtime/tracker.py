@@ -62,7 +62,9 @@ class HandTrackerOptions:
     about their camera's centre by hand_size_m / mean size (stereo results are metric already
     and are left alone). None: mono_scale decides. mono_scale: without hand_size_m, the scale
     of mono results is learnt online from the frames where both cameras see the hand
-    (``runtime/scale.py``); ``MonoScaleSettings(enabled=False)``: no correction.
+    (``runtime/scale.py``; it outlives lost tracks, since the user stays the same: call
+    ``HandTracker.scale_calibration.reset()`` when another user puts the headset on);
+    ``MonoScaleSettings(enabled=False)``: no correction.
     """
 
     model_path: Path = field(default_factory=_default_model)
