@@ -44,8 +44,9 @@ def _resolve(model: str) -> Path:
     ``int8_vnni``: one build by name; ``fp32``; anything else: a path."""
     from direg3d.assets import DEFAULT_FP32, DEFAULT_INT8, DEFAULT_INT8_VNNI, shipped_int8_model
 
+    if model == "int8":  # reads the CPU's flags, so only when asked
+        return shipped_int8_model()
     named = {
-        "int8": shipped_int8_model(),
         "int8_reduce_range": DEFAULT_INT8,
         "int8_vnni": DEFAULT_INT8_VNNI,
         "fp32": DEFAULT_FP32,

@@ -118,6 +118,7 @@ def run(cfg: ExportConfig) -> dict:
         fixed = export_onnx(net, norm, cfg.out / f"{cfg.name}_fp32_fixed.onnx", fixed=True)
         report["files"]["fp32_fixed"] = fixed.name
     report["latency_4crops_ms"] = {"fp32": latency_ms(fp32, cfg.threads)}
+    report["machine"] = cpu_description()  # latency and int8 accuracy depend on the CPU
     steps.update()
     if cfg.int8:
         if cfg.calibration is None:
@@ -165,7 +166,6 @@ def run(cfg: ExportConfig) -> dict:
             report["size_bytes"]["int8_vnni"] = vnni.stat().st_size
             report["latency_4crops_ms"]["int8_vnni"] = latency_ms(vnni, cfg.threads)
             report["quantization_int8_vnni"] = json.loads(vnni_settings.to_json())
-        report["machine"] = cpu_description()
         steps.update()
     if cfg.test_data is not None:
         test = SynthDataset(cfg.test_data)

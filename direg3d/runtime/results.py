@@ -6,6 +6,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+#: the hand sides, as ``Detection.side`` and ``HandResult.side`` name them
+SIDES = ("right", "left")
+
 
 @dataclass(frozen=True)
 class Detection:

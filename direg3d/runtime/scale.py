@@ -20,7 +20,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-SIDES = ("right", "left")
+from direg3d.runtime.results import SIDES
 
 
 @dataclass(frozen=True)

@@ -30,11 +30,16 @@ from direg3d.geometry.stereo import stereo_extrinsics
 from direg3d.geometry.views import camera_params, prepare_views, warp_crops
 from direg3d.runtime.budget import BudgetSettings, LatencyBudget
 from direg3d.runtime.filters import OneEuroFilter, OneEuroSettings
-from direg3d.runtime.results import Detection, FrameTimings, HandResult, HandTrackerResult
+from direg3d.runtime.results import (
+    SIDES,
+    Detection,
+    FrameTimings,
+    HandResult,
+    HandTrackerResult,
+)
 from direg3d.runtime.scale import MonoScaleCalibration, MonoScaleSettings
 from direg3d.runtime.session import ModelSession
 
-SIDES = ("right", "left")
 #: keypoint confidence = exp(-sigma / CONFIDENCE_SCALE_M), sigma the predicted error scale
 CONFIDENCE_SCALE_M = 0.05
 
@@ -397,7 +402,7 @@ class HandTracker:
                 self._filters[side].reset()
                 continue
             if pre:  # both views' mono predictions against the metric stereo result
-                self._learn_scale(side, out, int(pairs[p, 0]), int(pairs[p, 1]), p, stereo[p])
+                self._learn_scale(side, out, pairs[p], p, stereo[p])
             kps = self._filters[side](kps, timestamp)
             hand = HandResult(
                 side=side,
@@ -416,9 +421,11 @@ class HandTracker:
             hands.append(hand)
         return hands
 
-    def _learn_scale(self, side: str, out, a: int, b: int, p: int, stereo_ab: np.ndarray) -> None:
-        """Virtual frames a and b have the camera centres as origins, so the stereo keypoints
-        (view a's frame) in view b's frame are ``R_ab x + t_ab`` (the pair's stereo vector)."""
+    def _learn_scale(self, side: str, out, pair: np.ndarray, p: int, stereo_ab: np.ndarray) -> None:
+        """Pair ``p`` = crops (a, b). Virtual frames a and b have the camera centres as origins,
+        so the stereo keypoints (view a's frame) in view b's frame are ``R_ab x + t_ab`` (the
+        pair's stereo vector)."""
+        a, b = int(pair[0]), int(pair[1])
         pk = out["pair_keypoints"][p]
         r_ab, t_ab = stereo_ab[:9].reshape(3, 3), stereo_ab[9:12]
         self.scale_calibration.add(side, out["keypoints"][a], pk)
