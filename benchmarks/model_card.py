@@ -243,8 +243,26 @@ def main() -> None:
             lines += [
                 _row(f"{h}, int8 ONNX, VNNI build", e8v[h]) for h in ("mono", "stereo") if h in e8v
             ]
+        reg = ev.get("regressed")
+        if reg:  # the 3D heads before the fusion with the 2D head's rays
+            lines += [
+                _row(f"{h}, 3D head alone (no ray fusion)", reg[h])
+                for h in ("mono", "stereo")
+                if h in reg
+            ]
         m = ev["mono"]
         lines += [""]
+        if reg:
+            k2 = ev["keypoints_2d"]
+            fusion = ev["ray_fusion"]
+            lines.append(
+                "- mono / stereo rows: the 3D heads' keypoints fused with the 2D head's rays "
+                "(`direg3d/geometry/ray_fusion.py`: mono moves each keypoint across its ray, "
+                "stereo triangulates it against the prediction), as the runtime gives them; "
+                f"2D head on the test crops: {k2['mean_px']:.2f} px mean, {k2['median_px']:.2f} px "
+                f"median ({k2['l1_per_axis_px']:.2f} px L1 per axis), ray scale "
+                f"{fusion['spread_scale']} x the heatmap spread (at least {fusion['min_sigma_px']} px)."
+            )
         if e8v:
             host = e8v.get("machine", {})
             lines.append(

@@ -38,8 +38,9 @@ def small_export(tmp_path_factory):
     run(SynthCommand(out=root / "data", frames=30, seed=21, workers=1, frames_per_shard=30))
     data = SynthDataset(root / "data")
     torch.manual_seed(0)
-    net = Direg3dNet(
-        HandModel.default(), NetworkConfig(backbone="resnet6_w8", fused=64, latent=16)
+    net = Direg3dNet(  # with the 2D head, as the shipped model has it
+        HandModel.default(),
+        NetworkConfig(backbone="resnet6_w8", fused=64, latent=16, keypoints_2d=True),
     ).eval()
     norm = Normalizers.fit(data)
     save_checkpoint(root / "small.pt", net, norm, {"step": 0})

@@ -291,3 +291,46 @@ def test_prefetching_stream_yields_the_sampled_batches(data):
     np.testing.assert_array_equal(
         np.round(got["crops"][:, 0].numpy() * 255).astype(np.uint8), data["crop_image"][idx]
     )
+
+
+def test_keypoints_2d_head_shares_the_backbone_pass(data):
+    torch.manual_seed(0)
+    cfg = NetworkConfig(backbone="resnet6_w8", fused=64, latent=16, keypoints_2d=True)
+    net = Direg3dNet(HandModel.default(), cfg).eval()
+    b = Batcher(data, Normalizers.fit(data), 0).sample(6, 2)
+    calls = []
+    hook = net.backbone.register_forward_hook(lambda m, i, o: calls.append(i[0].shape[0]))
+    with torch.no_grad():
+        mono, pair = net(b["crops"], b["meta"], b["pairs"], b["stereo"])
+    hook.remove()
+    assert calls == [6], "the 2D head reads the maps of the one backbone pass"
+    k2, spread = mono["keypoints_2d"], mono["keypoints_2d_spread"]
+    assert k2.shape == (6, 21, 2) and spread.shape == (6, 21)
+    # soft-argmax over 4-pixel cells: means inside [2, 126], spreads positive
+    assert float(k2.min()) >= 2.0 and float(k2.max()) <= 126.0 and float(spread.min()) > 0
+    assert "keypoints_2d" not in pair  # the stereo heads use the crops' 2D keypoints
+    # adding a head to a trained network leaves its other outputs as they were
+    import dataclasses
+
+    from direg3d.model.transfer import add_keypoints_2d_head
+
+    plain = Direg3dNet(HandModel.default(), dataclasses.replace(cfg, keypoints_2d=False)).eval()
+    grown = add_keypoints_2d_head(plain).eval()
+    with torch.no_grad():
+        a, _ = plain(b["crops"], b["meta"], b["pairs"], b["stereo"])
+        g, _ = grown(b["crops"], b["meta"], b["pairs"], b["stereo"])
+    assert torch.equal(a["keypoints"], g["keypoints"]) and "keypoints_2d" in g
+
+
+def test_keypoints_2d_head_loss_zero_at_truth_and_masks_outside(data):
+    b = Batcher(data, Normalizers.fit(data), 1).sample(8, 0)
+    gt = b["keypoints_2d"]
+    assert float(L.keypoints_2d_head_loss(gt, gt)) == 0
+    losses = [float(L.keypoints_2d_head_loss(gt + s, gt)) for s in (0.5, 2.0, 8.0)]
+    assert losses == sorted(losses) and losses[0] > 0
+    # a label outside the crop is not learnt (the soft-argmax cannot reach it)
+    outside = gt.clone()
+    outside[:, 0] = torch.tensor([-30.0, 64.0])
+    pred = outside.clone()
+    pred[:, 0] = 64.0
+    assert float(L.keypoints_2d_head_loss(pred, outside)) == 0

@@ -51,16 +51,13 @@ def make(setup, path="fp32", **kw):
     return HandTracker.create(opts)
 
 
-def test_matches_torch_model_on_same_crops(setup):
+def _torch_outputs(setup):
+    """The tracker's crops of the setup frame (by score) through the torch graph, mono only."""
     import torch
 
-    from direg3d.export.graph import InferenceGraph
+    from direg3d.export.graph import InferenceGraph, output_names
     from direg3d.geometry.views import prepare_views, warp_crops
 
-    with make(setup) as tracker:
-        res = tracker.track(setup["frames"], setup["dets"], 0.0)
-    assert len(res.hands) == 2 and all(h.stereo for h in res.hands)
-    # the same crops through the torch graph
     rig = setup["rig"]
     dets = sorted(setup["dets"], key=lambda d: -d.score)
     idx = np.array([rig.index(d.camera) for d in dets])
@@ -84,18 +81,56 @@ def test_matches_torch_model_on_same_crops(setup):
             torch.zeros(0, 2, dtype=torch.long),
             torch.zeros(0, 12),
         )
-    # mono outputs of each crop, mapped to the rig, agree with the tracker's single-view path
+    names = output_names(keypoints_2d=setup["net"].config.keypoints_2d)
+    return dets, idx, views, {k: v.numpy() for k, v in zip(names, out, strict=True)}
+
+
+def _to_rig(setup, kv, side, k, rotation):
+    r = setup["rig"].cameras[k].T_rig_cam
+    to_cam = rotation.T
+    if side == "left":
+        to_cam = np.diag([-1.0, 1, 1]) @ to_cam
+    return kv @ (r[:3, :3] @ to_cam).T + r[:3, 3]
+
+
+def test_fused_mono_results_match_torch_outputs_fused_in_numpy(setup):
+    from direg3d.geometry.ray_fusion import fuse_crops
+
+    dets, idx, views, out = _torch_outputs(setup)
+    assert "keypoints_2d" in out
+    fused = fuse_crops(
+        out["keypoints"],
+        out["logvar"],
+        out["keypoints_2d"],
+        out["keypoints_2d_spread"],
+        views.metadata.astype(np.float32),
+    )
     with make(setup, budget=BudgetSettings(window=10, hold=1)) as tracker:
         tracker.budget.level = 1  # no stereo: each hand from its best view
         mono = tracker.track(setup["frames"], setup["dets"], 0.0)
     for h in mono.hands:
         i = next(j for j, d in enumerate(dets) if d.side == h.side and d.camera == h.views[0])
-        k = idx[i]
-        r = rig.cameras[k].T_rig_cam
-        to_cam = views.rotations[i].T
-        if h.side == "left":
-            to_cam = np.diag([-1.0, 1, 1]) @ to_cam
-        ref = out[0][i].numpy() @ (r[:3, :3] @ to_cam).T + r[:3, 3]
+        ref = _to_rig(setup, fused[i], h.side, idx[i], views.rotations[i])
+        assert np.abs(h.keypoints - ref).max() < 1e-4
+        raw = _to_rig(setup, out["keypoints"][i], h.side, idx[i], views.rotations[i])
+        assert np.abs(h.keypoints - raw).max() > 1e-6  # the fusion moved them
+
+
+def test_matches_torch_model_on_same_crops(setup):
+    from direg3d.geometry.ray_fusion import RayFusionSettings
+
+    with make(setup) as tracker:
+        res = tracker.track(setup["frames"], setup["dets"], 0.0)
+    assert len(res.hands) == 2 and all(h.stereo for h in res.hands)
+    # the same crops through the torch graph; the 3D heads alone (no ray fusion)
+    dets, idx, views, out = _torch_outputs(setup)
+    off = RayFusionSettings(enabled=False)
+    with make(setup, budget=BudgetSettings(window=10, hold=1), ray_fusion=off) as tracker:
+        tracker.budget.level = 1  # no stereo: each hand from its best view
+        mono = tracker.track(setup["frames"], setup["dets"], 0.0)
+    for h in mono.hands:
+        i = next(j for j, d in enumerate(dets) if d.side == h.side and d.camera == h.views[0])
+        ref = _to_rig(setup, out["keypoints"][i], h.side, idx[i], views.rotations[i])
         assert np.abs(h.keypoints - ref).max() < 1e-4
 
 

@@ -162,3 +162,19 @@ def test_ddp_two_processes(data_run, tmp_path):
     assert res.returncode == 0, res.stderr[-2000:]
     summary = json.loads((out / "train_summary.json").read_text())
     assert summary["steps"] == 4 and (out / "last.pt").is_file()
+
+
+def test_init_adds_the_2d_head_and_trains_it(data_run, tmp_path):
+    out = tmp_path / "kp2d"
+    main(
+        ["--data", str(data_run / "data"), "--out", str(out), "--init", str(data_run / "last.pt")]
+        + ["--keypoints-2d", "--lr-2d-head-scale", "5", "--steps", "3", "--val-every", "3", *TINY]
+    )
+    ck = torch.load(out / "last.pt", map_location="cpu", weights_only=False)
+    assert ck["network"]["keypoints_2d"] is True
+    assert any(k.startswith("keypoints_2d.") for k in ck["state_dict"])
+    logged = [r for r in csv.DictReader((out / "log.csv").open()) if r["loss"]]
+    assert all(float(r["mono/keypoints_2d_head"]) > 0 for r in logged)
+    # the head's learning rate is lr x its scale (the fresh head on a trained network)
+    groups = ck["optimizer"]["param_groups"]
+    assert sorted(g["lr_scale"] for g in groups) == [1.0, 5.0]

@@ -20,6 +20,7 @@ from tqdm import tqdm
 
 from direg3d.assets import DEFAULT_CHECKPOINT
 from direg3d.calibration.readers import CalibrationMethod, SynthCalibrationReader
+from direg3d.export.graph import OUTPUTS, OUTPUTS_2D
 from direg3d.export.onnx_export import INPUTS, example_inputs, export_onnx, torch_reference
 from direg3d.export.predictor import OnnxPredictor, make_session
 from direg3d.export.quantize import (
@@ -100,17 +101,23 @@ def run(cfg: ExportConfig) -> dict:
     fp32 = export_onnx(net, norm, cfg.out / f"{cfg.name}_fp32.onnx", with_decoder=cfg.with_decoder)
     steps.update()
     sess = make_session(fp32, cfg.threads)
-    diffs = []
+    diffs, diffs_px = [], []
     source = cfg.test_data or cfg.calibration
     real = SynthDataset(source) if source is not None else None
+    metric = 2 * len(OUTPUTS)  # the 3D outputs (metres, radians) come first, 2D ones (pixels) next
     for n, p in ((4, 2), (1, 0), (2, 1), (3, 0)):
         ex = data_inputs(real, n, p) if real is not None else example_inputs(n, p, seed=n)
         out = sess.run(None, {k: ex[k] for k in INPUTS})
         ref = torch_reference(net, norm, ex)
-        diffs.append(
-            max(float(np.abs(a - b).max()) for a, b in zip(out, ref, strict=False) if a.size)
-        )
+        err = [
+            float(np.abs(a - b).max()) if a.size else 0.0 for a, b in zip(out, ref, strict=False)
+        ]
+        n2d = len(OUTPUTS_2D) if net.config.keypoints_2d else 0
+        diffs.append(max(err[:metric] + err[metric + n2d :]))
+        diffs_px.append(max(err[metric : metric + n2d], default=0.0))
     report["fp32_vs_torch_max_abs_m"] = max(diffs)
+    if net.config.keypoints_2d:
+        report["fp32_vs_torch_max_abs_px"] = max(diffs_px)
     report["fp32_vs_torch_inputs"] = str(source) if source is not None else "random"
     report["files"] = {"fp32": fp32.name}
     report["size_bytes"] = {"fp32": fp32.stat().st_size}

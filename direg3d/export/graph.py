@@ -6,7 +6,9 @@ Inputs (dynamic variant): ``crops`` uint8 [N, 1, 128, 128] (N = 1..4), raw ``met
 statistics happens inside the graph. Outputs: per crop ``keypoints`` [N, 21, 3], ``logvar``
 [N, 21], ``vertices`` [N, V, 3], ``rotation`` [N, 3, 3], ``pose`` [N, 45], ``shape`` [N, 10],
 ``wrist`` [N, 3]; per pair the same with a ``pair_`` prefix, all in the crop's (pair: its
-first crop's) virtual camera frame, metres.
+first crop's) virtual camera frame, metres. A network with the 2D head also gives per crop
+``keypoints_2d`` [N, 21, 2] (crop pixels) and ``keypoints_2d_spread`` [N, 21] (pixels), after
+the pair outputs.
 
 The fixed variant takes exactly 4 crops and 2 pairs plus ``crop_valid`` [4] and ``pair_valid``
 [2] float masks (an accelerator such as QNN wants static shapes); outputs of invalid slots are
@@ -22,6 +24,7 @@ from direg3d.model import Direg3dNet
 from direg3d.train.data import Normalizers
 
 OUTPUTS = ("keypoints", "logvar", "vertices", "rotation", "pose", "shape", "wrist")
+OUTPUTS_2D = ("keypoints_2d", "keypoints_2d_spread")
 
 
 class InferenceGraph(nn.Module):
@@ -42,12 +45,14 @@ class InferenceGraph(nn.Module):
     def forward(self, crops, meta, pairs, stereo, crop_valid=None, pair_valid=None):
         x = crops.to(torch.float32) * (1.0 / 255.0)
         m = meta * self.meta_scale + self.meta_offset
-        feats = self.net.forward_features(x, m)
+        feats, kp2d = self.net.forward_image(x, m)
         mono = self.net.forward_head(feats, with_decoder=self.with_decoder)
         s = stereo * self.stereo_scale + self.stereo_offset
         pf = self.net.forward_stereo_features(feats, pairs, s)
         pair = self.net.forward_head(pf, stereo=True)
         outs = [mono[k] for k in OUTPUTS] + [pair[k] for k in OUTPUTS]
+        if kp2d is not None:
+            outs += list(kp2d[:2])  # keypoints and spread; the logits are for training
         if self.with_decoder:
             outs.append(mono["vertices_decoder"])
         if self.fixed:
@@ -63,6 +68,7 @@ class InferenceGraph(nn.Module):
         return tuple(outs)
 
 
-def output_names(with_decoder: bool = False) -> list[str]:
+def output_names(with_decoder: bool = False, keypoints_2d: bool = False) -> list[str]:
     names = list(OUTPUTS) + [f"pair_{k}" for k in OUTPUTS]
+    names += list(OUTPUTS_2D) if keypoints_2d else []
     return names + ["vertices_decoder"] if with_decoder else names

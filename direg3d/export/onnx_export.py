@@ -51,7 +51,7 @@ def export_onnx(
         args += [torch.ones(4), torch.ones(2)]
         names += ["crop_valid", "pair_valid"]
     else:
-        outs = output_names(with_decoder)
+        outs = output_names(with_decoder, net.config.keypoints_2d)
         dynamic = {"crops": {0: "N"}, "meta": {0: "N"}, "pairs": {0: "P"}, "stereo": {0: "P"}}
         dynamic.update({o: {0: "P" if o.startswith("pair_") else "N"} for o in outs})
     with warnings.catch_warnings():
@@ -61,7 +61,7 @@ def export_onnx(
             tuple(args),
             str(path),
             input_names=names,
-            output_names=output_names(with_decoder),
+            output_names=output_names(with_decoder, net.config.keypoints_2d),
             dynamic_axes=dynamic,
             opset_version=OPSET,
             dynamo=False,

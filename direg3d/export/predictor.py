@@ -28,8 +28,12 @@ class OnnxPredictor:
 
     def __call__(self, crops, meta_raw, pairs, stereo_raw):
         n = crops.shape[0]
-        kps = np.zeros((n, 21, 3))
+        crop_out = {"keypoints": np.zeros((n, 21, 3)), "logvar": np.zeros((n, 21))}
+        if "keypoints_2d" in self.outputs:
+            crop_out["keypoints_2d"] = np.zeros((n, 21, 2))
+            crop_out["keypoints_2d_spread"] = np.zeros((n, 21))
         pk = np.zeros((len(pairs), 21, 3))
+        plv = np.zeros((len(pairs), 21))
         if len(pairs):
             # each pair runs with its own two crops (up to two pairs per call)
             for s in range(0, len(pairs), 2):
@@ -38,17 +42,22 @@ class OnnxPredictor:
                 local = np.arange(len(idx)).reshape(-1, 2)
                 out = self._run(crops[idx], meta_raw[idx], local, stereo_raw[rows])
                 pk[rows] = out["pair_keypoints"]
-                kps[idx] = out["keypoints"]
-            return kps, pk
-        for s in range(0, n, 4):
-            out = self._run(
-                crops[s : s + 4],
-                meta_raw[s : s + 4],
-                np.zeros((0, 2), np.int64),
-                np.zeros((0, 12), np.float32),
-            )
-            kps[s : s + 4] = out["keypoints"]
-        return kps, pk
+                plv[rows] = out["pair_logvar"]
+                for name, value in crop_out.items():
+                    value[idx] = out[name]
+        else:
+            for s in range(0, n, 4):
+                out = self._run(
+                    crops[s : s + 4],
+                    meta_raw[s : s + 4],
+                    np.zeros((0, 2), np.int64),
+                    np.zeros((0, 12), np.float32),
+                )
+                for name, value in crop_out.items():
+                    value[s : s + 4] = out[name]
+        extras = {k: v for k, v in crop_out.items() if k != "keypoints"}
+        extras["pair_logvar"] = plv
+        return crop_out["keypoints"], pk, extras
 
     def _run(self, crops, meta, pairs, stereo) -> dict:
         feed = {

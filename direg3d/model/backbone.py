@@ -85,10 +85,26 @@ class ResNet(nn.Module):
         self.stages = nn.Sequential(*stages)  # 32 -> 4
         self.grid = grid
         self.pool = nn.AdaptiveAvgPool2d(1) if grid == 1 else nn.Identity()
+        self.widths = tuple(widths)
         self.out_dim = widths[-1] * grid * grid
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return self.pool(self.stages(self.stem(x))).flatten(1)
+    def forward_maps(self, x: torch.Tensor) -> list[torch.Tensor]:
+        """The four stages' feature maps: (N, widths[i], 32 / 2^i, 32 / 2^i)."""
+        maps = []
+        x = self.stem(x)
+        for stage in self.stages:
+            x = stage(x)
+            maps.append(x)
+        return maps
+
+    def forward(
+        self, x: torch.Tensor, return_maps: bool = False
+    ) -> torch.Tensor | tuple[torch.Tensor, list[torch.Tensor]]:
+        """The image feature (N, out_dim); with ``return_maps`` also :meth:`forward_maps`'s
+        output, from the same pass."""
+        maps = self.forward_maps(x)
+        feature = self.pool(maps[-1]).flatten(1)
+        return (feature, maps) if return_maps else feature
 
 
 @register("resnet10_w16")

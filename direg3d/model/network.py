@@ -23,6 +23,7 @@ from torch import nn
 
 from direg3d.handmodel import HandLayer, HandModel
 from direg3d.model.backbone import create_backbone
+from direg3d.model.keypoints2d import Keypoints2DHead
 from direg3d.model.spiral import SpiralDecoder, spiral_indices
 
 DEPTH_PRIOR_M = 0.45
@@ -49,6 +50,9 @@ class NetworkConfig:
     fused: int = 256
     latent: int = 64
     decoder: bool = True
+    # a 2D keypoint head on the backbone's maps (direg3d.model.keypoints2d): the crop pixels
+    # that the geometric fits (direg3d.geometry.pose_fit) place the 3D hand on
+    keypoints_2d: bool = False
 
 
 class HandHeads(nn.Module):
@@ -122,6 +126,7 @@ class Direg3dNet(nn.Module):
         self.stereo_heads = HandHeads(
             config.fused, config.fused, config.latent, hand_model.num_shape
         )
+        self.keypoints_2d = Keypoints2DHead(self.backbone.widths) if config.keypoints_2d else None
         self.decoder = None
         if config.decoder:
             idx = spiral_indices(hand_model.v_template, hand_model.faces)
@@ -130,7 +135,18 @@ class Direg3dNet(nn.Module):
     # ---------------------------------------------------------------- parts
     def forward_features(self, crops: torch.Tensor, meta: torch.Tensor) -> torch.Tensor:
         """crops (N, 1, 128, 128) float in [0, 1], meta (N, 28) normalised -> (N, fused)."""
-        return self.fusion(torch.cat([self.backbone(crops), self.meta(meta)], dim=1))
+        return self.forward_image(crops, meta)[0]
+
+    def forward_image(
+        self, crops: torch.Tensor, meta: torch.Tensor
+    ) -> tuple[torch.Tensor, tuple[torch.Tensor, ...] | None]:
+        """One backbone pass: fused features (N, fused) and, with the 2D head, its keypoints
+        (N, 21, 2) in crop pixels, their spread (N, 21) in pixels and its logits (N, 21, 1024)
+        (else ``None``)."""
+        image, maps = self.backbone(crops, return_maps=True)
+        feats = self.fusion(torch.cat([image, self.meta(meta)], dim=1))
+        kp2d = self.keypoints_2d(maps) if self.keypoints_2d is not None else None
+        return feats, kp2d
 
     def forward_stereo_features(
         self, features: torch.Tensor, pairs: torch.Tensor, stereo: torch.Tensor
@@ -196,8 +212,10 @@ class Direg3dNet(nn.Module):
 
         ``decoder_rows`` (training): the decoder runs on that many crops and half as many pairs.
         """
-        feats = self.forward_features(crops, meta)
+        feats, kp2d = self.forward_image(crops, meta)
         mono = self.forward_head(feats, with_decoder=with_decoder, decoder_rows=decoder_rows)
+        if kp2d is not None:
+            mono["keypoints_2d"], mono["keypoints_2d_spread"], mono["keypoints_2d_logits"] = kp2d
         pair_out = None
         if pairs.shape[0] > 0:
             pf = self.forward_stereo_features(feats, pairs, stereo)

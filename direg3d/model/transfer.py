@@ -100,3 +100,19 @@ def grow_network(src: Direg3dNet, dst: Direg3dNet) -> Direg3dNet:
         new_state[name] = old
     dst.load_state_dict(new_state)
     return dst
+
+
+def add_keypoints_2d_head(net: Direg3dNet) -> Direg3dNet:
+    """A copy of a trained network with a fresh 2D keypoint head (``NetworkConfig.keypoints_2d``);
+    every other output is unchanged (the head only reads the backbone's maps)."""
+    import dataclasses
+
+    if net.config.keypoints_2d:
+        return net
+    from direg3d.handmodel import HandModel
+
+    grown = Direg3dNet(HandModel.default(), dataclasses.replace(net.config, keypoints_2d=True))
+    missing, unexpected = grown.load_state_dict(net.state_dict(), strict=False)
+    if unexpected or any(not k.startswith("keypoints_2d.") for k in missing):
+        raise ValueError(f"network: cannot add a 2D head (missing {missing}, extra {unexpected})")
+    return grown

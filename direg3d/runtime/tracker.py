@@ -3,8 +3,9 @@
 Data flow of one frame: validate -> (detection-free) predicted boxes for hands without a
 detection -> choose <= 4 crops by score, drop what the latency budget sheds -> square, mirror
 left hands, R_vc, metadata, crop affines for all boxes in one vectorised pass -> crops into the
-preallocated batch -> one ``session.run`` -> virtual camera -> camera -> rig, un-mirror -> One
-Euro filter -> confidence gating -> results.
+preallocated batch -> one ``session.run`` -> (a model with the 2D head) 3D keypoints fused with
+the 2D keypoints' rays, ``geometry/ray_fusion.py`` -> virtual camera -> camera -> rig,
+un-mirror -> One Euro filter -> confidence gating -> results.
 
 Bad input: a frame of the wrong dtype, shape or size, or an unknown camera, raises
 ``ValueError`` naming the argument before any state changes. A detection with NaN, a degenerate
@@ -26,6 +27,7 @@ import numpy as np
 
 from direg3d.geometry import Rig, default_rig
 from direg3d.geometry.mirror import MIRROR_CAMERA, mirror_transform
+from direg3d.geometry.ray_fusion import RayFusionSettings, fuse_crops, fuse_pairs
 from direg3d.geometry.stereo import stereo_extrinsics
 from direg3d.geometry.views import camera_params, prepare_views, warp_crops
 from direg3d.runtime.budget import BudgetSettings, LatencyBudget
@@ -69,7 +71,10 @@ class HandTrackerOptions:
     of mono results is learnt online from the frames where both cameras see the hand
     (``runtime/scale.py``; it outlives lost tracks, since the user stays the same: call
     ``HandTracker.scale_calibration.reset()`` when another user puts the headset on);
-    ``MonoScaleSettings(enabled=False)``: no correction.
+    ``MonoScaleSettings(enabled=False)``: no correction. ray_fusion: how a model with the 2D
+    head refines its 3D keypoints with the 2D keypoints' rays (one view: across the ray; two
+    views: triangulated against the prediction); ``RayFusionSettings(enabled=False)``: the 3D
+    heads alone. Models without the 2D head ignore it.
     """
 
     model_path: Path = field(default_factory=_default_model)
@@ -85,6 +90,7 @@ class HandTrackerOptions:
     warmup_runs: int = 10
     hand_size_m: float | None = None
     mono_scale: MonoScaleSettings = field(default_factory=MonoScaleSettings)
+    ray_fusion: RayFusionSettings = field(default_factory=RayFusionSettings)
 
     def __post_init__(self) -> None:
         if self.hand_size_m is not None and not 0.5 <= self.hand_size_m <= 1.2:
@@ -321,6 +327,7 @@ class HandTracker:
         pairs, stereo, pair_sides = self._pairs(crops, views.rotations, level)
         t1 = time.perf_counter()
         out = self.model.run(self._crops[:n], self._meta[:n], pairs, stereo)
+        self._fuse_rays(out, self._meta[:n], pairs, stereo)
         t2 = time.perf_counter()
         hands = self._postprocess(crops, views.rotations, out, pair_sides, pairs, stereo, timestamp)
         t3 = time.perf_counter()
@@ -328,6 +335,38 @@ class HandTracker:
         self.budget.update(total, True)
         timings = self._timings((t1 - t0) * 1e3, (t2 - t1) * 1e3, (t3 - t2) * 1e3, total)
         return HandTrackerResult(timestamp, tuple(hands), timings, tuple(skipped))
+
+    def _fuse_rays(
+        self, out: dict, meta: np.ndarray, pairs: np.ndarray, stereo: np.ndarray
+    ) -> None:
+        """With the 2D head: keypoints fused with the rays in place; the meshes follow each
+        hand's mean keypoint shift (the fusion moves keypoints, not the parametric hand)."""
+        settings = self.options.ray_fusion
+        if not settings.enabled or "keypoints_2d" not in out:
+            return
+        k2, spread = out["keypoints_2d"], out["keypoints_2d_spread"]
+        for pre, fused in (
+            ("", lambda: fuse_crops(out["keypoints"], out["logvar"], k2, spread, meta, settings)),
+            (
+                "pair_",
+                lambda: fuse_pairs(
+                    out["pair_keypoints"],
+                    out["pair_logvar"],
+                    pairs,
+                    stereo,
+                    k2,
+                    spread,
+                    meta,
+                    settings,
+                ),
+            ),
+        ):
+            if not len(out[pre + "keypoints"]):
+                continue
+            new = fused()
+            shift = (new - out[pre + "keypoints"]).mean(axis=1, keepdims=True)
+            out[pre + "vertices"] = out[pre + "vertices"] + shift
+            out[pre + "keypoints"] = new
 
     def _shed(self, crops: list[_Crop], level: int) -> list[_Crop]:
         crops = sorted(crops, key=lambda c: -c.score)[:4]

@@ -79,7 +79,14 @@ class TorchPredictor:
         pairs_t = torch.as_tensor(pairs, dtype=torch.long, device=dev).reshape(-1, 2)
         mono, pair = self.net(x, meta, pairs_t, stereo)
         pk = pair["keypoints"].cpu().numpy() if pair is not None else np.zeros((0, 21, 3))
-        return mono["keypoints"].cpu().numpy(), pk
+        extras = {
+            "logvar": mono["logvar"].cpu().numpy(),
+            "pair_logvar": pair["logvar"].cpu().numpy() if pair is not None else np.zeros((0, 21)),
+        }
+        if "keypoints_2d" in mono:
+            extras["keypoints_2d"] = mono["keypoints_2d"].cpu().numpy()
+            extras["keypoints_2d_spread"] = mono["keypoints_2d_spread"].cpu().numpy()
+        return mono["keypoints"].cpu().numpy(), pk, extras
 
 
 def slim_checkpoint(src: Path, dst: Path, note: dict | None = None) -> Path:

@@ -3,7 +3,13 @@
 The model is a torch checkpoint or an ONNX file (fp32 or int8); both go through the same
 ``Predictor`` protocol: crops (B, 1, 128, 128) uint8, raw metadata (B, 28), pairs (P, 2) and
 raw stereo extrinsics (P, 12) in; keypoints (B, 21, 3) and pair keypoints (P, 21, 3) in the
-virtual camera frames out.
+virtual camera frames out, optionally a third item, a dict of extra outputs (``logvar`` (B, 21),
+``pair_logvar`` (P, 21), and from a network with the 2D head ``keypoints_2d`` (B, 21, 2) and
+``keypoints_2d_spread`` (B, 21)).
+
+With the 2D head the reported ``mono`` and ``stereo`` results are the 3D keypoints fused with
+the 2D keypoints' rays (``direg3d.geometry.ray_fusion``), as the runtime gives them; the 3D
+heads alone are under ``regressed`` and the 2D head's pixel errors under ``keypoints_2d``.
 """
 
 from __future__ import annotations
@@ -11,13 +17,14 @@ from __future__ import annotations
 import argparse
 import json
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
 from tqdm import tqdm
 
 from direg3d.geometry.mirror import MIRROR_CAMERA
+from direg3d.geometry.ray_fusion import RayFusionSettings, fuse_crops, fuse_pairs
 from direg3d.machine import cpu_description
 from direg3d.synth.dataset import SynthDataset
 from direg3d.train.metrics import (
@@ -31,17 +38,21 @@ from direg3d.train.metrics import (
     virtual_to_rig,
 )
 
-Predictor = Callable[
-    [np.ndarray, np.ndarray, np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]
-]
+Predictor = Callable[[np.ndarray, np.ndarray, np.ndarray, np.ndarray], tuple]
 
 
 def run_predictor(
-    predict: Predictor, data: SynthDataset, crops: np.ndarray | None = None, batch: int = 64
-) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    predict: Predictor,
+    data: SynthDataset,
+    crops: np.ndarray | None = None,
+    batch: int = 64,
+    with_extras: bool = False,
+) -> tuple:
     """Predictions for crops (all by default) and all pairs among them, batch by batch.
 
-    Returns crop indices, their keypoints (N, 21, 3), pair rows, pair keypoints (P, 21, 3).
+    Returns crop indices, their keypoints (N, 21, 3), pair rows, pair keypoints (P, 21, 3), and
+    with ``with_extras`` a dict of the predictor's extra outputs (crop-level ones in the order
+    of the crops, ``pair_*`` ones in the order of the pairs).
     """
     n = data.num_crops
     crops = np.arange(n) if crops is None else np.asarray(crops)
@@ -56,15 +67,19 @@ def run_predictor(
     images, meta = data["crop_image"], data["crop_meta"]
     stereo = data["pair_stereo"]
     out = np.zeros((len(crops), 21, 3))
+    extras: dict[str, list[np.ndarray]] = {}
     for s in tqdm(range(0, len(crops), batch), desc="mono", leave=False):
         idx = crops[s : s + batch]
-        k, _ = predict(
+        k, _, *more = predict(
             np.asarray(images[idx])[:, None],
             np.asarray(meta[idx], np.float32),
             np.zeros((0, 2), np.int64),
             np.zeros((0, 12), np.float32),
         )
         out[s : s + len(idx)] = k
+        for name, value in (more[0] if more else {}).items():
+            if not name.startswith("pair_"):
+                extras.setdefault(name, []).append(np.asarray(value))
     pout = np.zeros((len(pair_rows), 21, 3))
     half = max(batch // 2, 1)
     for s in tqdm(range(0, len(pair_rows), half), desc="stereo", leave=False):
@@ -72,21 +87,76 @@ def run_predictor(
         pc = pairs_all[rows]
         idx = np.concatenate([pc[:, 0], pc[:, 1]])
         local = np.stack([np.arange(len(rows)), np.arange(len(rows), 2 * len(rows))], 1)
-        _, pk = predict(
+        _, pk, *more = predict(
             np.asarray(images[idx])[:, None],
             np.asarray(meta[idx], np.float32),
             local,
             np.asarray(stereo[rows], np.float32),
         )
         pout[s : s + len(rows)] = pk
-    return crops, out, pair_rows, pout
+        for name, value in (more[0] if more else {}).items():
+            if name.startswith("pair_"):
+                extras.setdefault(name, []).append(np.asarray(value))
+    if not with_extras:
+        return crops, out, pair_rows, pout
+    return crops, out, pair_rows, pout, {k: np.concatenate(v) for k, v in extras.items()}
+
+
+def fuse_predictions(
+    data: SynthDataset,
+    crops: np.ndarray,
+    kv: np.ndarray,
+    pair_rows: np.ndarray,
+    pkv: np.ndarray,
+    extras: dict,
+    settings: RayFusionSettings,
+) -> tuple[np.ndarray, np.ndarray]:
+    """The 3D keypoints fused with the 2D head's rays (mono per crop, stereo per pair)."""
+    meta = np.asarray(data["crop_meta"])[crops]
+    k2, spread = extras["keypoints_2d"], extras["keypoints_2d_spread"]
+    mono = fuse_crops(kv, extras["logvar"], k2, spread, meta, settings)
+    if not len(pair_rows):
+        return mono, pkv
+    pc = np.asarray(data["pair_crops"])[pair_rows]
+    local = rows_of(crops, pc.reshape(-1)).reshape(-1, 2)
+    stereo = np.asarray(data["pair_stereo"])[pair_rows]
+    pairs = fuse_pairs(pkv, extras["pair_logvar"], local, stereo, k2, spread, meta, settings)
+    return mono, pairs
+
+
+def keypoints_2d_report(data: SynthDataset, crops: np.ndarray, k2: np.ndarray) -> dict:
+    """The 2D head's errors (crop pixels) on the keypoints whose label lies inside the crop."""
+    gt = np.asarray(data["crop_keypoints_2d"])[crops]
+    inside = ((gt >= 0) & (gt < 128)).all(-1)
+    err = np.linalg.norm(k2 - gt, axis=-1)
+    per_joint = [float(err[:, j][inside[:, j]].mean()) for j in range(err.shape[1])]
+    return {
+        "mean_px": float(err[inside].mean()),
+        "median_px": float(np.median(err[inside])),
+        "l1_per_axis_px": float(np.abs(k2 - gt)[inside].mean()),
+        "per_joint_px": np.round(per_joint, 3).tolist(),
+        "inside_fraction": float(inside.mean()),
+    }
 
 
 def evaluate(
-    predict: Predictor, data: SynthDataset, crops: np.ndarray | None = None, batch: int = 64
+    predict: Predictor,
+    data: SynthDataset,
+    crops: np.ndarray | None = None,
+    batch: int = 64,
+    fusion: RayFusionSettings | None = None,
 ) -> dict:
-    """The JSON report (keys ``mono`` and ``stereo``) for a predictor on a data set."""
-    crops, kv, pair_rows, pkv = run_predictor(predict, data, crops, batch)
+    """The JSON report (keys ``mono`` and ``stereo``) for a predictor on a data set.
+
+    ``fusion``: how a network with the 2D head refines its 3D keypoints (default settings;
+    ``RayFusionSettings(enabled=False)`` reports the 3D heads alone as ``mono``/``stereo``).
+    """
+    fusion = fusion or RayFusionSettings()
+    crops, kv, pair_rows, pkv, extras = run_predictor(predict, data, crops, batch, True)
+    regressed = None
+    if fusion.enabled and "keypoints_2d" in extras:
+        regressed = (kv, pkv)
+        kv, pkv = fuse_predictions(data, crops, kv, pair_rows, pkv, extras, fusion)
     report = {"mono": _report(data, crops, kv, with_floor=True)}
     if len(pair_rows):
         a = np.asarray(data["pair_crops"])[pair_rows, 0]
@@ -95,8 +165,19 @@ def evaluate(
         report["stereo"]["mono_same_hands_mkpe_mm"] = float(
             errors_mm(prediction_to_rig(data, a, kv[rows_of(crops, a)]), truth_rig(data, a)).mean()
         )
+    if "keypoints_2d" in extras:
+        report["keypoints_2d"] = keypoints_2d_report(data, crops, extras["keypoints_2d"])
+    if regressed is not None:
+        report["regressed"] = {"mono": _short(_report(data, crops, regressed[0], True))}
+        if len(pair_rows):
+            report["regressed"]["stereo"] = _short(_report(data, a, regressed[1], False))
+    report["ray_fusion"] = {**asdict(fusion), "applied": regressed is not None}
     report["pck_thresholds_mm"] = PCK_THRESHOLDS_MM.tolist()
     return report
+
+
+def _short(rep: dict) -> dict:
+    return {k: v for k, v in rep.items() if k not in ("pck", "per_joint_mm")}
 
 
 def rows_of(crops: np.ndarray, wanted: np.ndarray) -> np.ndarray:
@@ -197,6 +278,7 @@ class EvalConfig:
     batch: int = 64
     zero_metadata: bool = False
     first_frames: int = 0  # > 0: only the crops of the data set's first frames
+    ray_fusion: bool = True  # a network with the 2D head: fuse its rays (as the runtime does)
 
 
 def first_frames_crops(data: SynthDataset, frames: int) -> np.ndarray | None:
@@ -242,15 +324,22 @@ def main(argv: list[str] | None = None) -> None:
         default=0,
         help="only the crops of the first N frames (e.g. of the training set: the generalisation gap)",
     )
+    p.add_argument(
+        "--ray-fusion",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="with a 2D head: report the 3D keypoints fused with its rays (the runtime's output)",
+    )
     a = p.parse_args(argv)
-    cfg = EvalConfig(a.model, a.data, a.out, a.batch, a.zero_metadata, a.first_frames)
+    cfg = EvalConfig(a.model, a.data, a.out, a.batch, a.zero_metadata, a.first_frames, a.ray_fusion)
     try:
         data = SynthDataset(cfg.data)
         crops = first_frames_crops(data, cfg.first_frames)
         predict = load_predictor(cfg.model, cfg.zero_metadata)
     except ValueError as exc:
         raise SystemExit(f"direg3d-eval: {exc}") from None
-    report = evaluate(predict, data, crops=crops, batch=cfg.batch)
+    fusion = RayFusionSettings(enabled=cfg.ray_fusion)
+    report = evaluate(predict, data, crops=crops, batch=cfg.batch, fusion=fusion)
     report["model"] = str(cfg.model)
     report["data"] = str(cfg.data)
     report["machine"] = cpu_description()  # int8 results depend on the CPU's instruction set

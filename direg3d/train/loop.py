@@ -24,7 +24,7 @@ from tqdm import tqdm
 from direg3d.handmodel import HandModel
 from direg3d.machine import cpu_description
 from direg3d.model import Direg3dNet, NetworkConfig
-from direg3d.model.transfer import grow_network
+from direg3d.model.transfer import add_keypoints_2d_head, grow_network
 from direg3d.synth.dataset import SynthDataset
 from direg3d.train.checkpoint import TorchPredictor, load_checkpoint, save_checkpoint
 from direg3d.train.data import Batcher, Normalizers, photometric_augment
@@ -41,6 +41,11 @@ class TrainConfig:
     # checkpoint is grown into that variant (direg3d.model.transfer)
     backbone: str = ""
     decoder: bool = True
+    # the 2D keypoint head (direg3d.model.keypoints2d); with --init, added to a network without it
+    keypoints_2d: bool = False
+    lr_2d_head_scale: float = (
+        1.0  # the 2D head's learning rate / lr (a fresh head on a trained net)
+    )
     decoder_rows: int = 16  # crops per batch that the mesh decoder runs on (0 = all)
     channels_last: bool = True  # NHWC convolutions: about 1.4x faster backbone on CPU
     no_metadata: bool = False
@@ -166,17 +171,32 @@ def train(cfg: TrainConfig) -> dict:
             # grow the trained network into the requested variant, outputs unchanged
             grown = dataclasses.replace(net.config, backbone=cfg.backbone)
             net = grow_network(net, Direg3dNet(model, grown))
+        if cfg.keypoints_2d:
+            net = add_keypoints_2d_head(net)
     else:
         norm = Normalizers.fit(data)
         backbone = cfg.backbone or NetworkConfig.backbone
-        net = Direg3dNet(model, NetworkConfig(backbone=backbone, decoder=cfg.decoder))
+        net = Direg3dNet(
+            model,
+            NetworkConfig(backbone=backbone, decoder=cfg.decoder, keypoints_2d=cfg.keypoints_2d),
+        )
     net.to(device).train()
     if cfg.channels_last:
         net.to(memory_format=torch.channels_last)
     ddp_net = net
     if world > 1:
         ddp_net = torch.nn.parallel.DistributedDataParallel(net, find_unused_parameters=True)
-    opt = torch.optim.AdamW(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    head = {id(p) for p in (net.keypoints_2d.parameters() if net.keypoints_2d else ())}
+    groups = [
+        {"params": [p for p in net.parameters() if id(p) not in head], "lr_scale": 1.0},
+        {
+            "params": [p for p in net.parameters() if id(p) in head],
+            "lr_scale": cfg.lr_2d_head_scale,
+        },
+    ]
+    opt = torch.optim.AdamW(
+        [g for g in groups if g["params"]], lr=cfg.lr, weight_decay=cfg.weight_decay
+    )
     if cfg.resume and start_step:
         opt.load_state_dict(ck["optimizer"])
     batcher = Batcher(data, norm, cfg.seed + start_step, train_idx, rank, world)
@@ -209,7 +229,7 @@ def train(cfg: TrainConfig) -> dict:
         elapsed = wall_before + time.perf_counter() - t0  # training wall time, all runs, s
         lr = _lr(step, cfg, elapsed)
         for g in opt.param_groups:
-            g["lr"] = lr
+            g["lr"] = lr * g.get("lr_scale", 1.0)
         b = next(batches)
         crops = photometric_augment(b["crops"], gen) if cfg.augment else b["crops"]
         if cfg.channels_last:
@@ -280,6 +300,8 @@ def train(cfg: TrainConfig) -> dict:
             shown = {"loss": f"{loss.item():.4f}"}
             if "mono/keypoints" in logs:  # 3D labels: mean L1 per axis, mm
                 shown["kp_mm"] = f"{1000 * logs['mono/keypoints'] / 3:.1f}"
+            if "mono/keypoints_2d_head" in logs:  # the 2D head: mean L1 per axis, crop pixels
+                shown["px"] = f"{128 * logs['mono/keypoints_2d_head'] / 2:.2f}"
             else:  # 2D labels: reprojection error, fraction of the crop
                 shown["px2d"] = f"{logs['mono/projection_2d']:.4f}"
             bar.set_postfix(**shown)
@@ -362,6 +384,7 @@ def plot_curves(log_path: Path, out: Path) -> None:
         "mono/mesh_decoder",
         "stereo/keypoints",
         "mono/projection_2d",
+        "mono/keypoints_2d_head",
     ):
         s, v = col(name)
         if len(s):

@@ -83,6 +83,32 @@ def projection_loss(
     return (err * w).sum() / w.sum().clamp(min=1.0)
 
 
+def keypoints_2d_head_loss(pred_px: torch.Tensor, target_px: torch.Tensor) -> torch.Tensor:
+    """L1 (crop pixels / 128) of the 2D head's keypoints (N, 21, 2) on the keypoints whose label
+    lies inside the crop (occluded ones too: the geometric fits need every keypoint's pixel)."""
+    inside = ((target_px >= 0) & (target_px < CROP)).all(-1).to(pred_px.dtype)
+    err = (pred_px - target_px).abs().sum(-1) / CROP
+    return (err * inside).sum() / inside.sum().clamp(min=1.0)
+
+
+def keypoints_2d_heatmap_loss(logits: torch.Tensor, target_px: torch.Tensor) -> torch.Tensor:
+    """Cross-entropy of the 2D head's cell distribution (logits (N, 21, G*G)) against a Gaussian
+    of one cell's standard deviation around each label (crop pixels, (N, 21, 2)), minus that
+    Gaussian's own entropy so that it is zero at the truth; labels outside the crop are masked.
+    Dense supervision: the soft-argmax L1 alone learns where the mass is only slowly."""
+    grid = int(round(logits.shape[-1] ** 0.5))
+    cell = CROP / grid
+    centres = (torch.arange(grid, dtype=logits.dtype, device=logits.device) + 0.5) * cell
+    du = (centres[None, None, :] - target_px[..., 0:1]) / cell  # (N, 21, G) columns
+    dv = (centres[None, None, :] - target_px[..., 1:2]) / cell  # rows
+    g = torch.exp(-0.5 * (dv[..., :, None] ** 2 + du[..., None, :] ** 2)).flatten(2)
+    g = g / g.sum(-1, keepdim=True).clamp(min=1e-12)
+    logp = torch.log_softmax(logits, dim=-1)
+    ce = -(g * logp).sum(-1) + (g * torch.log(g.clamp(min=1e-12))).sum(-1)  # KL(g || p)
+    inside = ((target_px >= 0) & (target_px < CROP)).all(-1).to(ce.dtype)
+    return (ce * inside).sum() / inside.sum().clamp(min=1.0)
+
+
 def cross_view_loss(
     points_a: torch.Tensor,
     stereo_raw: torch.Tensor,
@@ -117,6 +143,8 @@ class LossWeights:
     projection_2d: float = 0.05
     cross_view: float = 0.05
     mesh_consistency: float = 0.1
+    keypoints_2d_head: float = 1.0  # networks with the 2D head only
+    keypoints_2d_heatmap: float = 0.05
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -158,6 +186,14 @@ def direg3d_losses(
     terms["projection_2d"] = projection_loss(
         k, target["meta_raw"], target["keypoints_2d"], target["visibility"]
     ) + projection_loss(kp, target["meta_raw"], target["keypoints_2d"], target["visibility"])
+    if "keypoints_2d" in out:
+        terms["keypoints_2d_head"] = keypoints_2d_head_loss(
+            out["keypoints_2d"], target["keypoints_2d"]
+        )
+        if "keypoints_2d_logits" in out:
+            terms["keypoints_2d_heatmap"] = keypoints_2d_heatmap_loss(
+                out["keypoints_2d_logits"], target["keypoints_2d"]
+            )
     if "vertices_decoder" in out:
         rows = out["vertices_decoder"].shape[0]
         terms["mesh_consistency"] = keypoint_l1(out["vertices"][:rows], out["vertices_decoder"])
