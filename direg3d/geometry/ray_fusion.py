@@ -23,15 +23,27 @@ extent against the rays' spread, which a shape error of ~1 cm across a ~9 cm han
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import lru_cache
 
 import numpy as np
 
 from direg3d.geometry._checks import check_shape
-from direg3d.geometry.fisheye import monotonic_theta_limit, unproject_pixels_kannala_brandt
+from direg3d.geometry.fisheye import monotonic_theta_limit
+
+
+@lru_cache(maxsize=64)
+def _theta_limit(k: tuple[float, ...]) -> float:
+    """:func:`monotonic_theta_limit`, memoised: a rig has one or two lenses, and the search
+    over 20,001 angles would cost more than the rest of a frame's fusion."""
+    return monotonic_theta_limit(np.asarray(k))
 
 
 def crop_rays(pixels: np.ndarray, metadata: np.ndarray) -> np.ndarray:
     """Crop pixels -> unit rays in each crop's virtual camera frame.
+
+    Vectorised over crops (the runtime calls it once per frame): Newton's method on the
+    Kannala-Brandt theta_d(theta) with each crop's own K' and k1..k4; the lens' valid angle
+    (:func:`monotonic_theta_limit`) is computed once per distinct k.
 
     Parameters
     ----------
@@ -47,21 +59,31 @@ def crop_rays(pixels: np.ndarray, metadata: np.ndarray) -> np.ndarray:
     """
     px = check_shape(pixels, (None, None, 2), "pixels")
     meta = check_shape(metadata, (px.shape[0], 28), "metadata")
-    out = np.empty(px.shape[:2] + (3,))
-    for n in range(px.shape[0]):
-        k_crop = meta[n, 15:24].reshape(3, 3)
-        k = meta[n, 24:28]
-        rays, _ = unproject_pixels_kannala_brandt(
-            px[n],
-            k_crop[0, 0],
-            k_crop[1, 1],
-            k_crop[0, 2],
-            k_crop[1, 2],
-            k,
-            monotonic_theta_limit(k),
-        )
-        out[n] = rays @ meta[n, 6:15].reshape(3, 3).T  # p_v = R_vc p_c
-    return out
+    fx, cx, fy, cy = (meta[:, i, None] for i in (15, 17, 19, 20))
+    k = meta[:, 24:28]
+    a = (px[..., 0] - cx) / fx
+    b = (px[..., 1] - cy) / fy
+    theta_d = np.sqrt(a * a + b * b)
+    max_theta = np.array([_theta_limit(tuple(row)) for row in k.tolist()])
+    k1, k2, k3, k4 = (k[:, i, None] for i in range(4))
+    t2 = (max_theta * max_theta)[:, None]
+    theta_d_max = max_theta[:, None] * (1 + t2 * (k1 + t2 * (k2 + t2 * (k3 + t2 * k4))))
+    valid = theta_d <= theta_d_max
+    target = np.where(valid, theta_d, 0.0)
+    theta = np.minimum(target, max_theta[:, None])
+    for _ in range(8):  # crops lie near their optical axis: a few steps reach 1e-15 rad
+        t2 = theta * theta
+        f = theta * (1 + t2 * (k1 + t2 * (k2 + t2 * (k3 + t2 * k4)))) - target
+        df = 1 + t2 * (3 * k1 + t2 * (5 * k2 + t2 * (7 * k3 + t2 * 9 * k4)))
+        step = f / df
+        theta = np.clip(theta - step, 0.0, max_theta[:, None])
+        if np.abs(step).max(initial=0.0) < 1e-15:
+            break
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ratio = np.where(theta_d > 1e-300, np.sin(theta) / theta_d, 1.0)
+    rays = np.stack([ratio * a, ratio * b, np.cos(theta)], axis=-1)
+    rays[~valid] = np.nan
+    return np.einsum("nij,nkj->nki", meta[:, 6:15].reshape(-1, 3, 3), rays)  # p_v = R_vc p_c
 
 
 def pixel_sigma_to_angle(sigma_px: np.ndarray, metadata: np.ndarray) -> np.ndarray:
@@ -91,6 +113,25 @@ class RayView:
     sigma: np.ndarray
 
 
+def _fuse_batch(
+    x0: np.ndarray, sigma_3d: np.ndarray, views: list[tuple[np.ndarray, np.ndarray, np.ndarray]]
+) -> np.ndarray:
+    """:func:`fuse_keypoints` for M hands at once: x0 (M, K, 3), sigma_3d (M, K), views of
+    (centres (M, 3), rays (M, K, 3), sigma (M, K))."""
+    w0 = 1.0 / sigma_3d**2
+    a = np.eye(3) * w0[..., None, None]
+    b = x0 * w0[..., None]
+    for c, r, s in views:
+        ok = np.isfinite(r).all(-1) & np.isfinite(s) & (s > 0)
+        r = np.where(ok[..., None], r, 0.0)
+        d = np.maximum(np.linalg.norm(x0 - c[:, None], axis=-1), 1e-3)
+        w = np.where(ok, 1.0 / (np.where(ok, s, 1.0) * d) ** 2, 0.0)
+        p = (np.eye(3) - r[..., :, None] * r[..., None, :]) * w[..., None, None]
+        a = a + p
+        b = b + np.einsum("mkij,mj->mki", p, c)
+    return np.linalg.solve(a, b[..., None])[..., 0]
+
+
 def fuse_keypoints(
     points: np.ndarray, sigma_3d: np.ndarray | float, views: list[RayView]
 ) -> np.ndarray:
@@ -114,21 +155,13 @@ def fuse_keypoints(
     s3 = np.broadcast_to(np.asarray(sigma_3d, np.float64), (k,))
     if not (np.isfinite(s3).all() and (s3 > 0).all()):
         raise ValueError(f"sigma_3d: expected finite values > 0, got {s3.tolist()}")
-    w0 = 1.0 / s3**2
-    a = np.eye(3) * w0[:, None, None]
-    b = x0 * w0[:, None]
+    batch = []
     for i, v in enumerate(views):
         c = check_shape(v.centre, (3,), f"views[{i}].centre")
         r = check_shape(v.rays, (k, 3), f"views[{i}].rays")
-        s = np.broadcast_to(check_shape(v.sigma, (k,), f"views[{i}].sigma"), (k,))
-        ok = np.isfinite(r).all(-1) & np.isfinite(s) & (s > 0)
-        r = np.where(ok[:, None], r, 0.0)
-        d = np.maximum(np.linalg.norm(x0 - c, axis=1), 1e-3)
-        w = np.where(ok, 1.0 / (np.where(ok, s, 1.0) * d) ** 2, 0.0)
-        p = (np.eye(3) - r[:, :, None] * r[:, None, :]) * w[:, None, None]
-        a = a + p
-        b = b + p @ c
-    return np.linalg.solve(a, b[..., None])[..., 0]
+        s = check_shape(v.sigma, (k,), f"views[{i}].sigma")
+        batch.append((c[None], r[None], s[None]))
+    return _fuse_batch(x0[None], s3[None], batch)[0]
 
 
 @dataclass(frozen=True)
@@ -163,10 +196,11 @@ class RayFusionSettings:
             raise ValueError(f"border_px: expected 0 <= value < 64, got {self.border_px}")
 
 
-def _ray_views(
+def ray_views(
     keypoints_2d: np.ndarray, spread: np.ndarray, metadata: np.ndarray, settings: RayFusionSettings
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Rays (N, 21, 3) and their angular scales (N, 21) (``inf`` for unused keypoints)."""
+    """The 2D head's keypoints (N, 21, 2) as rays (N, 21, 3) in each crop's virtual frame and
+    their angular scales (N, 21), radians (``inf`` for keypoints not to use)."""
     px = check_shape(keypoints_2d, (None, None, 2), "keypoints_2d")
     spread = check_shape(spread, px.shape[:2], "keypoints_2d_spread")
     rays = crop_rays(px, metadata)
@@ -191,6 +225,7 @@ def fuse_crops(
     spread: np.ndarray,
     metadata: np.ndarray,
     settings: RayFusionSettings | None = None,
+    rays: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> np.ndarray:
     """Mono: each crop's 3D keypoints moved onto its own 2D keypoints' rays.
 
@@ -206,6 +241,8 @@ def fuse_crops(
         The 2D head's spread, pixels.
     metadata : np.ndarray, shape (N, 28)
         Raw metadata of the crops.
+    rays : (np.ndarray, np.ndarray), optional
+        :func:`ray_views` of these crops, when the caller has them already.
 
     Returns
     -------
@@ -215,15 +252,9 @@ def fuse_crops(
     kps = check_shape(keypoints, (None, 21, 3), "keypoints")
     if not settings.enabled or kps.shape[0] == 0:
         return kps
-    rays, sigma = _ray_views(keypoints_2d, spread, metadata, settings)
+    r, sigma = rays if rays is not None else ray_views(keypoints_2d, spread, metadata, settings)
     s3 = keypoint_sigma(check_shape(logvar, kps.shape[:2], "logvar"))
-    origin = np.zeros(3)
-    return np.stack(
-        [
-            fuse_keypoints(kps[i], s3[i], [RayView(origin, rays[i], sigma[i])])
-            for i in range(len(kps))
-        ]
-    )
+    return _fuse_batch(kps, s3, [(np.zeros((len(kps), 3)), r, sigma)])
 
 
 def fuse_pairs(
@@ -235,6 +266,7 @@ def fuse_pairs(
     spread: np.ndarray,
     metadata: np.ndarray,
     settings: RayFusionSettings | None = None,
+    rays: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> np.ndarray:
     """Stereo: each pair's 3D keypoints triangulated from both crops' rays, weighted against them.
 
@@ -248,6 +280,8 @@ def fuse_pairs(
         Raw virtual-camera extrinsics: p_vb = R_ab p_va + t_ab.
     keypoints_2d, spread, metadata : np.ndarray, shapes (N, 21, 2), (N, 21), (N, 28)
         The crops' 2D head outputs and raw metadata.
+    rays : (np.ndarray, np.ndarray), optional
+        :func:`ray_views` of the crops, when the caller has them already.
 
     Returns
     -------
@@ -259,13 +293,11 @@ def fuse_pairs(
         return kps
     pairs = np.asarray(pairs, np.int64).reshape(-1, 2)
     st = check_shape(stereo, (kps.shape[0], 12), "stereo")
-    rays, sigma = _ray_views(keypoints_2d, spread, metadata, settings)
+    r, sigma = rays if rays is not None else ray_views(keypoints_2d, spread, metadata, settings)
     s3 = keypoint_sigma(check_shape(logvar, kps.shape[:2], "logvar"))
-    out = np.empty_like(kps)
-    origin = np.zeros(3)
-    for j, (a, b) in enumerate(pairs):
-        r_ab, t_ab = st[j, :9].reshape(3, 3), st[j, 9:12]
-        view_a = RayView(origin, rays[a], sigma[a])
-        view_b = RayView(-r_ab.T @ t_ab, rays[b] @ r_ab, sigma[b])  # b's rays in a's frame
-        out[j] = fuse_keypoints(kps[j], s3[j], [view_a, view_b])
-    return out
+    r_ab, t_ab = st[:, :9].reshape(-1, 3, 3), st[:, 9:12]
+    a, b = pairs[:, 0], pairs[:, 1]
+    centre_b = -np.einsum("pji,pj->pi", r_ab, t_ab)  # -R_ab^T t_ab
+    rays_b = np.einsum("pkj,pji->pki", r[b], r_ab)  # R_ab^T r_b, b's rays in a's frame
+    views = [(np.zeros((len(kps), 3)), r[a], sigma[a]), (centre_b, rays_b, sigma[b])]
+    return _fuse_batch(kps, s3, views)

@@ -27,7 +27,7 @@ import numpy as np
 
 from direg3d.geometry import Rig, default_rig
 from direg3d.geometry.mirror import MIRROR_CAMERA, mirror_transform
-from direg3d.geometry.ray_fusion import RayFusionSettings, fuse_crops, fuse_pairs
+from direg3d.geometry.ray_fusion import RayFusionSettings, fuse_crops, fuse_pairs, ray_views
 from direg3d.geometry.stereo import stereo_extrinsics
 from direg3d.geometry.views import camera_params, prepare_views, warp_crops
 from direg3d.runtime.budget import BudgetSettings, LatencyBudget
@@ -345,28 +345,17 @@ class HandTracker:
         if not settings.enabled or "keypoints_2d" not in out:
             return
         k2, spread = out["keypoints_2d"], out["keypoints_2d_spread"]
-        for pre, fused in (
-            ("", lambda: fuse_crops(out["keypoints"], out["logvar"], k2, spread, meta, settings)),
-            (
-                "pair_",
-                lambda: fuse_pairs(
-                    out["pair_keypoints"],
-                    out["pair_logvar"],
-                    pairs,
-                    stereo,
-                    k2,
-                    spread,
-                    meta,
-                    settings,
-                ),
-            ),
-        ):
-            if not len(out[pre + "keypoints"]):
-                continue
-            new = fused()
-            shift = (new - out[pre + "keypoints"]).mean(axis=1, keepdims=True)
+        rays = ray_views(k2, spread, meta, settings)  # once for the crops and the pairs
+        new = {"": fuse_crops(out["keypoints"], out["logvar"], k2, spread, meta, settings, rays)}
+        if len(pairs):
+            new["pair_"] = fuse_pairs(
+                out["pair_keypoints"], out["pair_logvar"], pairs, stereo, k2, spread, meta,
+                settings, rays,
+            )  # fmt: skip
+        for pre, fused in new.items():
+            shift = (fused - out[pre + "keypoints"]).mean(axis=1, keepdims=True)
             out[pre + "vertices"] = out[pre + "vertices"] + shift
-            out[pre + "keypoints"] = new
+            out[pre + "keypoints"] = fused
 
     def _shed(self, crops: list[_Crop], level: int) -> list[_Crop]:
         crops = sorted(crops, key=lambda c: -c.score)[:4]
