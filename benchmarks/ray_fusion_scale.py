@@ -9,6 +9,10 @@ A 2D keypoint's pixel scale is ``spread_scale`` x the 2D head's heatmap spread
 outputs. The report lists mono and stereo MKPE and root-relative MPJPE per scale, and the scale
 with the lowest sum of the mono and stereo MKPE, which ``RayFusionSettings.spread_scale``'s
 default records.
+
+``--oracle-sigmas 1 2 3`` also fuses the 3D heads with the true 2D keypoints plus Gaussian
+noise of that many pixels per axis (any model, with or without a 2D head): how precise a 2D
+head must be for the fusion to reach a given 3D error.
 """
 
 from __future__ import annotations
@@ -44,6 +48,7 @@ class ScaleConfig:
     seed: int = 7
     val_fraction: float = 0.03
     scales: tuple[float, ...] = SCALES
+    oracle_sigmas: tuple[float, ...] = ()
     json: Path | None = None
 
 
@@ -56,7 +61,8 @@ def choose(cfg: ScaleConfig) -> dict:
     data = SynthDataset(cfg.data)
     _, val = split_validation(data, cfg.val_fraction, cfg.seed)
     crops, kv, rows, pkv, extras = run_predictor(load_predictor(cfg.model), data, val, 64, True)
-    if "keypoints_2d" not in extras:
+    has_2d = "keypoints_2d" in extras
+    if not has_2d and not cfg.oracle_sigmas:
         raise ValueError(f"model: {cfg.model} has no 2D head (NetworkConfig.keypoints_2d)")
     first = np.asarray(data["pair_crops"])[rows, 0]
     report: dict = {
@@ -65,10 +71,28 @@ def choose(cfg: ScaleConfig) -> dict:
         "seed": cfg.seed,
         "val_crops": int(len(crops)),
         "val_pairs": int(len(rows)),
-        "keypoints_2d": keypoints_2d_report(data, crops, extras["keypoints_2d"]),
         "regressed": {"mono": _summary(data, crops, kv), "stereo": _summary(data, first, pkv)},
-        "scales": {},
     }
+    if cfg.oracle_sigmas:
+        report["oracle"] = {}
+        rng = np.random.default_rng(cfg.seed)
+        truth = np.asarray(data["crop_keypoints_2d"])[crops].astype(np.float64)
+        for sigma in cfg.oracle_sigmas:
+            noisy = {
+                **extras,
+                "keypoints_2d": truth + rng.normal(0.0, sigma, truth.shape),
+                "keypoints_2d_spread": np.full(truth.shape[:2], sigma),
+            }
+            settings = RayFusionSettings(spread_scale=1.0)  # the scale is the noise itself
+            m, p = fuse_predictions(data, crops, kv, rows, pkv, noisy, settings)
+            report["oracle"][str(sigma)] = {
+                "mono": _summary(data, crops, m),
+                "stereo": _summary(data, first, p),
+            }
+    if not has_2d:
+        return report
+    report["keypoints_2d"] = keypoints_2d_report(data, crops, extras["keypoints_2d"])
+    report["scales"] = {}
     for scale in tqdm(cfg.scales, desc="spread scales"):
         settings = RayFusionSettings(spread_scale=scale)
         m, p = fuse_predictions(data, crops, kv, rows, pkv, extras, settings)
@@ -92,9 +116,12 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--seed", type=int, default=7)
     p.add_argument("--val-fraction", type=float, default=0.03)
     p.add_argument("--scales", type=float, nargs="+", default=list(SCALES))
+    p.add_argument("--oracle-sigmas", type=float, nargs="*", default=[])
     p.add_argument("--json", type=Path)
     a = p.parse_args(argv)
-    cfg = ScaleConfig(a.model, a.data, a.seed, a.val_fraction, tuple(a.scales), a.json)
+    cfg = ScaleConfig(
+        a.model, a.data, a.seed, a.val_fraction, tuple(a.scales), tuple(a.oracle_sigmas), a.json
+    )
     try:
         report = choose(cfg)
     except ValueError as exc:

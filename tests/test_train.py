@@ -178,3 +178,33 @@ def test_init_adds_the_2d_head_and_trains_it(data_run, tmp_path):
     # the head's learning rate is lr x its scale (the fresh head on a trained network)
     groups = ck["optimizer"]["param_groups"]
     assert sorted(g["lr_scale"] for g in groups) == [1.0, 5.0]
+
+
+def test_train_only_the_2d_head_leaves_the_3d_network_untouched(data_run, tmp_path):
+    head_run = tmp_path / "head"
+    main(
+        [
+            "--data",
+            str(data_run / "data"),
+            "--out",
+            str(head_run),
+            "--init",
+            str(data_run / "last.pt"),
+        ]
+        + ["--keypoints-2d", "--steps", "2", "--val-every", "2", *TINY]
+    )
+    out = tmp_path / "frozen"
+    main(
+        ["--data", str(data_run / "data"), "--out", str(out), "--init", str(data_run / "last.pt")]
+        + ["--keypoints-2d", "--init-2d-head", str(head_run / "last.pt")]
+        + ["--train-only", "keypoints_2d", "--steps", "3", "--val-every", "3", *TINY]
+    )
+    src = torch.load(data_run / "last.pt", map_location="cpu", weights_only=False)["state_dict"]
+    head = torch.load(head_run / "last.pt", map_location="cpu", weights_only=False)["state_dict"]
+    got = torch.load(out / "last.pt", map_location="cpu", weights_only=False)["state_dict"]
+    # weights and batch-norm statistics of everything but the head: exactly as initialised
+    assert all(torch.equal(got[k], v) for k, v in src.items())
+    moved = [k for k in got if k.startswith("keypoints_2d.") and not torch.equal(got[k], head[k])]
+    assert moved, "the head trained, starting from the copied one"
+    with pytest.raises(SystemExit):
+        main(["--synth-frames", "4", "--train-only", "keypoints_2d", *TINY])

@@ -43,9 +43,13 @@ class TrainConfig:
     decoder: bool = True
     # the 2D keypoint head (direg3d.model.keypoints2d); with --init, added to a network without it
     keypoints_2d: bool = False
-    lr_2d_head_scale: float = (
-        1.0  # the 2D head's learning rate / lr (a fresh head on a trained net)
-    )
+    # the 2D head's learning rate / lr (a fresh head on a trained network)
+    lr_2d_head_scale: float = 1.0
+    # "keypoints_2d": train the 2D head alone; every other weight and batch-norm statistic stays
+    # as --init left it (the 3D outputs do not change), and steps skip the frozen backward
+    train_only: str = ""
+    # copy the 2D head's weights from this checkpoint (e.g. a head trained jointly elsewhere)
+    init_2d_head: Path | None = None
     decoder_rows: int = 16  # crops per batch that the mesh decoder runs on (0 = all)
     channels_last: bool = True  # NHWC convolutions: about 1.4x faster backbone on CPU
     no_metadata: bool = False
@@ -111,7 +115,16 @@ def _lr(step: int, cfg: TrainConfig, elapsed_s: float = 0.0) -> float:
     return cfg.lr * 0.5 * (1 + np.cos(np.pi * min(t, 1.0)))
 
 
+TRAIN_ONLY = ("", "keypoints_2d")
+
+
 def _check_config(cfg: TrainConfig) -> None:
+    if cfg.train_only not in TRAIN_ONLY:
+        raise ValueError(
+            f"train_only: expected one of {TRAIN_ONLY[1:]} or '', got {cfg.train_only!r}"
+        )
+    if cfg.train_only and not cfg.keypoints_2d:
+        raise ValueError("train_only: 'keypoints_2d' needs --keypoints-2d (the head to train)")
     if cfg.labels not in ("3d", "2d"):
         raise ValueError(f"labels: expected '3d' or '2d', got {cfg.labels!r}")
     if cfg.schedule not in ("steps", "time"):
@@ -173,6 +186,14 @@ def train(cfg: TrainConfig) -> dict:
             net = grow_network(net, Direg3dNet(model, grown))
         if cfg.keypoints_2d:
             net = add_keypoints_2d_head(net)
+        if cfg.init_2d_head is not None:
+            head, _, _ = load_checkpoint(cfg.init_2d_head)
+            if head.keypoints_2d is None or net.keypoints_2d is None:
+                raise ValueError(
+                    f"init_2d_head: {cfg.init_2d_head} and the network both need the 2D head "
+                    "(--keypoints-2d)"
+                )
+            net.keypoints_2d.load_state_dict(head.keypoints_2d.state_dict())
     else:
         norm = Normalizers.fit(data)
         backbone = cfg.backbone or NetworkConfig.backbone
@@ -180,19 +201,21 @@ def train(cfg: TrainConfig) -> dict:
             model,
             NetworkConfig(backbone=backbone, decoder=cfg.decoder, keypoints_2d=cfg.keypoints_2d),
         )
+    if cfg.train_only:
+        for name, p in net.named_parameters():
+            p.requires_grad_(name.startswith(cfg.train_only + "."))
     net.to(device).train()
+    _freeze_modes(net, cfg)
     if cfg.channels_last:
         net.to(memory_format=torch.channels_last)
     ddp_net = net
     if world > 1:
         ddp_net = torch.nn.parallel.DistributedDataParallel(net, find_unused_parameters=True)
     head = {id(p) for p in (net.keypoints_2d.parameters() if net.keypoints_2d else ())}
+    trainable = [p for p in net.parameters() if p.requires_grad]
     groups = [
-        {"params": [p for p in net.parameters() if id(p) not in head], "lr_scale": 1.0},
-        {
-            "params": [p for p in net.parameters() if id(p) in head],
-            "lr_scale": cfg.lr_2d_head_scale,
-        },
+        {"params": [p for p in trainable if id(p) not in head], "lr_scale": 1.0},
+        {"params": [p for p in trainable if id(p) in head], "lr_scale": cfg.lr_2d_head_scale},
     ]
     opt = torch.optim.AdamW(
         [g for g in groups if g["params"]], lr=cfg.lr, weight_decay=cfg.weight_decay
@@ -315,6 +338,7 @@ def train(cfg: TrainConfig) -> dict:
             net.eval()
             rep = evaluate(TorchPredictor(net, norm, cfg.no_metadata), data, val_idx)
             net.train()
+            _freeze_modes(net, cfg)
             v_mono = rep["mono"]["mkpe_mm"]
             val = {
                 col: rep.get(head, {}).get(key, float("nan"))
@@ -357,6 +381,14 @@ def train(cfg: TrainConfig) -> dict:
             fh.close()
             plot_curves(log_path, cfg.out / "loss_curves.png")
     return summary
+
+
+def _freeze_modes(net: Direg3dNet, cfg: TrainConfig) -> None:
+    """With ``train_only``, everything but that module in eval mode (frozen batch-norm
+    statistics: in training mode they would drift and move the 3D outputs)."""
+    if cfg.train_only:
+        net.eval()
+        getattr(net, cfg.train_only).train()
 
 
 def _jsonable(cfg: TrainConfig) -> dict:
@@ -415,7 +447,7 @@ def main(argv: list[str] | None = None) -> None:
         flag = "--" + f.name.replace("_", "-")
         if isinstance(default, bool):
             p.add_argument(flag, action=argparse.BooleanOptionalAction, default=default)
-        elif f.name in ("data", "init", "out"):
+        elif f.name in ("data", "init", "out", "init_2d_head"):
             p.add_argument(flag, type=Path, default=default)
         else:
             p.add_argument(flag, type=type(default), default=default)
