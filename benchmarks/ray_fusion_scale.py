@@ -38,7 +38,7 @@ from direg3d.train.evaluate import (
 from direg3d.train.loop import split_validation
 from direg3d.train.metrics import summarise
 
-SCALES = (0.15, 0.25, 0.35, 0.5, 0.7, 1.0, 1.4)
+SCALES = (0.35, 0.5, 0.7, 1.0, 1.4, 2.0, 2.8, 4.0, 5.6)
 
 
 @dataclass(frozen=True)

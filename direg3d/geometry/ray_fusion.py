@@ -1,11 +1,12 @@
 """Fuse regressed 3D keypoints with 2D keypoints' rays from one or two views.
 
 The network's 3D heads regress each keypoint through fully connected layers; its 2D head
-(``direg3d.model.keypoints2d``) reads the keypoints' pixels off the feature maps, which is more
-precise across the image but says nothing about depth. Each keypoint X is re-estimated as the
-maximum of a Gaussian product: the 3D prediction X0 with an isotropic scale sigma_3d, and for
-each view v the ray from its centre c_v through the 2D keypoint, with an angular scale
-sigma_v (radians) turned into metres at the keypoint's distance d_v:
+(``direg3d.model.keypoints2d``) reads the keypoints' pixels off the feature maps, which keep the
+image's layout, and says nothing about depth. Each keypoint X is re-estimated as the maximum of
+a Gaussian product: the 3D prediction X0 with an isotropic scale sigma_3d, and for each view v
+the ray from its centre c_v through the 2D keypoint, with an angular scale sigma_v (radians)
+turned into metres at the keypoint's distance d_v; the scales decide, keypoint by keypoint,
+how far a ray pulls (a 2D keypoint whose heatmap is spread out barely moves its 3D one):
 
     X = argmin |X - X0|^2 / sigma_3d^2 + sum_v |P_v (X - c_v)|^2 / (sigma_v d_v)^2,
 
