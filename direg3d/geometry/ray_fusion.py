@@ -184,7 +184,7 @@ class RayFusionSettings:
     """
 
     enabled: bool = True
-    spread_scale: float = 0.5
+    spread_scale: float = 2.0
     min_sigma_px: float = 0.5
     border_px: float = 4.0
 

@@ -1,5 +1,6 @@
 """The on-device runtime: NumPy, OpenCV and onnxruntime only (never torch)."""
 
+from direg3d.geometry.ray_fusion import RayFusionSettings
 from direg3d.runtime.budget import BudgetSettings, LatencyBudget
 from direg3d.runtime.filters import OneEuroFilter, OneEuroSettings
 from direg3d.runtime.results import Detection, FrameTimings, HandResult, HandTrackerResult
@@ -21,4 +22,5 @@ __all__ = [
     "MonoScaleSettings",
     "OneEuroFilter",
     "OneEuroSettings",
+    "RayFusionSettings",
 ]
