@@ -219,6 +219,17 @@ def keypoint_sigma(logvar: np.ndarray) -> np.ndarray:
     return np.exp(0.5 * np.clip(np.asarray(logvar, np.float64), -20.0, 4.0))
 
 
+def _inputs(keypoints, logvar, keypoints_2d, spread, metadata, settings, rays):
+    """The checked keypoints and (sigma_3d, rays, ray sigmas) for :func:`fuse_crops` /
+    :func:`fuse_pairs`; ``None`` for the latter when the fusion is off or has nothing to fuse."""
+    kps = check_shape(keypoints, (None, 21, 3), "keypoints")
+    settings = settings or RayFusionSettings()
+    if not settings.enabled or kps.shape[0] == 0:
+        return kps, None
+    r, sigma = rays if rays is not None else ray_views(keypoints_2d, spread, metadata, settings)
+    return kps, (keypoint_sigma(check_shape(logvar, kps.shape[:2], "logvar")), r, sigma)
+
+
 def fuse_crops(
     keypoints: np.ndarray,
     logvar: np.ndarray,
@@ -248,13 +259,13 @@ def fuse_crops(
     Returns
     -------
     np.ndarray, shape (N, 21, 3), float64
+        The fused keypoints, each crop's virtual camera frame (``keypoints`` where the fusion is
+        off).
     """
-    settings = settings or RayFusionSettings()
-    kps = check_shape(keypoints, (None, 21, 3), "keypoints")
-    if not settings.enabled or kps.shape[0] == 0:
+    kps, inputs = _inputs(keypoints, logvar, keypoints_2d, spread, metadata, settings, rays)
+    if inputs is None:
         return kps
-    r, sigma = rays if rays is not None else ray_views(keypoints_2d, spread, metadata, settings)
-    s3 = keypoint_sigma(check_shape(logvar, kps.shape[:2], "logvar"))
+    s3, r, sigma = inputs
     return _fuse_batch(kps, s3, [(np.zeros((len(kps), 3)), r, sigma)])
 
 
@@ -287,15 +298,14 @@ def fuse_pairs(
     Returns
     -------
     np.ndarray, shape (P, 21, 3), float64
+        The fused keypoints in each pair's first crop's virtual camera frame.
     """
-    settings = settings or RayFusionSettings()
-    kps = check_shape(keypoints, (None, 21, 3), "keypoints")
-    if not settings.enabled or kps.shape[0] == 0:
+    kps, inputs = _inputs(keypoints, logvar, keypoints_2d, spread, metadata, settings, rays)
+    if inputs is None:
         return kps
+    s3, r, sigma = inputs
     pairs = np.asarray(pairs, np.int64).reshape(-1, 2)
     st = check_shape(stereo, (kps.shape[0], 12), "stereo")
-    r, sigma = rays if rays is not None else ray_views(keypoints_2d, spread, metadata, settings)
-    s3 = keypoint_sigma(check_shape(logvar, kps.shape[:2], "logvar"))
     r_ab, t_ab = st[:, :9].reshape(-1, 3, 3), st[:, 9:12]
     a, b = pairs[:, 0], pairs[:, 1]
     centre_b = -np.einsum("pji,pj->pi", r_ab, t_ab)  # -R_ab^T t_ab
