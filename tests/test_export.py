@@ -237,3 +237,15 @@ def test_default_split_keeps_stereo_branch_and_first_stage_float():
     old = QuantizationSettings(fp32_prefixes=(FIRST_STAGE_PREFIX,))  # --int8-stereo-fusion
     assert old.selected("/stereo_fusion/0/Gemm") and old.selected("/stereo_meta/0/Gemm")
     assert not old.selected("/backbone/stages/stages.0/conv1/Conv")
+
+
+def test_2d_head_float_by_default_and_its_convolutions_int8_on_request():
+    from direg3d.export.quantize import KEYPOINTS_2D_PREFIXES, QUANTIZED_PREFIXES
+
+    convs = ["/keypoints_2d/lateral.0/Conv", "/keypoints_2d/smooth/smooth.0/Conv"]
+    convs.append("/keypoints_2d/fine/fine.1/Conv")
+    assert not any(QuantizationSettings().selected(n) for n in convs)
+    s = QuantizationSettings(prefixes=QUANTIZED_PREFIXES + KEYPOINTS_2D_PREFIXES)  # --int8-2d-head
+    assert all(s.selected(n) for n in convs)
+    # the logits and the softmax / soft-argmax stay fp32 either way
+    assert not s.selected("/keypoints_2d/logits/Conv") and not s.selected("/keypoints_2d/Softmax")

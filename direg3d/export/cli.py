@@ -25,6 +25,8 @@ from direg3d.export.onnx_export import INPUTS, example_inputs, export_onnx, torc
 from direg3d.export.predictor import OnnxPredictor, make_session
 from direg3d.export.quantize import (
     FIRST_STAGE_PREFIX,
+    KEYPOINTS_2D_PREFIXES,
+    QUANTIZED_PREFIXES,
     STEREO_FUSION_PREFIXES,
     QuantizationSettings,
     node_counts,
@@ -47,6 +49,7 @@ class ExportConfig:
     int8_float_weights: bool = True
     quantize_first_stage: bool = False
     quantize_stereo_fusion: bool = False
+    quantize_2d_head: bool = False  # the 2D head's convolutions (a model with the head)
     calibration_count: int = 256
     # also write {name}_int8_vnni.onnx: the same settings with 8-bit weights (no reduce_range),
     # the accurate build for VNNI hosts (the runtime picks it there, ``shipped_int8_model``)
@@ -139,6 +142,7 @@ def run(cfg: ExportConfig) -> dict:
             quantize_heads=cfg.quantize_heads,
             quantize_stem=cfg.quantize_stem,
             int8_float_weights=cfg.int8_float_weights,
+            prefixes=QUANTIZED_PREFIXES + (KEYPOINTS_2D_PREFIXES if cfg.quantize_2d_head else ()),
             fp32_prefixes=(() if cfg.quantize_first_stage else (FIRST_STAGE_PREFIX,))
             + (() if cfg.quantize_stereo_fusion else STEREO_FUSION_PREFIXES),
         )
@@ -232,6 +236,11 @@ def main(argv: list[str] | None = None) -> None:
         help="quantize the stereo branch's FC layers too (costs stereo accuracy, no speed)",
     )
     p.add_argument(
+        "--int8-2d-head",
+        action="store_true",
+        help="quantize the 2D head's convolutions (its softmax and soft-argmax stay fp32)",
+    )
+    p.add_argument(
         "--fp32-float-weights",
         action="store_true",
         help="keep fp32 weights in the float nodes (default: int8 weights, fp32 arithmetic)",
@@ -254,6 +263,7 @@ def main(argv: list[str] | None = None) -> None:
         int8_float_weights=not a.fp32_float_weights,
         quantize_first_stage=a.int8_first_stage,
         quantize_stereo_fusion=a.int8_stereo_fusion,
+        quantize_2d_head=a.int8_2d_head,
         calibration_count=a.calibration_count,
         vnni_variant=a.vnni_variant,
         fixed=a.fixed,

@@ -39,6 +39,8 @@ FIRST_STAGE_PREFIX = "/backbone/stages/stages.0/"
 #: model +0.51 mm stereo MKPE over fp32 on 1200 test crops, fp32 arithmetic (int8 weights)
 #: +0.16 mm, at the same 4-crop latency (2.95 ms) and a smaller file
 STEREO_FUSION_PREFIXES = ("/stereo_meta/", "/stereo_fusion/")
+#: the 2D head's convolutions (not its logits, softmax and soft-argmax, which stay fp32)
+KEYPOINTS_2D_PREFIXES = ("/keypoints_2d/lateral", "/keypoints_2d/smooth/", "/keypoints_2d/fine/")
 WEIGHT_ONLY_OPS = ("Conv", "Gemm", "MatMul")
 WEIGHT_ONLY_MIN_ELEMENTS = 1024
 QUANTIZED_OPS = ("Conv", "Gemm", "MatMul", "Add", "Relu", "GlobalAveragePool", "Flatten", "Concat")
