@@ -19,9 +19,11 @@ from direg3d.geometry.ray_fusion import (
     RayView,
     crop_rays,
     fuse_crops,
+    fuse_frame,
     fuse_keypoints,
     fuse_pairs,
     pixel_sigma_to_angle,
+    ray_views,
 )
 
 
@@ -98,7 +100,8 @@ def test_two_views_triangulate_as_opencv_does(rng):
     loose_prior = np.full((n, 21), 2 * np.log(1.0))  # sigma_3d = 1 m
     tight_rays = RayFusionSettings(spread_scale=1e-2, min_sigma_px=1e-2, border_px=0.0)
     spread = np.ones((2 * n, 21))
-    got = fuse_pairs(pred, loose_prior, pairs, stereo, px, spread, meta, tight_rays)
+    views = ray_views(px, spread, meta, tight_rays)
+    got = fuse_pairs(pred, loose_prior, pairs, stereo, views)
     np.testing.assert_allclose(got, a["kv"], atol=2e-5)
     # OpenCV's DLT on the same (undistorted) rays, in view a's virtual frame
     r_ab, t_ab = stereo[:, :9].reshape(-1, 3, 3), stereo[:, 9:]
@@ -110,16 +113,22 @@ def test_two_views_triangulate_as_opencv_does(rng):
         h = cv2.triangulatePoints(pa, pb, (ra[:, :2] / ra[:, 2:]).T, (rb[:, :2] / rb[:, 2:]).T)
         np.testing.assert_allclose((h[:3] / h[3]).T, got[j], atol=2e-5)
     # one view only (mono): the depth along each ray stays the prediction's
-    mono = fuse_crops(pred, loose_prior, a["px"], spread[:n], a["meta"], tight_rays)
+    mono = fuse_crops(pred, loose_prior, ray_views(a["px"], spread[:n], a["meta"], tight_rays))
     rays = crop_rays(a["px"], a["meta"])
     np.testing.assert_allclose((mono * rays).sum(-1), (pred * rays).sum(-1), atol=1e-5)
     off = mono - (mono * rays).sum(-1, keepdims=True) * rays
     assert np.linalg.norm(off, axis=-1).max() < 1e-5
-    # disabled: the 3D heads as they are
+    # one frame's crops and pairs at once give the same; disabled: the 3D heads as they are
+    outputs = {
+        "keypoints": np.concatenate([pred, pred]),
+        "logvar": np.concatenate([loose_prior] * 2),
+    }
+    outputs.update(pair_keypoints=pred, pair_logvar=loose_prior, keypoints_2d=px)
+    outputs["keypoints_2d_spread"] = spread
+    _, frame_pairs = fuse_frame(outputs, meta, pairs, stereo, tight_rays)
+    np.testing.assert_allclose(frame_pairs, got, atol=1e-12)
     off_settings = RayFusionSettings(enabled=False)
-    np.testing.assert_array_equal(
-        fuse_pairs(pred, loose_prior, pairs, stereo, px, spread, meta, off_settings), pred
-    )
+    np.testing.assert_array_equal(fuse_frame(outputs, meta, pairs, stereo, off_settings)[1], pred)
 
 
 def test_keypoints_at_the_crop_border_are_not_used(rng):
@@ -127,7 +136,8 @@ def test_keypoints_at_the_crop_border_are_not_used(rng):
     pred = a["kv"] + rng.normal(0, 0.01, a["kv"].shape)
     px = a["px"].copy()
     px[0, :5] = [1.0, 64.0]  # where the 2D head puts a keypoint outside the crop
-    got = fuse_crops(pred, np.zeros((1, 21)), px, np.ones((1, 21)), a["meta"])
+    views = ray_views(px, np.ones((1, 21)), a["meta"], RayFusionSettings())
+    got = fuse_crops(pred, np.zeros((1, 21)), views)
     np.testing.assert_allclose(got[0, :5], pred[0, :5], atol=1e-12)
     assert np.abs(got[0, 5:] - pred[0, 5:]).max() > 1e-4
 

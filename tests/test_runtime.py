@@ -94,17 +94,13 @@ def _to_rig(setup, kv, side, k, rotation):
 
 
 def test_fused_mono_results_match_torch_outputs_fused_in_numpy(setup):
-    from direg3d.geometry.ray_fusion import fuse_crops
+    from direg3d.geometry.ray_fusion import RayFusionSettings, fuse_crops, ray_views
 
     dets, idx, views, out = _torch_outputs(setup)
     assert "keypoints_2d" in out
-    fused = fuse_crops(
-        out["keypoints"],
-        out["logvar"],
-        out["keypoints_2d"],
-        out["keypoints_2d_spread"],
-        views.metadata.astype(np.float32),
-    )
+    meta = views.metadata.astype(np.float32)
+    rays = ray_views(out["keypoints_2d"], out["keypoints_2d_spread"], meta, RayFusionSettings())
+    fused = fuse_crops(out["keypoints"], out["logvar"], rays)
     with make(setup, budget=BudgetSettings(window=10, hold=1)) as tracker:
         tracker.budget.level = 1  # no stereo: each hand from its best view
         mono = tracker.track(setup["frames"], setup["dets"], 0.0)

@@ -29,7 +29,7 @@ from functools import lru_cache
 import numpy as np
 
 from direg3d.geometry._checks import check_shape
-from direg3d.geometry.fisheye import monotonic_theta_limit
+from direg3d.geometry.fisheye import _solve_theta, monotonic_theta_limit
 
 
 @lru_cache(maxsize=64)
@@ -42,9 +42,9 @@ def _theta_limit(k: tuple[float, ...]) -> float:
 def crop_rays(pixels: np.ndarray, metadata: np.ndarray) -> np.ndarray:
     """Crop pixels -> unit rays in each crop's virtual camera frame.
 
-    Vectorised over crops (the runtime calls it once per frame): Newton's method on the
-    Kannala-Brandt theta_d(theta) with each crop's own K' and k1..k4; the lens' valid angle
-    (:func:`monotonic_theta_limit`) is computed once per distinct k.
+    Vectorised over crops (the runtime calls it once per frame): each crop's own K' normalises
+    its pixels, and the fisheye module's Newton solver inverts theta_d(theta) once per distinct
+    lens (k1..k4), within its valid angle (:func:`monotonic_theta_limit`, memoised).
 
     Parameters
     ----------
@@ -61,25 +61,15 @@ def crop_rays(pixels: np.ndarray, metadata: np.ndarray) -> np.ndarray:
     px = check_shape(pixels, (None, None, 2), "pixels")
     meta = check_shape(metadata, (px.shape[0], 28), "metadata")
     fx, cx, fy, cy = (meta[:, i, None] for i in (15, 17, 19, 20))
-    k = meta[:, 24:28]
     a = (px[..., 0] - cx) / fx
     b = (px[..., 1] - cy) / fy
     theta_d = np.sqrt(a * a + b * b)
-    max_theta = np.array([_theta_limit(tuple(row)) for row in k.tolist()])
-    k1, k2, k3, k4 = (k[:, i, None] for i in range(4))
-    t2 = (max_theta * max_theta)[:, None]
-    theta_d_max = max_theta[:, None] * (1 + t2 * (k1 + t2 * (k2 + t2 * (k3 + t2 * k4))))
-    valid = theta_d <= theta_d_max
-    target = np.where(valid, theta_d, 0.0)
-    theta = np.minimum(target, max_theta[:, None])
-    for _ in range(8):  # crops lie near their optical axis: a few steps reach 1e-15 rad
-        t2 = theta * theta
-        f = theta * (1 + t2 * (k1 + t2 * (k2 + t2 * (k3 + t2 * k4)))) - target
-        df = 1 + t2 * (3 * k1 + t2 * (5 * k2 + t2 * (7 * k3 + t2 * 9 * k4)))
-        step = f / df
-        theta = np.clip(theta - step, 0.0, max_theta[:, None])
-        if np.abs(step).max(initial=0.0) < 1e-15:
-            break
+    theta = np.empty_like(theta_d)
+    lenses, lens_of = np.unique(meta[:, 24:28], axis=0, return_inverse=True)
+    for i, k in enumerate(lenses):  # a rig has one or two lenses; crops of one share theirs
+        rows = lens_of.reshape(-1) == i
+        theta[rows] = _solve_theta(theta_d[rows], k, _theta_limit(tuple(k.tolist())))
+    valid = theta >= 0.0
     with np.errstate(divide="ignore", invalid="ignore"):
         ratio = np.where(theta_d > 1e-300, np.sin(theta) / theta_d, 1.0)
     rays = np.stack([ratio * a, ratio * b, np.cos(theta)], axis=-1)
@@ -167,7 +157,7 @@ def fuse_keypoints(
 
 @dataclass(frozen=True)
 class RayFusionSettings:
-    """How the network's 2D keypoints refine its 3D ones (:func:`fuse_crops`, :func:`fuse_pairs`).
+    """How the network's 2D keypoints refine its 3D ones (:func:`fuse_frame`).
 
     Attributes
     ----------
@@ -219,25 +209,8 @@ def keypoint_sigma(logvar: np.ndarray) -> np.ndarray:
     return np.exp(0.5 * np.clip(np.asarray(logvar, np.float64), -20.0, 4.0))
 
 
-def _inputs(keypoints, logvar, keypoints_2d, spread, metadata, settings, rays):
-    """The checked keypoints and (sigma_3d, rays, ray sigmas) for :func:`fuse_crops` /
-    :func:`fuse_pairs`; ``None`` for the latter when the fusion is off or has nothing to fuse."""
-    kps = check_shape(keypoints, (None, 21, 3), "keypoints")
-    settings = settings or RayFusionSettings()
-    if not settings.enabled or kps.shape[0] == 0:
-        return kps, None
-    r, sigma = rays if rays is not None else ray_views(keypoints_2d, spread, metadata, settings)
-    return kps, (keypoint_sigma(check_shape(logvar, kps.shape[:2], "logvar")), r, sigma)
-
-
 def fuse_crops(
-    keypoints: np.ndarray,
-    logvar: np.ndarray,
-    keypoints_2d: np.ndarray,
-    spread: np.ndarray,
-    metadata: np.ndarray,
-    settings: RayFusionSettings | None = None,
-    rays: tuple[np.ndarray, np.ndarray] | None = None,
+    keypoints: np.ndarray, logvar: np.ndarray, views: tuple[np.ndarray, np.ndarray]
 ) -> np.ndarray:
     """Mono: each crop's 3D keypoints moved onto its own 2D keypoints' rays.
 
@@ -247,26 +220,18 @@ def fuse_crops(
         The mono head's keypoints, each crop's virtual camera frame, metres.
     logvar : np.ndarray, shape (N, 21)
         The variance head's output.
-    keypoints_2d : np.ndarray, shape (N, 21, 2)
-        The 2D head's keypoints, crop pixels.
-    spread : np.ndarray, shape (N, 21)
-        The 2D head's spread, pixels.
-    metadata : np.ndarray, shape (N, 28)
-        Raw metadata of the crops.
-    rays : (np.ndarray, np.ndarray), optional
-        :func:`ray_views` of these crops, when the caller has them already.
+    views : (np.ndarray, np.ndarray)
+        :func:`ray_views` of the same crops.
 
     Returns
     -------
     np.ndarray, shape (N, 21, 3), float64
-        The fused keypoints, each crop's virtual camera frame (``keypoints`` where the fusion is
-        off).
+        The fused keypoints, each crop's virtual camera frame.
     """
-    kps, inputs = _inputs(keypoints, logvar, keypoints_2d, spread, metadata, settings, rays)
-    if inputs is None:
-        return kps
-    s3, r, sigma = inputs
-    return _fuse_batch(kps, s3, [(np.zeros((len(kps), 3)), r, sigma)])
+    kps = check_shape(keypoints, (None, 21, 3), "keypoints")
+    rays, sigma = views
+    s3 = keypoint_sigma(check_shape(logvar, kps.shape[:2], "logvar"))
+    return _fuse_batch(kps, s3, [(np.zeros((len(kps), 3)), rays, sigma)])
 
 
 def fuse_pairs(
@@ -274,11 +239,7 @@ def fuse_pairs(
     logvar: np.ndarray,
     pairs: np.ndarray,
     stereo: np.ndarray,
-    keypoints_2d: np.ndarray,
-    spread: np.ndarray,
-    metadata: np.ndarray,
-    settings: RayFusionSettings | None = None,
-    rays: tuple[np.ndarray, np.ndarray] | None = None,
+    views: tuple[np.ndarray, np.ndarray],
 ) -> np.ndarray:
     """Stereo: each pair's 3D keypoints triangulated from both crops' rays, weighted against them.
 
@@ -287,28 +248,63 @@ def fuse_pairs(
     keypoints, logvar : np.ndarray, shapes (P, 21, 3) and (P, 21)
         The stereo head's outputs, in the pair's first crop's virtual camera frame.
     pairs : np.ndarray, shape (P, 2)
-        Crop indices (a, b) of each pair into the crop arrays below.
+        Crop indices (a, b) of each pair into the crops of ``views``.
     stereo : np.ndarray, shape (P, 12)
         Raw virtual-camera extrinsics: p_vb = R_ab p_va + t_ab.
-    keypoints_2d, spread, metadata : np.ndarray, shapes (N, 21, 2), (N, 21), (N, 28)
-        The crops' 2D head outputs and raw metadata.
-    rays : (np.ndarray, np.ndarray), optional
-        :func:`ray_views` of the crops, when the caller has them already.
+    views : (np.ndarray, np.ndarray)
+        :func:`ray_views` of the crops.
 
     Returns
     -------
     np.ndarray, shape (P, 21, 3), float64
         The fused keypoints in each pair's first crop's virtual camera frame.
     """
-    kps, inputs = _inputs(keypoints, logvar, keypoints_2d, spread, metadata, settings, rays)
-    if inputs is None:
-        return kps
-    s3, r, sigma = inputs
+    kps = check_shape(keypoints, (None, 21, 3), "keypoints")
+    s3 = keypoint_sigma(check_shape(logvar, kps.shape[:2], "logvar"))
+    rays, sigma = views
     pairs = np.asarray(pairs, np.int64).reshape(-1, 2)
     st = check_shape(stereo, (kps.shape[0], 12), "stereo")
     r_ab, t_ab = st[:, :9].reshape(-1, 3, 3), st[:, 9:12]
     a, b = pairs[:, 0], pairs[:, 1]
     centre_b = -np.einsum("pji,pj->pi", r_ab, t_ab)  # -R_ab^T t_ab
-    rays_b = np.einsum("pkj,pji->pki", r[b], r_ab)  # R_ab^T r_b, b's rays in a's frame
-    views = [(np.zeros((len(kps), 3)), r[a], sigma[a]), (centre_b, rays_b, sigma[b])]
-    return _fuse_batch(kps, s3, views)
+    rays_b = np.einsum("pkj,pji->pki", rays[b], r_ab)  # R_ab^T r_b, b's rays in a's frame
+    return _fuse_batch(
+        kps, s3, [(np.zeros((len(kps), 3)), rays[a], sigma[a]), (centre_b, rays_b, sigma[b])]
+    )
+
+
+def fuse_frame(
+    outputs: dict[str, np.ndarray],
+    metadata: np.ndarray,
+    pairs: np.ndarray,
+    stereo: np.ndarray,
+    settings: RayFusionSettings | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """One batch's crops and pairs fused with its 2D keypoints' rays (computed once for both).
+
+    Parameters
+    ----------
+    outputs : dict
+        The network's outputs by their ONNX names: ``keypoints``, ``logvar``, ``pair_keypoints``,
+        ``pair_logvar``, ``keypoints_2d``, ``keypoints_2d_spread``.
+    metadata : np.ndarray, shape (N, 28)
+        Raw metadata of the crops.
+    pairs, stereo : np.ndarray, shapes (P, 2) and (P, 12)
+        The pairs' crop indices and raw virtual-camera extrinsics.
+    settings : RayFusionSettings, optional
+
+    Returns
+    -------
+    keypoints, pair_keypoints : np.ndarray, shapes (N, 21, 3) and (P, 21, 3)
+        Fused, in the same frames as the network's; the outputs themselves when the fusion is
+        off or the network has no 2D head.
+    """
+    settings = settings or RayFusionSettings()
+    kps, pair_kps = outputs["keypoints"], outputs["pair_keypoints"]
+    if not settings.enabled or "keypoints_2d" not in outputs or not len(kps):
+        return kps, pair_kps
+    views = ray_views(outputs["keypoints_2d"], outputs["keypoints_2d_spread"], metadata, settings)
+    mono = fuse_crops(kps, outputs["logvar"], views)
+    if len(pair_kps):
+        pair_kps = fuse_pairs(pair_kps, outputs["pair_logvar"], pairs, stereo, views)
+    return mono, pair_kps

@@ -51,7 +51,7 @@ class NetworkConfig:
     latent: int = 64
     decoder: bool = True
     # a 2D keypoint head on the backbone's maps (direg3d.model.keypoints2d): the crop pixels
-    # that the geometric fits (direg3d.geometry.pose_fit) place the 3D hand on
+    # whose rays refine the 3D keypoints (direg3d.geometry.ray_fusion)
     keypoints_2d: bool = False
 
 

@@ -23,6 +23,8 @@ Training then starts from the trained network's outputs.
 
 from __future__ import annotations
 
+import dataclasses
+
 import torch
 
 from direg3d.model.network import Direg3dNet
@@ -105,8 +107,6 @@ def grow_network(src: Direg3dNet, dst: Direg3dNet) -> Direg3dNet:
 def add_keypoints_2d_head(net: Direg3dNet) -> Direg3dNet:
     """A copy of a trained network with a fresh 2D keypoint head (``NetworkConfig.keypoints_2d``);
     every other output is unchanged (the head only reads the backbone's maps)."""
-    import dataclasses
-
     if net.config.keypoints_2d:
         return net
     from direg3d.handmodel import HandModel

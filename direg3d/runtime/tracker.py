@@ -27,7 +27,7 @@ import numpy as np
 
 from direg3d.geometry import Rig, default_rig
 from direg3d.geometry.mirror import MIRROR_CAMERA, mirror_transform
-from direg3d.geometry.ray_fusion import RayFusionSettings, fuse_crops, fuse_pairs, ray_views
+from direg3d.geometry.ray_fusion import RayFusionSettings, fuse_frame
 from direg3d.geometry.stereo import stereo_extrinsics
 from direg3d.geometry.views import camera_params, prepare_views, warp_crops
 from direg3d.runtime.budget import BudgetSettings, LatencyBudget
@@ -341,21 +341,13 @@ class HandTracker:
     ) -> None:
         """With the 2D head: keypoints fused with the rays in place; the meshes follow each
         hand's mean keypoint shift (the fusion moves keypoints, not the parametric hand)."""
-        settings = self.options.ray_fusion
-        if not settings.enabled or "keypoints_2d" not in out:
+        if "keypoints_2d" not in out:
             return
-        k2, spread = out["keypoints_2d"], out["keypoints_2d_spread"]
-        rays = ray_views(k2, spread, meta, settings)  # once for the crops and the pairs
-        new = {"": fuse_crops(out["keypoints"], out["logvar"], k2, spread, meta, settings, rays)}
-        if len(pairs):
-            new["pair_"] = fuse_pairs(
-                out["pair_keypoints"], out["pair_logvar"], pairs, stereo, k2, spread, meta,
-                settings, rays,
-            )  # fmt: skip
-        for pre, fused in new.items():
-            shift = (fused - out[pre + "keypoints"]).mean(axis=1, keepdims=True)
+        fused = fuse_frame(out, meta, pairs, stereo, self.options.ray_fusion)
+        for pre, new in zip(("", "pair_"), fused, strict=True):
+            shift = (new - out[pre + "keypoints"]).mean(axis=1, keepdims=True)
             out[pre + "vertices"] = out[pre + "vertices"] + shift
-            out[pre + "keypoints"] = fused
+            out[pre + "keypoints"] = new
 
     def _shed(self, crops: list[_Crop], level: int) -> list[_Crop]:
         crops = sorted(crops, key=lambda c: -c.score)[:4]

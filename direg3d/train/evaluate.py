@@ -24,7 +24,7 @@ import numpy as np
 from tqdm import tqdm
 
 from direg3d.geometry.mirror import MIRROR_CAMERA
-from direg3d.geometry.ray_fusion import RayFusionSettings, fuse_crops, fuse_pairs
+from direg3d.geometry.ray_fusion import RayFusionSettings, fuse_frame
 from direg3d.machine import cpu_description
 from direg3d.synth.dataset import SynthDataset
 from direg3d.train.metrics import (
@@ -112,16 +112,15 @@ def fuse_predictions(
     settings: RayFusionSettings,
 ) -> tuple[np.ndarray, np.ndarray]:
     """The 3D keypoints fused with the 2D head's rays (mono per crop, stereo per pair)."""
-    meta = np.asarray(data["crop_meta"])[crops]
-    k2, spread = extras["keypoints_2d"], extras["keypoints_2d_spread"]
-    mono = fuse_crops(kv, extras["logvar"], k2, spread, meta, settings)
-    if not len(pair_rows):
-        return mono, pkv
-    pc = np.asarray(data["pair_crops"])[pair_rows]
-    local = rows_of(crops, pc.reshape(-1)).reshape(-1, 2)
-    stereo = np.asarray(data["pair_stereo"])[pair_rows]
-    pairs = fuse_pairs(pkv, extras["pair_logvar"], local, stereo, k2, spread, meta, settings)
-    return mono, pairs
+    pc = np.asarray(data["pair_crops"])[pair_rows].reshape(-1, 2)
+    outputs = {**extras, "keypoints": kv, "pair_keypoints": pkv}
+    return fuse_frame(
+        outputs,
+        np.asarray(data["crop_meta"])[crops],
+        rows_of(crops, pc.reshape(-1)).reshape(-1, 2),
+        np.asarray(data["pair_stereo"])[pair_rows],
+        settings,
+    )
 
 
 def keypoints_2d_report(data: SynthDataset, crops: np.ndarray, k2: np.ndarray) -> dict:

@@ -85,7 +85,7 @@ def projection_loss(
 
 def keypoints_2d_head_loss(pred_px: torch.Tensor, target_px: torch.Tensor) -> torch.Tensor:
     """L1 (crop pixels / 128) of the 2D head's keypoints (N, 21, 2) on the keypoints whose label
-    lies inside the crop (occluded ones too: the geometric fits need every keypoint's pixel)."""
+    lies inside the crop (occluded ones too: the ray fusion uses every keypoint's pixel)."""
     inside = ((target_px >= 0) & (target_px < CROP)).all(-1).to(pred_px.dtype)
     err = (pred_px - target_px).abs().sum(-1) / CROP
     return (err * inside).sum() / inside.sum().clamp(min=1.0)
