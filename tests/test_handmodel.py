@@ -170,6 +170,34 @@ def test_torch_layer_matches_numpy(model, rng):
     assert torch.isfinite(go.grad).all() and go.grad.abs().sum() > 0
 
 
+def test_torch_layer_forward_rotated_matches_numpy(model):
+    """The network's entry (a rotation matrix about the wrist joint and the wrist's position)
+    equals the NumPy model with that rotation as global_orient and the matching transl."""
+    torch = pytest.importorskip("torch")
+    import cv2
+
+    from direg3d.handmodel import HandLayer
+
+    layer = HandLayer(model, dtype=torch.float64)
+    hands = PoseSampler(model, 3).sample_hands(8)
+    rot = np.stack([cv2.Rodrigues(g)[0] for g in hands["global_orient"]])
+    wrist = np.random.default_rng(1).normal([0.0, 0.0, 0.5], 0.1, (8, 3))
+    # the shaped hand's wrist joint: where the wrist lands with no rotation and no transl
+    _, kp0 = model.forward(np.zeros((8, 3)), hands["pose"], hands["shape"], np.zeros((8, 3)))
+    verts_np, kp_np = model.forward(
+        hands["global_orient"], hands["pose"], hands["shape"], wrist - kp0[:, 0]
+    )
+    t = torch.as_tensor
+    verts, kp = layer.forward_rotated(t(rot), t(hands["pose"]), t(hands["shape"]), t(wrist))
+    assert np.abs(verts.numpy() - verts_np).max() < 1e-6
+    assert np.abs(kp.numpy() - kp_np).max() < 1e-6
+    assert np.abs(kp.numpy()[:, 0] - wrist).max() < 1e-9
+    with pytest.raises(ValueError, match=r"rotation: expected \(N, 3, 3\)"):
+        layer.forward_rotated(t(rot[:, :2]), t(hands["pose"]), t(hands["shape"]), t(wrist))
+    with pytest.raises(ValueError, match="pose, shape: expected 8 rows"):
+        layer.forward_rotated(t(rot), t(hands["pose"][:7]), t(hands["shape"][:7]), t(wrist))
+
+
 def test_torch_layer_onnx_export(model, tmp_path):
     torch = pytest.importorskip("torch")
     ort = pytest.importorskip("onnxruntime")
@@ -304,6 +332,18 @@ def test_mano_loader_reads_the_pickle(tmp_path, model, fake_mano_modules, monkey
     # and through the environment variable
     monkeypatch.setenv("DIREG3D_MANO_DIR", str(tmp_path))
     assert HandModel.from_mano().num_vertices == 778
+    # the torch layer's pose blend shapes (the built-in hand has none) match the NumPy model
+    torch = pytest.importorskip("torch")
+    from direg3d.handmodel import HandLayer
+
+    rng = np.random.default_rng(2)
+    go, pose = rng.normal(0, 0.5, (4, 3)), rng.normal(0, 0.4, (4, 45))
+    shape, transl = rng.normal(0, 1, (4, 10)), rng.normal(0, 0.1, (4, 3))
+    verts_np, kp_np = mano.forward(go, pose, shape, transl)
+    layer = HandLayer(mano, dtype=torch.float64)
+    verts, kp = layer(*(torch.as_tensor(a) for a in (go, pose, shape, transl)))
+    assert np.abs(verts.numpy() - verts_np).max() < 1e-9
+    assert np.abs(kp.numpy() - kp_np).max() < 1e-9
 
 
 def test_mano_left_shapedirs_fixed(tmp_path, model, fake_mano_modules):

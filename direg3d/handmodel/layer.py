@@ -86,6 +86,32 @@ class HandLayer(nn.Module):
             self.posedirs = None
         self.register_buffer("j_regressor", t(hand_model.j_regressor))
         self.register_buffer("lbs_weights", t(hand_model.weights))
+        # joints are linear in the shape: J(b) = J_reg v_template + (J_reg shapedirs) b, so the
+        # exported graph regresses 16 joints from B coefficients instead of 778 vertices
+        # (derived from the buffers above, not stored in checkpoints)
+        j_dirs = np.einsum("jv,vck->jck", hand_model.j_regressor, hand_model.shapedirs)
+        self.register_buffer(
+            "j_template", t(hand_model.j_regressor @ hand_model.v_template), persistent=False
+        )
+        self.register_buffer(
+            "j_shapedirs", t(j_dirs.reshape(-1, hand_model.num_shape)), persistent=False
+        )
+        # coordinate-major copies, (3 V, B): the skinning below works on (N, 3, V) arrays, whose
+        # products broadcast over contiguous rows of V vertices in onnxruntime
+        v = hand_model.num_vertices
+        self.register_buffer("v_template_t", t(hand_model.v_template.T), persistent=False)
+        self.register_buffer(
+            "shapedirs_t",
+            t(hand_model.shapedirs.transpose(1, 0, 2).reshape(3 * v, -1)),
+            persistent=False,
+        )
+        if hand_model.posedirs is not None:
+            self.register_buffer(
+                "posedirs_t",
+                t(hand_model.posedirs.transpose(1, 0, 2).reshape(3 * v, 135)),
+                persistent=False,
+            )
+        self.register_buffer("lbs_weights_t", t(hand_model.weights.T), persistent=False)
         self.register_buffer("hands_components", t(hand_model.hands_components[:num_pca]))
         self.register_buffer("hands_mean", t(hand_model.hands_mean))
         self.register_buffer(
@@ -113,24 +139,76 @@ class HandLayer(nn.Module):
         -------
         vertices : (N, V, 3), keypoints : (N, 21, 3), metres, DESIGN.md keypoint order.
         """
-        n = global_orient.shape[0]
+        if not torch.jit.is_tracing() and (global_orient.dim() != 2 or global_orient.shape[1] != 3):
+            raise ValueError(f"global_orient: expected (N, 3), got {tuple(global_orient.shape)}")
+        return self._skin(batch_rodrigues(global_orient), pose, shape, transl=transl)
+
+    def forward_rotated(
+        self,
+        rotation: torch.Tensor,
+        pose: torch.Tensor,
+        shape: torch.Tensor,
+        wrist: torch.Tensor,
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Posed hands turned by ``rotation`` about the wrist joint, with the wrist joint at
+        ``wrist``: what the network regresses (a rotation matrix, not an axis-angle).
+
+        Equal to ``forward`` with that rotation as ``global_orient`` and ``transl`` = ``wrist``
+        minus the shaped wrist joint. The rotation and the position go into the 16 joint
+        transforms before skinning, so no per-vertex operation follows it.
+
+        Parameters
+        ----------
+        rotation : (N, 3, 3) rotation matrices
+        pose : (N, 45) axis-angle of joints 1..15, or (N, num_pca) PCA coefficients
+        shape : (N, B) shape coefficients
+        wrist : (N, 3) metres
+
+        Returns
+        -------
+        vertices : (N, V, 3), keypoints : (N, 21, 3), metres, DESIGN.md keypoint order.
+        """
+        if not torch.jit.is_tracing() and (rotation.dim() != 3 or rotation.shape[1:] != (3, 3)):
+            raise ValueError(f"rotation: expected (N, 3, 3), got {tuple(rotation.shape)}")
+        return self._skin(rotation, pose, shape, wrist=wrist)
+
+    def _check(self, n: int, pose: torch.Tensor, shape: torch.Tensor) -> None:
         want = self.num_pca if self.use_pca else 45
         if pose.dim() != 2 or pose.shape[1] != want:
             raise ValueError(f"pose: expected shape (N, {want}), got {tuple(pose.shape)}")
         if shape.dim() != 2 or shape.shape[1] != self.num_shape:
             raise ValueError(f"shape: expected (N, {self.num_shape}), got {tuple(shape.shape)}")
+        if not pose.shape[0] == shape.shape[0] == n:
+            raise ValueError(
+                f"pose, shape: expected {n} rows like the wrist rotation, got "
+                f"{pose.shape[0]} and {shape.shape[0]}"
+            )
+
+    def _skin(
+        self,
+        root: torch.Tensor,
+        pose: torch.Tensor,
+        shape: torch.Tensor,
+        transl: torch.Tensor | None = None,
+        wrist: torch.Tensor | None = None,
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Skinning with the wrist's rotation matrix ``root`` (N, 3, 3) and either ``transl``
+        or the wrist joint's position ``wrist`` (N, 3)."""
+        n = root.shape[0]
+        if not torch.jit.is_tracing():  # (an export traces checked shapes)
+            self._check(n, pose, shape)
         if self.use_pca:
             pose = pose @ self.hands_components + self.hands_mean
-        # (N, V*3) -> (N, V, 3)
-        v_shaped = self.v_template + (shape @ self.shapedirs.T).reshape(n, self.num_vertices, 3)
-        joints = torch.einsum("jv,nvc->njc", self.j_regressor, v_shaped)
-        full = torch.cat([global_orient, pose], dim=1).reshape(n * NUM_JOINTS, 3)
-        rot = batch_rodrigues(full).reshape(n, NUM_JOINTS, 3, 3)
-        v_posed = v_shaped
+        v = self.num_vertices
+        # coordinate-major vertices (N, 3, V)
+        v_posed = self.v_template_t + (shape @ self.shapedirs_t.T).reshape(n, 3, v)
+        joints = self.j_template + (shape @ self.j_shapedirs.T).reshape(n, NUM_JOINTS, 3)
+        local = batch_rodrigues(pose.reshape(n * (NUM_JOINTS - 1), 3))
+        rot = torch.cat([root.unsqueeze(1), local.reshape(n, NUM_JOINTS - 1, 3, 3)], dim=1)
         if self.posedirs is not None:
             eye = torch.eye(3, dtype=rot.dtype, device=rot.device)
             feat = (rot[:, 1:] - eye).reshape(n, 135)
-            v_posed = v_shaped + (feat @ self.posedirs.T).reshape(n, self.num_vertices, 3)
+            v_posed = v_posed + (feat @ self.posedirs_t.T).reshape(n, 3, v)
         # kinematic chain, one batched step per tree level (wrist -> 5 proximal -> 5 middle ->
         # 5 distal joints): 3 matmuls instead of 15 keeps the exported graph small
         rel = joints - joints[:, self.parent_index]
@@ -143,13 +221,16 @@ class HandLayer(nn.Module):
             g_pos.append(prev_pos + (prev_rot @ lv_rel).squeeze(-1))
             g_rot.append(prev_rot @ lv_rot)
         world_rot = torch.cat(g_rot, dim=1)[:, self.level_order]  # (N, 16, 3, 3)
-        world_pos = torch.cat(g_pos, dim=1)[:, self.level_order]  # (N, 16, 3)
-        # A_j = G_j [I | -J_j]: translation of the skinning transform
+        offset = transl if wrist is None else wrist - joints[:, 0]
+        world_pos = torch.cat(g_pos, dim=1)[:, self.level_order] + offset.unsqueeze(1)
+        # A_j = G_j [I | -J_j], then the translation: the skinning transforms (N, 16, 3, 4)
         a_t = world_pos - (world_rot @ joints.unsqueeze(-1)).squeeze(-1)
-        t_rot = torch.einsum("vj,njab->nvab", self.lbs_weights, world_rot)
-        t_pos = torch.einsum("vj,nja->nva", self.lbs_weights, a_t)
-        verts = (t_rot @ v_posed.unsqueeze(-1)).squeeze(-1) + t_pos
-        verts = verts + transl.unsqueeze(1)
-        world_pos = world_pos + transl.unsqueeze(1)
+        a = torch.cat([world_rot, a_t.unsqueeze(-1)], dim=-1).reshape(n, NUM_JOINTS, 12)
+        # blend each vertex's transform with one (12, 16) x (16, V) matmul and apply it with a
+        # product and a sum over (N, 3, 4, V) (one batched 3x3 matmul per vertex was the
+        # slowest node of the exported graph)
+        blend = torch.matmul(a.transpose(1, 2), self.lbs_weights_t).reshape(n, 3, 4, v)
+        verts_t = (blend[:, :, :3] * v_posed.unsqueeze(1)).sum(2) + blend[:, :, 3]
+        verts = verts_t.transpose(1, 2)
         stacked = torch.cat([world_pos, verts[:, self.tip_vertices]], dim=1)
         return verts, stacked[:, self.keypoint_source]

@@ -51,6 +51,10 @@ class Keypoints2DHead(nn.Module):
         centres = (torch.arange(GRID, dtype=torch.float32) + 0.5) * CELL
         self.register_buffer("cell_u", centres.repeat(GRID))  # cell c = 32 * row + column
         self.register_buffer("cell_v", centres.repeat_interleave(GRID))
+        # (1024, 3): u, v and u^2 + v^2 of each cell, so that the soft-argmax and the spread
+        # are one matmul of the cell probabilities (derived, not stored in checkpoints)
+        moments = torch.stack([self.cell_u, self.cell_v, self.cell_u**2 + self.cell_v**2], 1)
+        self.register_buffer("cell_moments", moments, persistent=False)
 
     def forward(self, maps: list[torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         x = self.lateral[3](maps[3])
@@ -59,10 +63,8 @@ class Keypoints2DHead(nn.Module):
         x = self.smooth(x)
         x = F.interpolate(x, scale_factor=2.0, mode="nearest") + self.lateral[0](maps[0])
         logits = self.logits(self.fine(x)).flatten(2)  # (N, 21, 1024)
-        p = torch.softmax(logits, dim=-1)
-        u = (p * self.cell_u).sum(-1)
-        v = (p * self.cell_v).sum(-1)
-        du = self.cell_u - u[..., None]
-        dv = self.cell_v - v[..., None]
-        spread = torch.sqrt((p * (du * du + dv * dv)).sum(-1) + 1e-6)
-        return torch.stack([u, v], dim=-1), spread, logits
+        m = torch.softmax(logits, dim=-1) @ self.cell_moments  # (N, 21, 3)
+        mean = m[..., :2]
+        # E|x - mean|^2 = E|x|^2 - |mean|^2 (px^2; float32 leaves ~1e-3 px^2 of rounding)
+        var = (m[..., 2] - (mean * mean).sum(-1)).clamp(min=0.0)
+        return mean, torch.sqrt(var + 1e-6), logits

@@ -10,7 +10,7 @@ crop), metres.
 Output parameterisation (why): the wrist is predicted as (a z, b z, z) with z = 0.45 exp(c),
 because in the virtual camera the hand is near the optical axis and depth is the uncertain,
 multiplicative quantity; the global rotation as a continuous 6-D representation (Zhou et al.,
-CVPR 2019) applied about the wrist outside the layer; the pose as an offset from the model's
+CVPR 2019) applied about the wrist (``HandLayer.forward_rotated``); the pose as an offset from the model's
 mean pose.
 """
 
@@ -172,13 +172,10 @@ class Direg3dNet(nn.Module):
         rot = rotation_6d_to_matrix(raw["rot6d"])
         pose = raw["pose"] + self.pose_mean
         shape = raw["shape"]
-        zeros = torch.zeros(n, 3, dtype=features.dtype, device=features.device)
-        v0, k0 = self.layer(zeros, pose, shape, zeros)
         wrist = _wrist(raw["root"])
-        w0 = k0[:, 0:1]
-        rt = rot.transpose(1, 2)
-        verts = (v0 - w0) @ rt + wrist[:, None]
-        kps_param = (k0 - w0) @ rt + wrist[:, None]
+        # the rotation about the wrist and the wrist's position go into the layer's joint
+        # transforms, not onto its vertices
+        verts, kps_param = self.layer.forward_rotated(rot, pose, shape, wrist)
         kp_wrist = _wrist(raw["kp_root"])
         rel = torch.cat(
             [torch.zeros_like(kp_wrist[:, None]), 0.1 * raw["kp_rel"].reshape(n, 20, 3)], 1
