@@ -11,8 +11,9 @@ On x86 CPUs without VNNI (AVX2 only, such as AMD Zen 1), onnxruntime's u8s8 kern
 weights to 7 bits so that they cannot. It is the default here and chosen by measured MKPE
 (see the export report).
 
-Nodes left in float (the heads and stem when they are not quantized, the hand layer's
-shape-blend MatMul) keep fp32 arithmetic but, with ``int8_float_weights``, store their weights as
+Nodes left in float (the heads and stem when they are not quantized; the hand layer, whose
+model constants are graph constants rather than initializers, stays fp32 as it is) keep fp32
+arithmetic but, with ``int8_float_weights``, store their weights as
 int8 per output channel times a scale (weight-only, "W8A32", see :func:`int8_weights_only`): the
 file shrinks by about 4x for those weights while their products stay fp32, so the accuracy cost
 is the weight rounding alone (at most 1/254 of each channel's largest weight), and the session
