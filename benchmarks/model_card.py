@@ -60,7 +60,25 @@ def _config_flags(cfg: dict) -> str:
         flags += f" --schedule {cfg['schedule']}"
     if cfg.get("preload"):
         flags += " --preload"
+    if cfg.get("decoder") is False:
+        flags += " --no-decoder"
+    if cfg.get("keypoints_2d"):
+        flags += " --keypoints-2d"
+    if cfg.get("train_only"):
+        flags += f" --train-only {cfg['train_only']}"
+    scale = cfg.get("lr_2d_head_scale", TrainConfig.lr_2d_head_scale)
+    if cfg.get("keypoints_2d") and scale != TrainConfig.lr_2d_head_scale:
+        flags += f" --lr-2d-head-scale {scale:g}"
+    if cfg.get("init_2d_head"):
+        flags += f" --init-2d-head {cfg['init_2d_head']}"
     return flags
+
+
+def _decoder_text(cfg: dict) -> str:
+    """How a stage used the mesh decoder (a training aid)."""
+    if cfg.get("decoder") is False:
+        return "no mesh decoder"
+    return f"mesh decoder on {cfg.get('decoder_rows', 0) or 'all'} crops per batch"
 
 
 def _machine(train: dict) -> str:
@@ -196,7 +214,7 @@ def main() -> None:
         )
         total_min += train["wall_s"] / 60
         train_lines += [
-            f"- Stage {i}: `direg3d-train --data {Path(str(cfg.get('data'))).name} --steps {cfg.get('steps')} --batch {cfg.get('batch')} --pairs {cfg.get('pairs')} --lr {cfg.get('lr')} --warmup {cfg.get('warmup')}{backbone} --seed {cfg.get('seed')}{init}{flags}` (mesh decoder on {cfg.get('decoder_rows', 0) or 'all'} crops per batch; {rel}): {train['steps']} steps, {train['wall_s'] / 60:.1f} min{_machine(train)}, best validation mono MKPE {train['best_val_mono_mkpe_mm']:.2f} mm{rr}.",
+            f"- Stage {i}: `direg3d-train --data {Path(str(cfg.get('data'))).name} --steps {cfg.get('steps')} --batch {cfg.get('batch')} --pairs {cfg.get('pairs')} --lr {cfg.get('lr')} --warmup {cfg.get('warmup')}{backbone} --seed {cfg.get('seed')}{init}{flags}` ({_decoder_text(cfg)}; {rel}): {train['steps']} steps, {train['wall_s'] / 60:.1f} min{_machine(train)}, best validation mono MKPE {train['best_val_mono_mkpe_mm']:.2f} mm{rr}.",
         ]
         if train.get("wall_note"):
             train_lines.append(f"  ({train['wall_note']}.)")
