@@ -8,6 +8,11 @@ The frames are the ones ``direg3d-train --data TRAIN --seed SEED --val-fraction 
 never read TRAIN did not either. The candidate is worth shipping when it is better on both
 heads: the script exits 0 then, 3 otherwise (1 stays a crash's), so a release script can
 wait on it. The test set stays for reporting and is not used to choose.
+
+A candidate trained with another ``--seed`` drew other validation frames and trained on most of
+the previous model's: compare them on a fresh set instead, made with a seed no stage used, all
+of it held out (``--data FRESH --val-fraction 1.0``), as stage 14's release did with
+``direg3d-synth --frames 2000 --seed 4141 --frames-per-shard 250``.
 """
 
 from __future__ import annotations
