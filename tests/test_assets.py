@@ -16,6 +16,7 @@ from direg3d.assets import (  # noqa: E402
     DEFAULT_INT8_VNNI,
 )
 from direg3d.export.cli import data_inputs  # noqa: E402
+from direg3d.export.graph import OUTPUTS_2D  # noqa: E402
 from direg3d.export.onnx_export import (  # noqa: E402
     INPUTS,
     export_onnx,
@@ -37,10 +38,15 @@ def test_default_checkpoint_exports(default_model, small_export, tmp_path):
     path = export_onnx(net, norm, tmp_path / "default_fp32.onnx")
     onnx.checker.check_model(str(path), full_check=True)
     ex = data_inputs(small_export["data"], 4, 2)
-    out = make_session(path).run(None, {k: ex[k] for k in INPUTS})
+    sess = make_session(path)
+    out = sess.run(None, {k: ex[k] for k in INPUTS})
     ref = torch_reference(net, norm, ex)
-    err = max(float(np.abs(a - b).max()) for a, b in zip(out, ref, strict=True) if a.size)
-    assert err <= 1e-4, err
+    names = [o.name for o in sess.get_outputs()]
+    # metres (and radians, log-variances) to 1e-4; the 2D head's crop pixels to 1e-2 px
+    for name, a, b in zip(names, out, ref, strict=True):
+        if a.size:
+            tol = 1e-2 if name in OUTPUTS_2D else 1e-4
+            assert float(np.abs(a - b).max()) <= tol, (name, float(np.abs(a - b).max()))
 
 
 def test_shipped_onnx_files_are_the_default_checkpoint(default_model, small_export):
