@@ -157,16 +157,8 @@ class HandLayer(nn.Module):
         minus the shaped wrist joint. The rotation and the position go into the 16 joint
         transforms before skinning, so no per-vertex operation follows it.
 
-        Parameters
-        ----------
-        rotation : (N, 3, 3) rotation matrices
-        pose : (N, 45) axis-angle of joints 1..15, or (N, num_pca) PCA coefficients
-        shape : (N, B) shape coefficients
-        wrist : (N, 3) metres
-
-        Returns
-        -------
-        vertices : (N, V, 3), keypoints : (N, 21, 3), metres, DESIGN.md keypoint order.
+        ``rotation`` is (N, 3, 3) rotation matrices and ``wrist`` (N, 3) metres; ``pose``,
+        ``shape`` and the returned vertices and keypoints are as in ``forward``.
         """
         if not torch.jit.is_tracing() and (rotation.dim() != 3 or rotation.shape[1:] != (3, 3)):
             raise ValueError(f"rotation: expected (N, 3, 3), got {tuple(rotation.shape)}")
