@@ -198,6 +198,23 @@ def test_torch_layer_forward_rotated_matches_numpy(model):
         layer.forward_rotated(t(rot), t(hands["pose"][:7]), t(hands["shape"][:7]), t(wrist))
 
 
+def test_torch_layer_loads_checkpoints_that_stored_its_constants(model):
+    """Older checkpoints hold the skinning constants; the layer takes them from its hand model."""
+    torch = pytest.importorskip("torch")
+    from direg3d.handmodel import HandLayer
+
+    layer = HandLayer(model)
+    old = dict(layer.state_dict())
+    old.update(v_template=torch.zeros(3), shapedirs=torch.zeros(3), lbs_weights=torch.zeros(3))
+    assert "v_template" not in layer.state_dict()
+    layer.load_state_dict(old)  # strict: no unexpected keys
+    hands = PoseSampler(model, 5).sample_hands(2)
+    names = ("global_orient", "pose", "shape", "transl")
+    verts, _ = layer(*(torch.as_tensor(hands[k], dtype=torch.float32) for k in names))
+    verts_np, _ = model.forward(*(hands[k] for k in names))
+    assert np.abs(verts.numpy() - verts_np).max() < 1e-5
+
+
 def test_torch_layer_onnx_export(model, tmp_path):
     torch = pytest.importorskip("torch")
     ort = pytest.importorskip("onnxruntime")

@@ -1,7 +1,8 @@
 """``HandLayer``: the torch twin of ``HandModel.forward`` (stateless, differentiable, exportable).
 
-Every model constant is a registered buffer, so ``.to()``, ``state_dict`` and ONNX export carry
-them; all parameters go to ``forward``. Only operators that onnxruntime runs (MatMul, Sin, Cos,
+Every model constant is a registered buffer, so ``.to()`` and ONNX export carry them; the
+skinning constants are derived from the hand model in the layout the skinning reads and kept
+out of ``state_dict`` (the hand model is their source); all parameters go to ``forward``. Only operators that onnxruntime runs (MatMul, Sin, Cos,
 Gather, Concat...) appear in the exported graph; the kinematic chain is unrolled (16 joints).
 """
 
@@ -36,6 +37,17 @@ def _tree_levels(parents: np.ndarray) -> list[list[int]]:
         if not nxt:
             return levels
         levels.append(nxt)
+
+
+#: skinning constants that checkpoints written before the layer derived them still hold
+_STORED_CONSTANTS = ("v_template", "shapedirs", "posedirs", "j_regressor", "lbs_weights")
+
+
+def _drop_stored_constants(module, state_dict, prefix, *args) -> None:
+    """Load-state-dict pre-hook: such a checkpoint's copies of the hand model's constants are
+    dropped (the layer takes them from its hand model, which the checkpoint names)."""
+    for name in _STORED_CONSTANTS:
+        state_dict.pop(prefix + name, None)
 
 
 class HandLayer(nn.Module):
@@ -77,41 +89,25 @@ class HandLayer(nn.Module):
         parent_index = np.array([max(p, 0) for p in JOINT_PARENTS])
         self.register_buffer("parent_index", torch.as_tensor(parent_index, dtype=torch.long))
         t = lambda a: torch.as_tensor(a, dtype=dtype)  # noqa: E731
-        self.register_buffer("v_template", t(hand_model.v_template))
-        # (V*3, B) so that shape blending is one matmul
-        self.register_buffer("shapedirs", t(hand_model.shapedirs.reshape(-1, hand_model.num_shape)))
-        if hand_model.posedirs is not None:
-            self.register_buffer("posedirs", t(hand_model.posedirs.reshape(-1, 135)))
-        else:
-            self.posedirs = None
-        self.register_buffer("j_regressor", t(hand_model.j_regressor))
-        self.register_buffer("lbs_weights", t(hand_model.weights))
+        # the skinning constants, in the layout the skinning below reads; derived from the hand
+        # model, so not stored in checkpoints (``_drop_stored_constants``)
+        keep = lambda name, a: self.register_buffer(name, t(a), persistent=False)  # noqa: E731
+        v, b = hand_model.num_vertices, hand_model.num_shape
         # joints are linear in the shape: J(b) = J_reg v_template + (J_reg shapedirs) b, so the
         # exported graph regresses 16 joints from B coefficients instead of 778 vertices
-        # (derived from the buffers above, not stored in checkpoints)
+        keep("j_template", hand_model.j_regressor @ hand_model.v_template)
         j_dirs = np.einsum("jv,vck->jck", hand_model.j_regressor, hand_model.shapedirs)
-        self.register_buffer(
-            "j_template", t(hand_model.j_regressor @ hand_model.v_template), persistent=False
-        )
-        self.register_buffer(
-            "j_shapedirs", t(j_dirs.reshape(-1, hand_model.num_shape)), persistent=False
-        )
-        # coordinate-major copies, (3 V, B): the skinning below works on (N, 3, V) arrays, whose
-        # products broadcast over contiguous rows of V vertices in onnxruntime
-        v = hand_model.num_vertices
-        self.register_buffer("v_template_t", t(hand_model.v_template.T), persistent=False)
-        self.register_buffer(
-            "shapedirs_t",
-            t(hand_model.shapedirs.transpose(1, 0, 2).reshape(3 * v, -1)),
-            persistent=False,
-        )
+        keep("j_shapedirs", j_dirs.reshape(-1, b))
+        # coordinate-major, (3 V, B): the skinning works on (N, 3, V) arrays, whose products
+        # broadcast over contiguous rows of V vertices in onnxruntime
+        keep("v_template_t", hand_model.v_template.T)
+        keep("shapedirs_t", hand_model.shapedirs.transpose(1, 0, 2).reshape(3 * v, b))
         if hand_model.posedirs is not None:
-            self.register_buffer(
-                "posedirs_t",
-                t(hand_model.posedirs.transpose(1, 0, 2).reshape(3 * v, 135)),
-                persistent=False,
-            )
-        self.register_buffer("lbs_weights_t", t(hand_model.weights.T), persistent=False)
+            keep("posedirs_t", hand_model.posedirs.transpose(1, 0, 2).reshape(3 * v, 135))
+        else:
+            self.register_buffer("posedirs_t", None, persistent=False)
+        keep("lbs_weights_t", hand_model.weights.T)
+        self.register_load_state_dict_pre_hook(_drop_stored_constants)
         self.register_buffer("hands_components", t(hand_model.hands_components[:num_pca]))
         self.register_buffer("hands_mean", t(hand_model.hands_mean))
         self.register_buffer(
@@ -197,7 +193,7 @@ class HandLayer(nn.Module):
         joints = self.j_template + (shape @ self.j_shapedirs.T).reshape(n, NUM_JOINTS, 3)
         local = batch_rodrigues(pose.reshape(n * (NUM_JOINTS - 1), 3))
         rot = torch.cat([root.unsqueeze(1), local.reshape(n, NUM_JOINTS - 1, 3, 3)], dim=1)
-        if self.posedirs is not None:
+        if self.posedirs_t is not None:
             eye = torch.eye(3, dtype=rot.dtype, device=rot.device)
             feat = (rot[:, 1:] - eye).reshape(n, 135)
             v_posed = v_posed + (feat @ self.posedirs_t.T).reshape(n, 3, v)

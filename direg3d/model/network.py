@@ -10,8 +10,8 @@ crop), metres.
 Output parameterisation (why): the wrist is predicted as (a z, b z, z) with z = 0.45 exp(c),
 because in the virtual camera the hand is near the optical axis and depth is the uncertain,
 multiplicative quantity; the global rotation as a continuous 6-D representation (Zhou et al.,
-CVPR 2019) applied about the wrist (``HandLayer.forward_rotated``); the pose as an offset from the model's
-mean pose.
+CVPR 2019) applied about the wrist (``HandLayer.forward_rotated``); the pose as an offset from
+the model's mean pose.
 """
 
 from __future__ import annotations
