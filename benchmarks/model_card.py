@@ -281,6 +281,13 @@ def main() -> None:
                 f"median ({k2['l1_per_axis_px']:.2f} px L1 per axis), ray scale "
                 f"{fusion['spread_scale']} x the heatmap spread (at least {fusion['min_sigma_px']} px)."
             )
+        w = ev.get("network", {}).get("keypoints_param_weight", 0.0)
+        if w:
+            lines.append(
+                f"- The 3D keypoints fused are {1 - w:g} x the keypoint head's + {w:g} x the hand "
+                "layer's (`NetworkConfig.keypoints_param_weight`, chosen on a fresh validation "
+                "set with `benchmarks/ray_fusion_scale.py`)."
+            )
         if e8v:
             host = e8v.get("machine", {})
             lines.append(

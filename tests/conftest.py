@@ -40,7 +40,13 @@ def small_export(tmp_path_factory):
     torch.manual_seed(0)
     net = Direg3dNet(  # with the 2D head, as the shipped model has it
         HandModel.default(),
-        NetworkConfig(backbone="resnet6_w8", fused=64, latent=16, keypoints_2d=True),
+        NetworkConfig(
+            backbone="resnet6_w8",
+            fused=64,
+            latent=16,
+            keypoints_2d=True,
+            keypoints_param_weight=0.5,
+        ),
     ).eval()
     norm = Normalizers.fit(data)
     save_checkpoint(root / "small.pt", net, norm, {"step": 0})

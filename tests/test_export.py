@@ -27,6 +27,29 @@ def test_onnx_matches_torch_dynamic_n(small_export, n, p):
     assert err <= 1e-4, f"ORT vs torch max abs {err:.3g}"
 
 
+def test_onnx_keypoints_are_the_checkpoints_reported_blend(small_export):
+    """The graph's ``keypoints`` are what the torch predictor of the same checkpoint reports:
+    the head / hand-layer blend of its network config (0.5 here), not the head alone."""
+    from direg3d.train.checkpoint import TorchPredictor
+
+    ex = example_inputs(4, 2, seed=5)
+    out = dict(
+        zip(
+            [o.name for o in make_session(small_export["fp32"]).get_outputs()],
+            make_session(small_export["fp32"]).run(None, {k: ex[k] for k in INPUTS}),
+            strict=True,
+        )
+    )
+    kv, pk, extras = TorchPredictor.load(small_export["checkpoint"])(
+        ex["crops"], ex["meta"], ex["pairs"], ex["stereo"]
+    )
+    np.testing.assert_allclose(out["keypoints"], kv, atol=1e-4)
+    np.testing.assert_allclose(out["pair_keypoints"], pk, atol=1e-4)
+    head = extras["keypoints_head"]
+    np.testing.assert_allclose(kv, 0.5 * (head + extras["keypoints_param"]), atol=1e-6)
+    assert np.abs(out["keypoints"] - head).max() > 1e-3
+
+
 def test_fixed_variant_masks(small_export):
     sess = make_session(small_export["fixed"])
     ex = example_inputs(4, 2)

@@ -334,3 +334,61 @@ def test_keypoints_2d_head_loss_zero_at_truth_and_masks_outside(data):
     pred = outside.clone()
     pred[:, 0] = 64.0
     assert float(L.keypoints_2d_head_loss(pred, outside)) == 0
+
+
+def test_reported_keypoints_blend_the_head_and_the_hand_layer(data, tmp_path):
+    from direg3d.train.checkpoint import (
+        TorchPredictor,
+        load_checkpoint,
+        save_checkpoint,
+        slim_checkpoint,
+    )
+
+    norm = Normalizers.fit(data)
+    b = Batcher(data, norm, 0).sample(6, 2)
+    torch.manual_seed(0)
+    cfg = NetworkConfig(backbone="resnet6_w8", fused=64, latent=16, keypoints_param_weight=0.25)
+    net = Direg3dNet(HandModel.default(), cfg).eval()
+    with torch.no_grad():
+        mono, pair = net(b["crops"], b["meta"], b["pairs"], b["stereo"])
+    for out in (mono, pair):
+        want = 0.75 * out["keypoints"] + 0.25 * out["keypoints_param"]
+        assert torch.allclose(out["keypoints_reported"], want, atol=1e-7)
+        assert not torch.allclose(out["keypoints"], out["keypoints_param"], atol=1e-3)
+    with pytest.raises(ValueError, match=r"keypoints_param_weight: expected a value in \[0, 1\]"):
+        Direg3dNet(
+            HandModel.default(), NetworkConfig(backbone="resnet6_w8", keypoints_param_weight=1.5)
+        )
+
+    # weight 0 (the default, and every checkpoint saved before the setting) reports the head
+    save_checkpoint(
+        tmp_path / "a.pt",
+        Direg3dNet(HandModel.default(), NetworkConfig(backbone="resnet6_w8", fused=64, latent=16)),
+        norm,
+        {"step": 0},
+    )
+    plain, _, _ = load_checkpoint(tmp_path / "a.pt")
+    with torch.no_grad():
+        m0, _ = plain(b["crops"], b["meta"], b["pairs"], b["stereo"])
+    assert torch.equal(m0["keypoints_reported"], m0["keypoints"])
+    # shipping sets the weight without retraining; the predictor reports the blend
+    slim_checkpoint(tmp_path / "a.pt", tmp_path / "b.pt", network={"keypoints_param_weight": 0.5})
+    blended, _, _ = load_checkpoint(tmp_path / "b.pt")
+    assert blended.config.keypoints_param_weight == 0.5
+    crops = (b["crops"].numpy() * 255).round().astype(np.uint8)
+    meta_raw = b["meta_raw"].numpy()
+    kv, pk, extras = TorchPredictor(blended, norm)(
+        crops, meta_raw, b["pairs"].numpy(), b["stereo_raw"].numpy()
+    )
+    np.testing.assert_allclose(
+        kv, 0.5 * (extras["keypoints_head"] + extras["keypoints_param"]), atol=1e-6
+    )
+    np.testing.assert_allclose(
+        pk, 0.5 * (extras["pair_keypoints_head"] + extras["pair_keypoints_param"]), atol=1e-6
+    )
+    with pytest.raises(ValueError, match="unknown.*'fusedd'"):
+        slim_checkpoint(tmp_path / "a.pt", tmp_path / "c.pt", network={"fusedd": 3})
+    with pytest.raises(ValueError, match="keypoints_param_weight"):
+        slim_checkpoint(
+            tmp_path / "a.pt", tmp_path / "c.pt", network={"keypoints_param_weight": -1}
+        )

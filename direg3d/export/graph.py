@@ -5,7 +5,7 @@ Inputs (dynamic variant): ``crops`` uint8 [N, 1, 128, 128] (N = 1..4), raw ``met
 [P, 12]. Normalisation of the metadata and the stereo extrinsics with the stored training
 statistics happens inside the graph. Outputs: per crop ``keypoints`` [N, 21, 3], ``logvar``
 [N, 21], ``vertices`` [N, V, 3], ``rotation`` [N, 3, 3], ``pose`` [N, 45], ``shape`` [N, 10],
-``wrist`` [N, 3]; per pair the same with a ``pair_`` prefix, all in the crop's (pair: its
+``wrist`` [N, 3] (``keypoints``: the network's ``keypoints_reported``); per pair the same with a ``pair_`` prefix, all in the crop's (pair: its
 first crop's) virtual camera frame, metres. A network with the 2D head also gives per crop
 ``keypoints_2d`` [N, 21, 2] (crop pixels) and ``keypoints_2d_spread`` [N, 21] (pixels), after
 the pair outputs.
@@ -25,6 +25,8 @@ from direg3d.train.data import Normalizers
 
 OUTPUTS = ("keypoints", "logvar", "vertices", "rotation", "pose", "shape", "wrist")
 OUTPUTS_2D = ("keypoints_2d", "keypoints_2d_spread")
+# the graph's ``keypoints`` are the network's reported ones (the head / hand-layer blend)
+_SOURCE = {"keypoints": "keypoints_reported"}
 
 
 class InferenceGraph(nn.Module):
@@ -50,7 +52,7 @@ class InferenceGraph(nn.Module):
         s = stereo * self.stereo_scale + self.stereo_offset
         pf = self.net.forward_stereo_features(feats, pairs, s)
         pair = self.net.forward_head(pf, stereo=True)
-        outs = [mono[k] for k in OUTPUTS] + [pair[k] for k in OUTPUTS]
+        outs = [out[_SOURCE.get(k, k)] for out in (mono, pair) for k in OUTPUTS]
         if kp2d is not None:
             outs += list(kp2d[:2])  # keypoints and spread; the logits are for training
         if self.with_decoder:

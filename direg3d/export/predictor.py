@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import numpy as np
@@ -23,6 +24,7 @@ class OnnxPredictor:
 
     def __init__(self, path: Path, threads: int = 2) -> None:
         self.meta = read_metadata(path)
+        self.network = json.loads(self.meta["network"])  # recorded in eval reports
         self.session = make_session(path, threads)
         self.outputs = [o.name for o in self.session.get_outputs()]
 

@@ -12,6 +12,12 @@ because in the virtual camera the hand is near the optical axis and depth is the
 multiplicative quantity; the global rotation as a continuous 6-D representation (Zhou et al.,
 CVPR 2019) applied about the wrist (``HandLayer.forward_rotated``); the pose as an offset from
 the model's mean pose.
+
+Reported keypoints: the keypoint head and the hand layer predict the same 21 points two ways
+(free 3D points, and the joints of a posed hand model); their errors are partly independent,
+so what inference reports (``keypoints_reported``, the exported graph's ``keypoints``) is their
+blend ``(1 - w) head + w layer`` with ``w = NetworkConfig.keypoints_param_weight``, chosen on
+held-out frames (``benchmarks/ray_fusion_scale.py``). Training losses see both unblended.
 """
 
 from __future__ import annotations
@@ -53,6 +59,9 @@ class NetworkConfig:
     # a 2D keypoint head on the backbone's maps (direg3d.model.keypoints2d): the crop pixels
     # whose rays refine the 3D keypoints (direg3d.geometry.ray_fusion)
     keypoints_2d: bool = False
+    # weight of the hand layer's keypoints in the reported ones (module docstring): 0 reports
+    # the keypoint head's alone; an inference setting, not trained
+    keypoints_param_weight: float = 0.0
 
 
 class HandHeads(nn.Module):
@@ -100,6 +109,11 @@ class Direg3dNet(nn.Module):
     def __init__(self, hand_model: HandModel, config: NetworkConfig | None = None) -> None:
         super().__init__()
         config = config or NetworkConfig()
+        if not 0.0 <= config.keypoints_param_weight <= 1.0:
+            raise ValueError(
+                "keypoints_param_weight: expected a value in [0, 1], "
+                f"got {config.keypoints_param_weight!r}"
+            )
         self.config = config
         self.backbone = create_backbone(config.backbone)
         self.meta = nn.Sequential(
@@ -181,8 +195,10 @@ class Direg3dNet(nn.Module):
             [torch.zeros_like(kp_wrist[:, None]), 0.1 * raw["kp_rel"].reshape(n, 20, 3)], 1
         )
         kps = rel + kp_wrist[:, None]
+        w = self.config.keypoints_param_weight
         out = {
             "keypoints": kps,
+            "keypoints_reported": kps if w == 0.0 else torch.lerp(kps, kps_param, w),
             "keypoints_param": kps_param,
             "vertices": verts,
             "logvar": raw["logvar"],

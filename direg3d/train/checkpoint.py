@@ -58,6 +58,7 @@ class TorchPredictor:
 
     def __init__(self, net: Direg3dNet, norm: Normalizers, zero_metadata: bool = False) -> None:
         self.net, self.norm, self.zero = net.eval(), norm, zero_metadata
+        self.network = asdict(net.config)  # recorded in eval reports
 
     @classmethod
     def load(cls, path: Path, zero_metadata: bool = False) -> TorchPredictor:
@@ -78,22 +79,45 @@ class TorchPredictor:
         x = torch.as_tensor(np.asarray(crops), device=dev).float() / 255.0
         pairs_t = torch.as_tensor(pairs, dtype=torch.long, device=dev).reshape(-1, 2)
         mono, pair = self.net(x, meta, pairs_t, stereo)
-        pk = pair["keypoints"].cpu().numpy() if pair is not None else np.zeros((0, 21, 3))
+
+        def pair_np(key: str, shape: tuple[int, ...]) -> np.ndarray:
+            return pair[key].cpu().numpy() if pair is not None else np.zeros((0, *shape))
+
+        pk = pair_np("keypoints_reported", (21, 3))
         extras = {
             "logvar": mono["logvar"].cpu().numpy(),
-            "pair_logvar": pair["logvar"].cpu().numpy() if pair is not None else np.zeros((0, 21)),
+            "pair_logvar": pair_np("logvar", (21,)),
+            # both 3D predictions unblended (benchmarks/ray_fusion_scale.py chooses the blend)
+            "keypoints_head": mono["keypoints"].cpu().numpy(),
+            "keypoints_param": mono["keypoints_param"].cpu().numpy(),
+            "pair_keypoints_head": pair_np("keypoints", (21, 3)),
+            "pair_keypoints_param": pair_np("keypoints_param", (21, 3)),
         }
         if "keypoints_2d" in mono:
             extras["keypoints_2d"] = mono["keypoints_2d"].cpu().numpy()
             extras["keypoints_2d_spread"] = mono["keypoints_2d_spread"].cpu().numpy()
-        return mono["keypoints"].cpu().numpy(), pk, extras
+        return mono["keypoints_reported"].cpu().numpy(), pk, extras
 
 
-def slim_checkpoint(src: Path, dst: Path, note: dict | None = None) -> Path:
-    """Copy of a checkpoint without the optimizer state (for shipping), with extra notes."""
+def slim_checkpoint(
+    src: Path, dst: Path, note: dict | None = None, network: dict | None = None
+) -> Path:
+    """Copy of a checkpoint without the optimizer state (for shipping), with extra notes.
+
+    ``network``: :class:`NetworkConfig` fields to change that need no retraining (inference
+    settings such as ``keypoints_param_weight``); an unknown field is an error.
+    """
     ck = torch.load(Path(src), map_location="cpu", weights_only=False)
     ck.pop("optimizer", None)
     ck.update(note or {})
+    if network:
+        fields = set(NetworkConfig.__dataclass_fields__)
+        if not set(network) <= fields:
+            raise ValueError(
+                f"network: expected NetworkConfig fields, got unknown {sorted(set(network) - fields)}"
+            )
+        ck["network"] = {**ck["network"], **network}
+        Direg3dNet(HandModel.default(), NetworkConfig(**ck["network"]))  # validates the values
     dst = Path(dst)
     dst.parent.mkdir(parents=True, exist_ok=True)
     torch.save(ck, dst)

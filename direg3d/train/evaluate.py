@@ -171,6 +171,8 @@ def evaluate(
         if len(pair_rows):
             report["regressed"]["stereo"] = _short(_report(data, a, regressed[1], False))
     report["ray_fusion"] = {**asdict(fusion), "applied": regressed is not None}
+    if getattr(predict, "network", None):  # the network config of a torch or ONNX predictor
+        report["network"] = predict.network
     report["pck_thresholds_mm"] = PCK_THRESHOLDS_MM.tolist()
     return report
 
