@@ -208,3 +208,23 @@ def test_train_only_the_2d_head_leaves_the_3d_network_untouched(data_run, tmp_pa
     assert moved, "the head trained, starting from the copied one"
     with pytest.raises(SystemExit):
         main(["--synth-frames", "4", "--train-only", "keypoints_2d", *TINY])
+
+
+def test_train_only_the_stereo_branch_leaves_the_rest_untouched(data_run, tmp_path, capsys):
+    out = tmp_path / "stereo"
+    main(
+        ["--data", str(data_run / "data"), "--out", str(out), "--init", str(data_run / "last.pt")]
+        + ["--train-only", "stereo", "--steps", "3", "--val-every", "3", *TINY]
+    )
+    src = torch.load(data_run / "last.pt", map_location="cpu", weights_only=False)["state_dict"]
+    got = torch.load(out / "last.pt", map_location="cpu", weights_only=False)["state_dict"]
+    branch = ("stereo_meta.", "stereo_fusion.", "stereo_heads.")
+    # the backbone, metadata branch, fusion and mono heads (batch-norm statistics too) as they were
+    assert all(torch.equal(got[k], v) for k, v in src.items() if not k.startswith(branch))
+    moved = [k for k in src if k.startswith(branch) and not torch.equal(got[k], src[k])]
+    assert any(k.startswith("stereo_fusion.") for k in moved) and any(
+        k.startswith("stereo_heads.") for k in moved
+    )
+    with pytest.raises(SystemExit):
+        main(["--synth-frames", "4", "--train-only", "mono", *TINY])
+    assert "--train-only: expected one of ['keypoints_2d', 'stereo']" in capsys.readouterr().err

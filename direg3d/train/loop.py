@@ -45,8 +45,9 @@ class TrainConfig:
     keypoints_2d: bool = False
     # the 2D head's learning rate / lr (a fresh head on a trained network)
     lr_2d_head_scale: float = 1.0
-    # "keypoints_2d": train the 2D head alone; every other weight and batch-norm statistic stays
-    # as --init left it (the 3D outputs do not change), and steps skip the frozen backward
+    # "keypoints_2d": train the 2D head alone; "stereo": the stereo branch alone (its extrinsics
+    # FC, pair fusion and heads, on the frozen crops' features); every other weight and
+    # batch-norm statistic stays as --init left it, and steps skip the frozen backward
     train_only: str = ""
     # copy the 2D head's weights from this checkpoint (e.g. a head trained jointly elsewhere)
     init_2d_head: Path | None = None
@@ -115,15 +116,20 @@ def _lr(step: int, cfg: TrainConfig, elapsed_s: float = 0.0) -> float:
     return cfg.lr * 0.5 * (1 + np.cos(np.pi * min(t, 1.0)))
 
 
-TRAIN_ONLY = ("", "keypoints_2d")
+# --train-only choice -> the network's modules it trains
+TRAIN_ONLY = {
+    "": (),
+    "keypoints_2d": ("keypoints_2d",),
+    "stereo": ("stereo_meta", "stereo_fusion", "stereo_heads"),
+}
 
 
 def _check_config(cfg: TrainConfig) -> None:
     if cfg.train_only not in TRAIN_ONLY:
         raise ValueError(
-            f"train_only: expected one of {TRAIN_ONLY[1:]} or '', got {cfg.train_only!r}"
+            f"train_only: expected one of {sorted(TRAIN_ONLY)[1:]} or '', got {cfg.train_only!r}"
         )
-    if cfg.train_only and not cfg.keypoints_2d:
+    if cfg.train_only == "keypoints_2d" and not cfg.keypoints_2d:
         raise ValueError("train_only: 'keypoints_2d' needs --keypoints-2d (the head to train)")
     if cfg.labels not in ("3d", "2d"):
         raise ValueError(f"labels: expected '3d' or '2d', got {cfg.labels!r}")
@@ -202,8 +208,9 @@ def train(cfg: TrainConfig) -> dict:
             NetworkConfig(backbone=backbone, decoder=cfg.decoder, keypoints_2d=cfg.keypoints_2d),
         )
     if cfg.train_only:
+        trained = tuple(m + "." for m in TRAIN_ONLY[cfg.train_only])
         for name, p in net.named_parameters():
-            p.requires_grad_(name.startswith(cfg.train_only + "."))
+            p.requires_grad_(name.startswith(trained))
     net.to(device).train()
     _freeze_modes(net, cfg)
     if cfg.channels_last:
@@ -388,7 +395,8 @@ def _freeze_modes(net: Direg3dNet, cfg: TrainConfig) -> None:
     statistics: in training mode they would drift and move the 3D outputs)."""
     if cfg.train_only:
         net.eval()
-        getattr(net, cfg.train_only).train()
+        for module in TRAIN_ONLY[cfg.train_only]:
+            getattr(net, module).train()
 
 
 def _jsonable(cfg: TrainConfig) -> dict:
