@@ -50,6 +50,33 @@ def test_onnx_keypoints_are_the_checkpoints_reported_blend(small_export):
     assert np.abs(out["keypoints"] - head).max() > 1e-3
 
 
+@pytest.mark.parametrize("n, p", [(1, 0), (4, 2), (3, 1)])
+def test_graph_decodes_crops_and_pairs_in_one_batch_as_the_network_does(small_export, n, p):
+    """The graph runs the hand layer once on the crops' and pairs' rows together; every output
+    must equal the network's own forward pass (mono and stereo heads decoded apart)."""
+    import torch
+
+    from direg3d.export.graph import OUTPUTS
+
+    net, norm = small_export["net"], small_export["norm"]
+    ex = example_inputs(n, p, seed=11)
+    got = torch_reference(net, norm, ex)
+    with torch.no_grad():
+        meta = torch.as_tensor(norm.meta(ex["meta"]), dtype=torch.float32)
+        stereo = torch.as_tensor(norm.stereo(ex["stereo"]), dtype=torch.float32)
+        crops = torch.as_tensor(ex["crops"]).float() / 255.0
+        mono, pair = net(crops, meta, torch.as_tensor(ex["pairs"]), stereo)
+    source = {"keypoints": "keypoints_reported"}
+    for i, key in enumerate(OUTPUTS):
+        want = mono[source.get(key, key)].numpy()
+        np.testing.assert_allclose(got[i], want, atol=2e-5, err_msg=key)
+        if p:
+            want = pair[source.get(key, key)].numpy()
+            np.testing.assert_allclose(got[len(OUTPUTS) + i], want, atol=2e-5, err_msg=key)
+        else:
+            assert got[len(OUTPUTS) + i].shape[0] == 0
+
+
 def test_fixed_variant_masks(small_export):
     sess = make_session(small_export["fixed"])
     ex = example_inputs(4, 2)

@@ -48,10 +48,19 @@ class InferenceGraph(nn.Module):
         x = crops.to(torch.float32) * (1.0 / 255.0)
         m = meta * self.meta_scale + self.meta_offset
         feats, kp2d = self.net.forward_image(x, m)
-        mono = self.net.forward_head(feats, with_decoder=self.with_decoder)
         s = stereo * self.stereo_scale + self.stereo_offset
         pf = self.net.forward_stereo_features(feats, pairs, s)
-        pair = self.net.forward_head(pf, stereo=True)
+        # the crops' and the pairs' raw head outputs decoded as one batch: one hand layer in the
+        # graph, not two (its many small nodes cost more than its arithmetic)
+        raw_mono, raw_pair = self.net.heads(feats), self.net.stereo_heads(pf)
+        n = feats.shape[0]
+        both = self.net.decode_head({k: torch.cat([v, raw_pair[k]]) for k, v in raw_mono.items()})
+        mono = {k: v[:n] for k, v in both.items()}
+        pair = {k: v[n:] for k, v in both.items()}
+        if self.with_decoder:  # the crops' mesh decoder, about their keypoint wrist
+            mono["vertices_decoder"] = (
+                self.net.decoder(raw_mono["latent"]) + mono["keypoints"][:, :1]
+            )
         outs = [out[_SOURCE.get(k, k)] for out in (mono, pair) for k in OUTPUTS]
         if kp2d is not None:
             outs += list(kp2d[:2])  # keypoints and spread; the logits are for training

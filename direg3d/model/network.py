@@ -182,7 +182,18 @@ class Direg3dNet(nn.Module):
         which is where most of a training step's head time goes otherwise.
         """
         raw = (self.stereo_heads if stereo else self.heads)(features)
-        n = features.shape[0]
+        return self.decode_head(raw, with_decoder, decoder_rows)
+
+    def decode_head(
+        self, raw: dict[str, torch.Tensor], with_decoder: bool = False, decoder_rows: int = 0
+    ) -> dict[str, torch.Tensor]:
+        """Raw head outputs (:class:`HandHeads`, N rows) -> the outputs of :meth:`forward_head`.
+
+        It has no weights of its own (the hand layer's are shared), so the mono and the stereo
+        heads' raw outputs can go through it as one batch (the exported graph does: one hand
+        layer instead of two).
+        """
+        n = raw["rot6d"].shape[0]
         rot = rotation_6d_to_matrix(raw["rot6d"])
         pose = raw["pose"] + self.pose_mean
         shape = raw["shape"]
