@@ -22,7 +22,6 @@ averaged with the two mono ones.
 from __future__ import annotations
 
 import argparse
-import json
 from pathlib import Path
 
 import numpy as np
@@ -31,6 +30,7 @@ from direg3d.geometry.metadata import SLICE_SCALE
 from direg3d.geometry.stereo import triangulate_midpoints
 from direg3d.handmodel import HandModel
 from direg3d.handmodel.skeleton import hand_size
+from direg3d.reports import emit_report
 from direg3d.synth.dataset import SynthDataset
 from direg3d.train.evaluate import (
     crop_t_rig_cam,
@@ -184,10 +184,7 @@ def main() -> None:
             "stereo_wrist_mean_relative_pose": stereo[:, :1] + rel_mean,
         }
         report["stereo"] = {name: breakdown(f, gt, ta, mean_size) for name, f in fusions.items()}
-    text = json.dumps(report, indent=1)
-    print(text)
-    if a.json:
-        a.json.write_text(text + "\n")
+    emit_report(report, a.json)
 
 
 if __name__ == "__main__":

@@ -13,7 +13,6 @@ noise).
 from __future__ import annotations
 
 import argparse
-import json
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -24,6 +23,7 @@ from tqdm import tqdm
 from direg3d.export.onnx_export import INPUTS, example_inputs
 from direg3d.export.predictor import make_session
 from direg3d.machine import cpu_description
+from direg3d.reports import report_or_exit
 
 
 @dataclass(frozen=True)
@@ -38,6 +38,9 @@ class GraphAbConfig:
 def measure(cfg: GraphAbConfig) -> dict:
     if cfg.runs < 10:
         raise ValueError(f"runs: expected >= 10, got {cfg.runs}")
+    for name in ("a", "b"):
+        if not Path(getattr(cfg, name)).is_file():
+            raise ValueError(f"{name}: no such file {getattr(cfg, name)}")
     sessions = [make_session(Path(p), cfg.threads) for p in (cfg.a, cfg.b)]
     ex = example_inputs(4, 2, seed=1)
     feed = {k: ex[k] for k in INPUTS}
@@ -76,18 +79,7 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--json", type=Path)
     a = p.parse_args(argv)
     cfg = GraphAbConfig(a.a, a.b, a.runs, a.threads, a.json)
-    for name in ("a", "b"):
-        if not getattr(cfg, name).is_file():
-            raise SystemExit(f"graph_ab: --{name}: no such file {getattr(cfg, name)}")
-    try:
-        report = measure(cfg)
-    except ValueError as exc:
-        raise SystemExit(f"graph_ab: {exc}") from None
-    text = json.dumps(report, indent=1)
-    if cfg.json:
-        cfg.json.parent.mkdir(parents=True, exist_ok=True)
-        cfg.json.write_text(text)
-    print(text)
+    report_or_exit("graph_ab", lambda: measure(cfg), cfg.json)
 
 
 if __name__ == "__main__":

@@ -21,7 +21,6 @@ head must be for the fusion to reach a given 3D error.
 from __future__ import annotations
 
 import argparse
-import json
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -29,6 +28,7 @@ import numpy as np
 from tqdm import tqdm
 
 from direg3d.geometry.ray_fusion import RayFusionSettings
+from direg3d.reports import report_or_exit
 from direg3d.synth.dataset import SynthDataset
 from direg3d.train.evaluate import (
     fuse_predictions,
@@ -152,15 +152,7 @@ def main(argv: list[str] | None = None) -> None:
         tuple(a.oracle_sigmas),
         a.json,
     )
-    try:
-        report = choose(cfg)
-    except ValueError as exc:
-        raise SystemExit(f"ray_fusion_scale: {exc}") from None
-    text = json.dumps(report, indent=1)
-    if cfg.json:
-        cfg.json.parent.mkdir(parents=True, exist_ok=True)
-        cfg.json.write_text(text)
-    print(text)
+    report_or_exit("ray_fusion_scale", lambda: choose(cfg), cfg.json)
 
 
 if __name__ == "__main__":

@@ -18,11 +18,11 @@ of it held out (``--data FRESH --val-fraction 1.0``), as stage 14's release did 
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from dataclasses import dataclass
 from pathlib import Path
 
+from direg3d.reports import emit_report
 from direg3d.synth.dataset import SynthDataset
 from direg3d.train.evaluate import evaluate, load_predictor
 from direg3d.train.loop import split_validation
@@ -90,10 +90,7 @@ def main(argv: list[str] | None = None) -> int:
     a = p.parse_args(argv)
     cfg = CompareConfig(a.data, tuple(a.model), a.seed, a.val_fraction, a.json)
     report = compare(cfg)
-    text = json.dumps(report, indent=1)
-    print(text)
-    if cfg.json:
-        cfg.json.write_text(text + "\n")
+    emit_report(report, cfg.json)
     return 0 if report["ship"] else 3
 
 
