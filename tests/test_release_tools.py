@@ -150,3 +150,30 @@ def test_val_compare_scores_the_held_out_frames_and_ships_only_a_better_candidat
     assert report["previous"]["mono"]["mkpe_mm"] > 0
     bad = _run("val_compare.py", "--data", "x", "--model", "only-a-path.pt")
     assert bad.returncode == 2 and "NAME=PATH" in bad.stderr
+
+
+def test_ray_fusion_scale_grids_the_blend_weight_and_the_spread_scale(small_export, tmp_path):
+    out = tmp_path / "rfs.json"
+    ck = str(small_export["checkpoint"])
+    r = _run(
+        "ray_fusion_scale.py", "--model", ck, "--data", str(small_export["data"].root),
+        "--val-fraction", "0.5", "--scales", "1.0", "2.0", "--param-weights", "0", "1",
+        "--json", str(out),
+    )  # fmt: skip
+    assert r.returncode == 0, r.stderr
+    report = json.loads(out.read_text())
+    assert sorted(report["grid"]) == ["0.0", "1.0"]
+    assert all(sorted(g) == ["1.0", "2.0"] for g in report["grid"].values())
+    best = report["grid"][str(report["best_keypoints_param_weight"])][
+        str(report["best_spread_scale"])
+    ]
+    total = best["mono"]["mkpe_mm"] + best["stereo"]["mkpe_mm"]
+    for g in report["grid"].values():
+        for cell in g.values():
+            assert total <= cell["mono"]["mkpe_mm"] + cell["stereo"]["mkpe_mm"] + 1e-12
+    # the head alone and the layer alone fuse to different keypoints (the blend is real)
+    assert report["grid"]["0.0"]["1.0"]["mono"] != report["grid"]["1.0"]["1.0"]["mono"]
+    bad = _run("ray_fusion_scale.py", "--model", ck, "--data", "x", "--param-weights", "1.5")
+    assert bad.returncode == 1 and "param_weights: expected values in [0, 1]" in bad.stderr
+    onnx = _run("ray_fusion_scale.py", "--model", str(small_export["fp32"]), "--data", "x")
+    assert onnx.returncode == 1 and "expected a torch checkpoint" in onnx.stderr
