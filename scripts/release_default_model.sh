@@ -10,9 +10,10 @@
 #       VARIANT_EVALS="resnet10_w16=benchmarks/results/eval_test_resnet10_w16.json" \
 #       KEYPOINTS_PARAM_WEIGHT=0.75 scripts/release_default_model.sh
 #
-# KEYPOINTS_PARAM_WEIGHT (default 0: the keypoint head alone) is the shipped network's blend of
-# its keypoint head and hand layer (NetworkConfig.keypoints_param_weight), the
-# best_keypoints_param_weight of benchmarks/ray_fusion_scale.py on a fresh validation set.
+# KEYPOINTS_PARAM_WEIGHT (unset: the checkpoint's own, which a stage inherits from its --init)
+# is the shipped network's blend of its keypoint head and hand layer
+# (NetworkConfig.keypoints_param_weight), the best_keypoints_param_weight of
+# benchmarks/ray_fusion_scale.py on a fresh validation set.
 #
 # The run's train_summary.json is kept as benchmarks/results/stages/stage$STAGE.json and TRAIN's
 # card as benchmarks/results/data_cards/<TRAIN folder name>.json; the model card lists every kept
@@ -43,7 +44,7 @@ cp "$TRAIN/card.json" "$R/data_cards/$(basename "$TRAIN").json"
 "$BIN/python" -c "
 from direg3d.train.checkpoint import slim_checkpoint
 slim_checkpoint('$CKPT', '$A/direg3d_default.pt', {'note': 'direg3d default model, see MODEL_CARD.md'},
-                network={'keypoints_param_weight': float('${KEYPOINTS_PARAM_WEIGHT:-0}')})
+                network={'keypoints_param_weight': float('${KEYPOINTS_PARAM_WEIGHT:-}')} if '${KEYPOINTS_PARAM_WEIGHT:-}' else None)
 "
 cp "$RUN/loss_curves.png" docs/images/loss_curves.png
 

@@ -5,8 +5,8 @@ Inputs (dynamic variant): ``crops`` uint8 [N, 1, 128, 128] (N = 1..4), raw ``met
 [P, 12]. Normalisation of the metadata and the stereo extrinsics with the stored training
 statistics happens inside the graph. Outputs: per crop ``keypoints`` [N, 21, 3], ``logvar``
 [N, 21], ``vertices`` [N, V, 3], ``rotation`` [N, 3, 3], ``pose`` [N, 45], ``shape`` [N, 10],
-``wrist`` [N, 3] (``keypoints``: the network's ``keypoints_reported``); per pair the same with a ``pair_`` prefix, all in the crop's (pair: its
-first crop's) virtual camera frame, metres. A network with the 2D head also gives per crop
+``wrist`` [N, 3] (``keypoints``: the network's ``keypoints_reported``); per pair the same with
+a ``pair_`` prefix, all in the crop's (pair: its first crop's) virtual camera frame, metres. A network with the 2D head also gives per crop
 ``keypoints_2d`` [N, 21, 2] (crop pixels) and ``keypoints_2d_spread`` [N, 21] (pixels), after
 the pair outputs.
 

@@ -63,6 +63,13 @@ class NetworkConfig:
     # the keypoint head's alone; an inference setting, not trained
     keypoints_param_weight: float = 0.0
 
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.keypoints_param_weight <= 1.0:
+            raise ValueError(
+                "keypoints_param_weight: expected a value in [0, 1], "
+                f"got {self.keypoints_param_weight!r}"
+            )
+
 
 class HandHeads(nn.Module):
     """Feature (N, F) -> raw head outputs."""
@@ -109,11 +116,6 @@ class Direg3dNet(nn.Module):
     def __init__(self, hand_model: HandModel, config: NetworkConfig | None = None) -> None:
         super().__init__()
         config = config or NetworkConfig()
-        if not 0.0 <= config.keypoints_param_weight <= 1.0:
-            raise ValueError(
-                "keypoints_param_weight: expected a value in [0, 1], "
-                f"got {config.keypoints_param_weight!r}"
-            )
         self.config = config
         self.backbone = create_backbone(config.backbone)
         self.meta = nn.Sequential(

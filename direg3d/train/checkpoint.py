@@ -117,7 +117,7 @@ def slim_checkpoint(
                 f"network: expected NetworkConfig fields, got unknown {sorted(set(network) - fields)}"
             )
         ck["network"] = {**ck["network"], **network}
-        Direg3dNet(HandModel.default(), NetworkConfig(**ck["network"]))  # validates the values
+        NetworkConfig(**ck["network"])  # validates the values
     dst = Path(dst)
     dst.parent.mkdir(parents=True, exist_ok=True)
     torch.save(ck, dst)
