@@ -88,7 +88,7 @@ while read -r s; do train_args+=(--train "$s"); done < <(ls "$R"/stages/stage*.j
 for c in "$R"/data_cards/*.json; do train_args+=(--data-card "$c"); done
 shipped_backbone=$("$BIN/python" -c "
 import torch
-print(torch.load('$A/direg3d_default.pt', map_location='cpu', weights_only=False)['network']['backbone'])
+print(torch.load('$A/direg3d_default.pt', map_location='cpu', weights_only=True)['network']['backbone'])
 ")
 train_args+=(--variant-eval "$shipped_backbone=$R/eval_test.json")
 for v in ${VARIANT_EVALS:-}; do train_args+=(--variant-eval "$v"); done

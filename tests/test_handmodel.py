@@ -132,11 +132,16 @@ def test_placements_egocentric(model):
     hands = PoseSampler(model, 5).sample_hands(3000)
     _, kp = model.forward(hands["global_orient"], hands["pose"], hands["shape"], hands["transl"])
     wrist = kp[:, Keypoint.WRIST]
-    assert (wrist[:, 2] >= 0.2 - 1e-9).all() and (wrist[:, 2] <= 0.7 + 1e-9).all()
+    assert (wrist[:, 2] >= 0.2 - 1e-9).all() and (wrist[:, 2] <= 1.0 + 1e-9).all()
+    assert 0.08 < np.mean(wrist[:, 2] > 0.7) < 0.22  # hands to 1.0 m
     assert np.mean(wrist[:, 1] > 0) > 0.85  # mostly below eye level (+y is down)
-    rot = rodrigues(hands["global_orient"])
-    palm_down = np.mean(rot[:, 1, 2] > 0.7)  # palm normal toward +y
-    assert 0.2 < palm_down < 0.6
+    axes = rodrigues(hands["global_orient"]) @ model.rest_axes  # finger, little side, palm
+    palm_down = np.mean(axes[:, 1, 2] > 0.7)  # palm normal toward +y
+    assert 0.15 < palm_down < 0.5
+    toward_face = -wrist / np.linalg.norm(wrist, axis=1, keepdims=True)
+    assert np.mean(np.einsum("ni,ni->n", axes[:, :, 2], toward_face) > 0.7) > 0.1
+    assert np.mean(axes[:, 1, 0] < -0.7) > 0.08  # fingers pointing up
+    assert np.mean(np.einsum("ni,ni->n", axes[:, :, 0], toward_face) > 0.7) > 0.08
 
 
 def test_bad_input_shapes(model):
@@ -366,9 +371,12 @@ def test_mano_loader_reads_the_pickle(tmp_path, model, fake_mano_modules, monkey
 def test_mano_left_shapedirs_fixed(tmp_path, model, fake_mano_modules):
     path = tmp_path / "MANO_LEFT.pkl"
     _, _, broken = _write_fake_mano(path, model, left=True)
-    mano = HandModel.from_mano(path, side="left")
-    np.testing.assert_allclose(mano.shapedirs[:, 0, :], -broken[:, 0, :])
-    np.testing.assert_allclose(mano.shapedirs[:, 1:, :], broken[:, 1:, :])
+    from direg3d.handmodel.mano import load_mano
+
+    # the loader reads (and fixes) a left file; HandModel itself is a right hand only
+    shapedirs = load_mano(path, side="left")["shapedirs"]
+    np.testing.assert_allclose(shapedirs[:, 0, :], -broken[:, 0, :])
+    np.testing.assert_allclose(shapedirs[:, 1:, :], broken[:, 1:, :])
 
 
 class _Evil:

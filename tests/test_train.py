@@ -50,7 +50,7 @@ def test_resume_continues_from_last_step(data_run, tmp_path):
     )
     steps = [int(r["step"]) for r in csv.DictReader((run / "log.csv").open()) if r["loss"]]
     assert steps == list(range(9))  # 0..5 from the first run, 6..8 resumed
-    ck = torch.load(run / "last.pt", map_location="cpu", weights_only=False)
+    ck = torch.load(run / "last.pt", map_location="cpu", weights_only=True)
     assert ck["step"] == 9
     first = json.loads((data_run / "train_summary.json").read_text())["wall_s"]
     assert json.loads((run / "train_summary.json").read_text())["wall_s"] >= first  # accumulated
@@ -79,8 +79,8 @@ def test_init_grows_into_the_flattened_backbone(data_run, tmp_path):
         str(data_run / "last.pt"),
     ]
     main(args + ["--steps", "2", "--val-every", "2", *TINY, "--backbone", "resnet6_w8_s4"])
-    ck = torch.load(out / "last.pt", map_location="cpu", weights_only=False)
-    src = torch.load(data_run / "last.pt", map_location="cpu", weights_only=False)
+    ck = torch.load(out / "last.pt", map_location="cpu", weights_only=True)
+    src = torch.load(data_run / "last.pt", map_location="cpu", weights_only=True)
     assert ck["network"]["backbone"] == "resnet6_w8_s4"
     w, w0 = ck["state_dict"]["fusion.0.weight"], src["state_dict"]["fusion.0.weight"]
     assert w.shape[1] == 16 * 32 + 64 and w0.shape[1] == 32 + 64
@@ -170,7 +170,7 @@ def test_init_adds_the_2d_head_and_trains_it(data_run, tmp_path):
         ["--data", str(data_run / "data"), "--out", str(out), "--init", str(data_run / "last.pt")]
         + ["--keypoints-2d", "--lr-2d-head-scale", "5", "--steps", "3", "--val-every", "3", *TINY]
     )
-    ck = torch.load(out / "last.pt", map_location="cpu", weights_only=False)
+    ck = torch.load(out / "last.pt", map_location="cpu", weights_only=True)
     assert ck["network"]["keypoints_2d"] is True
     assert any(k.startswith("keypoints_2d.") for k in ck["state_dict"])
     logged = [r for r in csv.DictReader((out / "log.csv").open()) if r["loss"]]
@@ -199,9 +199,9 @@ def test_train_only_the_2d_head_leaves_the_3d_network_untouched(data_run, tmp_pa
         + ["--keypoints-2d", "--init-2d-head", str(head_run / "last.pt")]
         + ["--train-only", "keypoints_2d", "--steps", "3", "--val-every", "3", *TINY]
     )
-    src = torch.load(data_run / "last.pt", map_location="cpu", weights_only=False)["state_dict"]
-    head = torch.load(head_run / "last.pt", map_location="cpu", weights_only=False)["state_dict"]
-    got = torch.load(out / "last.pt", map_location="cpu", weights_only=False)["state_dict"]
+    src = torch.load(data_run / "last.pt", map_location="cpu", weights_only=True)["state_dict"]
+    head = torch.load(head_run / "last.pt", map_location="cpu", weights_only=True)["state_dict"]
+    got = torch.load(out / "last.pt", map_location="cpu", weights_only=True)["state_dict"]
     # weights and batch-norm statistics of everything but the head: exactly as initialised
     assert all(torch.equal(got[k], v) for k, v in src.items())
     moved = [k for k in got if k.startswith("keypoints_2d.") and not torch.equal(got[k], head[k])]
@@ -216,8 +216,8 @@ def test_train_only_the_stereo_branch_leaves_the_rest_untouched(data_run, tmp_pa
         ["--data", str(data_run / "data"), "--out", str(out), "--init", str(data_run / "last.pt")]
         + ["--train-only", "stereo", "--steps", "3", "--val-every", "3", *TINY]
     )
-    src = torch.load(data_run / "last.pt", map_location="cpu", weights_only=False)["state_dict"]
-    got = torch.load(out / "last.pt", map_location="cpu", weights_only=False)["state_dict"]
+    src = torch.load(data_run / "last.pt", map_location="cpu", weights_only=True)["state_dict"]
+    got = torch.load(out / "last.pt", map_location="cpu", weights_only=True)["state_dict"]
     branch = ("stereo_meta.", "stereo_fusion.", "stereo_heads.")
     # the backbone, metadata branch, fusion and mono heads (batch-norm statistics too) as they were
     assert all(torch.equal(got[k], v) for k, v in src.items() if not k.startswith(branch))

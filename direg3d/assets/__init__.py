@@ -4,7 +4,7 @@ ONNX builds), its model card, and rig files. Paths only; nothing is loaded on im
 from pathlib import Path
 
 ASSETS = Path(__file__).resolve().parent
-BUILTIN_HAND = ASSETS / "builtin_hand_v1.npz"
+BUILTIN_HAND = ASSETS / "builtin_hand_v2.npz"
 DEFAULT_CHECKPOINT = ASSETS / "direg3d_default.pt"
 DEFAULT_FP32 = ASSETS / "direg3d_fp32.onnx"
 #: int8 with 7-bit weights (``reduce_range``): safe on every x86 CPU (u8s8 cannot saturate)

@@ -1,6 +1,6 @@
 """Generator of direg3d's built-in right hand (MANO's interface, our own geometry).
 
-Run ``python -m direg3d.handmodel.builtin --out direg3d/assets/builtin_hand_v1.npz`` to rebuild
+Run ``python -m direg3d.handmodel.builtin --out direg3d/assets/builtin_hand_v2.npz`` to rebuild
 the committed asset. Everything is procedural and deterministic:
 
 - Geometry: a palm (rounded-rectangle sweep from the wrist to the knuckle line), five finger
@@ -36,8 +36,17 @@ import numpy as np
 
 from direg3d.handmodel.skeleton import FINGERS, NUM_JOINTS, Joint
 
-GENERATOR_VERSION = 1
-TEMPLATE_ID = "direg3d-builtin-hand-v1"
+GENERATOR_VERSION = 2
+#: v2: the same mesh as v1 with right-handed joint frames (kinematics.joint_frames), so its
+#: poses curl a right hand's fingers toward its palm; v1 curled them like a left hand's.
+TEMPLATE_ID = "direg3d-builtin-hand-v2"
+#: Hand templates no model may run on any more, and why (checkpoints and ONNX files name theirs).
+RETIRED_TEMPLATES = {
+    "direg3d-builtin-hand-v1": (
+        "the built-in hand v1 curled its fingers like a left hand (its joint frames were "
+        "mirrored), so a model trained on it mistakes real right hands for their mirror images"
+    ),
+}
 SHAPE_NAMES = (
     "size",
     "palm_width",

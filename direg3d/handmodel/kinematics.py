@@ -16,7 +16,7 @@ from __future__ import annotations
 import numpy as np
 
 from direg3d.geometry.transforms import axis_angle_to_matrix
-from direg3d.handmodel.skeleton import NUM_JOINTS
+from direg3d.handmodel.skeleton import NUM_JOINTS, Joint
 
 
 def rodrigues(rotvec: np.ndarray) -> np.ndarray:
@@ -86,7 +86,19 @@ def matrix_to_anatomical(matrix: np.ndarray) -> np.ndarray:
 def joint_frames(
     joints: np.ndarray, children: np.ndarray, palm_normal: np.ndarray, thumb_pronation: float
 ) -> np.ndarray:
-    """Anatomical frames (16, 3, 3) of the rest pose; column 0 twist, 1 flexion, 2 abduction axis.
+    """Anatomical frames (16, 3, 3) of a right hand's rest pose: rotations (det +1) whose
+    columns are the twist, flexion and abduction axes, so that :func:`anatomical_to_matrix`'s
+    positive angles close a finger toward the palm (flexion), move it toward the little finger
+    (abduction) and turn it right-handedly about its proximal direction (twist).
+
+    For a finger with unit distal direction d and palm normal n (made orthogonal to d), a
+    positive rotation about d x n (the thumb's side, for a right hand) turns d toward n, and one
+    about n turns d toward n x d (the little finger's side): the frame is [-d, d x n, n]. The
+    thumb's "palm" is m, the palm normal turned about the thumb's bone by ``thumb_pronation``
+    toward the little finger's side (n x d): the thumb flexes across the palm, toward m, and
+    abducts palmarly, so its frame is [d, d x m, -m]. (Version 1 of the built-in hand used
+    [d, d x n, n], a reflection: every angle turned the other way and the "right" hand moved
+    like a left one.)
 
     Parameters
     ----------
@@ -95,10 +107,10 @@ def joint_frames(
     children : np.ndarray, (16, 3)
         The point each joint's distal bone points to (next joint or fingertip).
     palm_normal : np.ndarray, (3,)
-        Unit normal out of the palm (palmar side): fingers flex toward it.
+        Unit normal out of the palm (palmar side), (thumb side) x (finger direction).
     thumb_pronation : float
-        Rotation of the thumb's frames about its bones, radians: the thumb's nail faces
-        sideways, so its flexion moves it across the palm rather than into it.
+        Turn of the thumb's flexion direction from the palm normal, radians: the thumb's nail
+        faces sideways, so its flexion moves it across the palm rather than into it.
     """
     frames = np.tile(np.eye(3), (NUM_JOINTS, 1, 1))
     for j in range(1, NUM_JOINTS):
@@ -108,10 +120,27 @@ def joint_frames(
         n /= np.linalg.norm(n)
         if j >= 13:  # thumb
             c, s = np.cos(thumb_pronation), np.sin(thumb_pronation)
-            n = c * n + s * np.cross(d, n)
-        flex_axis = np.cross(d, n)
-        frames[j] = np.stack([d, flex_axis, n], axis=1)
+            m = c * n + s * np.cross(n, d)
+            frames[j] = np.stack([d, np.cross(d, m), -m], axis=1)
+        else:
+            frames[j] = np.stack([-d, np.cross(d, n), n], axis=1)
     return frames
+
+
+def palm_frame(joints: np.ndarray) -> np.ndarray:
+    """The rest pose's hand axes (3, 3) of a right hand from its joints (16, 3), MANO order.
+
+    Columns: finger direction f (wrist -> middle MCP), little-finger side (n x f) and palm
+    normal n = (thumb side) x f, the thumb side being little MCP -> index MCP made orthogonal
+    to f. A right hand's palm normal points out of the palm (DESIGN.md).
+    """
+    f = joints[Joint.MIDDLE1] - joints[Joint.WRIST]
+    f = f / np.linalg.norm(f)
+    t = joints[Joint.INDEX1] - joints[Joint.LITTLE1]
+    t = t - f * np.dot(t, f)
+    t /= np.linalg.norm(t)
+    n = np.cross(t, f)
+    return np.stack([f, np.cross(n, f), n], axis=1)
 
 
 def angles_to_pose(angles: np.ndarray, frames: np.ndarray) -> np.ndarray:

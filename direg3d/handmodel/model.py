@@ -24,11 +24,11 @@ from pathlib import Path
 
 import numpy as np
 
-from direg3d.handmodel.kinematics import joint_frames, lbs
+from direg3d.handmodel.kinematics import joint_frames, lbs, palm_frame
 from direg3d.handmodel.skeleton import JOINT_PARENTS, KEYPOINT_SOURCE, NUM_JOINTS, hand_size
 
 FORMAT_VERSION = 1
-_ASSET = Path(__file__).resolve().parent.parent / "assets" / "builtin_hand_v1.npz"
+_ASSET = Path(__file__).resolve().parent.parent / "assets" / "builtin_hand_v2.npz"
 
 
 def _check_batch(value: np.ndarray, size: int, name: str) -> np.ndarray:
@@ -40,7 +40,14 @@ def _check_batch(value: np.ndarray, size: int, name: str) -> np.ndarray:
 
 @dataclass(frozen=True, eq=False)
 class HandModel:
-    """A right hand with MANO's parameters: 3 + 45 pose, 10 shape, 3 translation."""
+    """A right hand with MANO's parameters: 3 + 45 pose, 10 shape, 3 translation.
+
+    ``palm_normal`` (model frame) defaults to the one the rest pose's joints give a right hand,
+    (thumb side) x (finger direction) (:func:`~direg3d.handmodel.kinematics.palm_frame`), so an
+    official MANO file, whose hand lies in another orientation, gets its own. ``rest_axes``
+    (3, 3): the rest pose's finger direction, little-finger side and palm normal (columns), which
+    the pose sampler's placements rotate into the rig.
+    """
 
     template_id: str
     v_template: np.ndarray
@@ -52,9 +59,10 @@ class HandModel:
     hands_components: np.ndarray
     hands_mean: np.ndarray
     posedirs: np.ndarray | None = None
-    palm_normal: np.ndarray = field(default_factory=lambda: np.array([0.0, 0.0, 1.0]))
+    palm_normal: np.ndarray | None = None
     thumb_pronation: float = float(np.radians(70.0))
     frames: np.ndarray = field(init=False, repr=False)
+    rest_axes: np.ndarray = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
         v = self.v_template.shape[0]
@@ -79,13 +87,25 @@ class HandModel:
         for j in range(1, NUM_JOINTS):
             kids = np.nonzero(JOINT_PARENTS == j)[0]
             children[j] = joints[kids[0]] if kids.size else tips[_TIP_OF_JOINT[j]]
-        frames = joint_frames(joints, children, self.palm_normal, self.thumb_pronation)
+        axes = palm_frame(joints)
+        if self.palm_normal is None:
+            object.__setattr__(self, "palm_normal", axes[:, 2].copy())
+        normal = np.asarray(self.palm_normal, dtype=np.float64)
+        if normal.shape != (3,) or abs(float(np.linalg.norm(normal)) - 1.0) > 1e-3:
+            raise ValueError(f"palm_normal: expected a unit vector (3,), got {self.palm_normal}")
+        if float(normal @ axes[:, 2]) < 0.5:
+            raise ValueError(
+                f"palm_normal: {normal.tolist()} points away from the palm a right hand's joints "
+                f"give ({axes[:, 2].round(3).tolist()}): the hand is a left hand or mislabelled"
+            )
+        object.__setattr__(self, "rest_axes", axes)
+        frames = joint_frames(joints, children, normal, self.thumb_pronation)
         object.__setattr__(self, "frames", frames)
 
     # --------------------------------------------------------------- constructors
     @classmethod
     def default(cls) -> HandModel:
-        """The built-in hand shipped with direg3d (``assets/builtin_hand_v1.npz``)."""
+        """The built-in hand shipped with direg3d (``assets/builtin_hand_v2.npz``)."""
         return cls.load(_ASSET)
 
     @classmethod
@@ -96,6 +116,11 @@ class HandModel:
         """
         from direg3d.handmodel.mano import load_mano
 
+        if side != "right":
+            raise ValueError(
+                f"side: direg3d's hand model is a right hand (a left hand is its mirror image, "
+                f"DESIGN.md), so load MANO_RIGHT.pkl; got side={side!r}"
+            )
         if path is None:
             root = os.environ.get("DIREG3D_MANO_DIR")
             if not root:

@@ -42,26 +42,26 @@ _STRAIGHT = [0.0, 0.0, 0.0]
 ARCHETYPES: dict[str, np.ndarray] = {
     "open": _archetype(0, 0, 0, ([0, 30, 0], [0, 0, 0], [0, 0, 0]), spread=10),
     "relaxed": _archetype(25, 35, 20, ([10, 20, 10], [15, 0, 0], [15, 0, 0]), spread=4),
-    "fist": _archetype(85, 100, 65, ([40, 10, 25], [45, 0, 0], [50, 0, 0])),
+    "fist": _archetype(85, 100, 65, ([0, 15, 0], [45, 0, 0], [80, 0, 0])),
     "point": _archetype(
         85,
         100,
         65,
-        ([35, 10, 25], [40, 0, 0], [40, 0, 0]),
+        ([0, 15, 0], [45, 0, 0], [70, 0, 0]),
         overrides={Joint.INDEX1: _STRAIGHT, Joint.INDEX2: [5, 0, 0], Joint.INDEX3: [5, 0, 0]},
     ),
     "pinch": _archetype(
         20,
         30,
         15,
-        ([35, 25, 25], [30, 0, 0], [25, 0, 0]),
+        ([20, 15, 0], [15, 0, 0], [40, 0, 0]),
         overrides={Joint.INDEX1: [45, 0, 0], Joint.INDEX2: [55, 0, 0], Joint.INDEX3: [30, 0, 0]},
     ),
     "ok": _archetype(
         10,
         10,
         5,
-        ([40, 25, 30], [30, 0, 0], [30, 0, 0]),
+        ([0, 25, -10], [45, 0, 0], [60, 0, 0]),
         spread=8,
         overrides={Joint.INDEX1: [50, 0, 0], Joint.INDEX2: [65, 0, 0], Joint.INDEX3: [40, 0, 0]},
     ),
@@ -132,46 +132,54 @@ class PoseSampler:
     def sample_placements(self, n: int) -> tuple[np.ndarray, np.ndarray]:
         """Egocentric right-hand placements in the rig frame (x right, y down, z forward).
 
-        Wrist 0.2-0.7 m in front of the headset, mostly below eye level, fingers pointing
-        away from the right shoulder, palm facing down (35 %), inward (30 %), up (10 %), or
-        any roll (25 %).
+        Wrist 0.2-0.7 m in front of the headset (85 %) or 0.7-1.0 m (15 %), mostly below eye
+        level. Fingers point away from the right shoulder (45 %), anywhere (15 %), up, down or
+        toward the headset (10 % each) or inward (10 %); the palm faces down (30 %), inward
+        (25 %), up (10 %), toward the face (15 %) or any way (20 %).
 
         Returns
         -------
         orientation : (n, 3, 3)
-            R_rig_hand: columns are the hand's finger (+x), side (+y) and palm-normal (+z)
-            axes in the rig frame.
+            The hand's axes in the rig frame, as columns: finger direction, little-finger side
+            and palm normal (``HandModel.rest_axes`` in the model frame).
         wrist : (n, 3) metres, rig frame.
         """
         rng = self.rng
-        z = rng.uniform(0.2, 0.7, n)
+        z = np.where(rng.random(n) < 0.85, rng.uniform(0.2, 0.7, n), rng.uniform(0.7, 1.0, n))
         x = rng.normal(0.08, 0.12, n)
         y = rng.normal(0.2, 0.12, n)  # below the eyes (+y is down)
         wrist = np.stack([x, y, z], axis=1)
+        toward_face = -wrist / np.linalg.norm(wrist, axis=1, keepdims=True)
         shoulder = np.array([0.18, 0.30, -0.10])
-        f = wrist - shoulder
-        f /= np.linalg.norm(f, axis=1, keepdims=True)
-        f = f + rng.normal(0, 0.35, (n, 3))
-        f /= np.linalg.norm(f, axis=1, keepdims=True)
-        down = np.array([0.0, 1.0, 0.0])
-        n0 = down - f * (f @ down)[:, None]
-        bad = np.linalg.norm(n0, axis=1) < 1e-3
-        n0[bad] = np.cross(f[bad], [1.0, 0.0, 0.0])
-        n0 /= np.linalg.norm(n0, axis=1, keepdims=True)
-        mode = rng.choice(4, n, p=[0.35, 0.30, 0.10, 0.25])
-        roll = np.select(
-            [mode == 0, mode == 1, mode == 2],
-            [rng.normal(0, 0.35, n), rng.normal(np.pi / 2, 0.4, n), rng.normal(np.pi, 0.4, n)],
-            rng.uniform(-np.pi, np.pi, n),
+        away = wrist - shoulder
+        away /= np.linalg.norm(away, axis=1, keepdims=True)
+        anywhere = rng.normal(0, 1, (n, 3))
+        anywhere /= np.linalg.norm(anywhere, axis=1, keepdims=True)
+        up, down, inward = np.array([0.0, -1.0, 0.0]), np.array([0.0, 1.0, 0.0]), [-1.0, 0, 0]
+        finger_mode = rng.choice(6, n, p=[0.45, 0.15, 0.10, 0.10, 0.10, 0.10])
+        targets = np.stack(
+            [away, anywhere, np.tile(up, (n, 1)), np.tile(down, (n, 1)), toward_face]
+            + [np.tile(inward, (n, 1))]
         )
-        # rotate n0 about f by roll, with positive roll turning the palm inward (-x) for a right
-        # hand: the sign is chosen per sample from the geometry
-        side = np.cross(f, n0)
-        turn = np.where((side @ np.array([-1.0, 0.0, 0.0])) >= 0, 1.0, -1.0)
-        r = roll * turn
-        normal = np.cos(r)[:, None] * n0 + np.sin(r)[:, None] * side
-        y_axis = np.cross(normal, f)
-        orientation = np.stack([f, y_axis, normal], axis=2)
+        f = targets[finger_mode, np.arange(n)]
+        f = f + np.where(finger_mode[:, None] == 1, 0.0, rng.normal(0, 0.35, (n, 3)))
+        f /= np.linalg.norm(f, axis=1, keepdims=True)
+        palm_mode = rng.choice(5, n, p=[0.30, 0.25, 0.10, 0.15, 0.20])
+        spare = rng.normal(0, 1, (n, 3))
+        palm_targets = np.stack(
+            [np.tile(down, (n, 1)), np.tile(inward, (n, 1)), np.tile(up, (n, 1)), toward_face]
+            + [spare]
+        )
+        normal = palm_targets[palm_mode, np.arange(n)]
+        normal = normal - f * np.einsum("ni,ni->n", normal, f)[:, None]
+        # a target along the fingers gives no palm direction: any perpendicular one
+        bad = np.linalg.norm(normal, axis=1) < 0.2
+        normal[bad] = np.cross(f[bad], spare[bad] + [0.0, 0.0, 1e-3])
+        normal /= np.linalg.norm(normal, axis=1, keepdims=True)
+        roll = np.where(palm_mode == 4, 0.0, rng.normal(0, 0.35, n))
+        side = np.cross(normal, f)  # the little finger's side of a right hand
+        normal = np.cos(roll)[:, None] * normal + np.sin(roll)[:, None] * side
+        orientation = np.stack([f, np.cross(normal, f), normal], axis=2)
         return orientation, wrist
 
     def sample_hands(self, n: int) -> dict[str, np.ndarray]:
@@ -184,7 +192,7 @@ class PoseSampler:
         shaped = self.model.v_template + np.einsum("vcb,nb->nvc", self.model.shapedirs, shape)
         j0 = np.einsum("v,nvc->nc", self.model.j_regressor[0], shaped)
         return {
-            "global_orient": matrix_to_rotvec(orientation),
+            "global_orient": matrix_to_rotvec(orientation @ self.model.rest_axes.T),
             "pose": pose,
             "shape": shape,
             "transl": wrist - j0,

@@ -12,6 +12,8 @@ from pathlib import Path
 import numpy as np
 import onnxruntime as ort
 
+from direg3d.handmodel.builtin import RETIRED_TEMPLATES
+
 FORMAT_VERSION = "direg3d-onnx-1"
 
 
@@ -56,6 +58,12 @@ class ModelSession:
         self.metadata = meta
         self.fixed = meta.get("variant") == "fixed"
         self.template_id = meta.get("hand_template_id", "")
+        if self.template_id in RETIRED_TEMPLATES:
+            raise ValueError(
+                f"model_path {self.path}: made on hand template {self.template_id!r}, which is "
+                f"retired: {RETIRED_TEMPLATES[self.template_id]}; export a model trained on "
+                "the current hand"
+            )
         self.quantization = json.loads(meta.get("quantization", "null"))
         self.input_names = [i.name for i in session.get_inputs()]
         self.output_names = [o.name for o in session.get_outputs()]

@@ -9,6 +9,7 @@ import numpy as np
 import torch
 
 from direg3d.handmodel import HandModel
+from direg3d.handmodel.builtin import RETIRED_TEMPLATES
 from direg3d.model import Direg3dNet, NetworkConfig
 from direg3d.train.data import Normalizers
 
@@ -33,22 +34,53 @@ def save_checkpoint(path: Path, net: Direg3dNet, norm: Normalizers, extra: dict)
     tmp.replace(path)
 
 
-def load_checkpoint(path: Path) -> tuple[Direg3dNet, Normalizers, dict]:
+def read_checkpoint(path: Path) -> dict:
+    """The checkpoint's dict, read with ``weights_only=True``: a ``.pt`` file is a pickle, and a
+    pickle may carry code; tensors, numbers, strings and containers are all ours has."""
     path = Path(path)
     if not path.is_file():
         raise ValueError(f"checkpoint: no such file {path}")
     try:
-        ck = torch.load(path, map_location="cpu", weights_only=False)
-    except Exception as exc:  # torch raises many kinds for a truncated or foreign file
+        ck = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as exc:  # torch raises many kinds for a truncated, foreign or unsafe file
         raise ValueError(
-            f"checkpoint {path}: cannot read it ({type(exc).__name__}: {exc})"
+            f"checkpoint {path}: cannot read it as a direg3d checkpoint (loaded with "
+            f"weights_only=True; {type(exc).__name__}: {str(exc).splitlines()[0]})"
         ) from None
     if not isinstance(ck, dict) or ck.get("version") != CHECKPOINT_VERSION:
         raise ValueError(
             f"checkpoint {path}: not a direg3d checkpoint (version {CHECKPOINT_VERSION})"
         )
-    net = Direg3dNet(HandModel.default(), NetworkConfig(**ck["network"]))
-    net.load_state_dict(ck["state_dict"])
+    return ck
+
+
+def load_checkpoint(
+    path: Path, hand_model: HandModel | None = None, weights_only_init: bool = False
+) -> tuple[Direg3dNet, Normalizers, dict]:
+    """The network, its normalisers and the checkpoint's dict.
+
+    A checkpoint made on another hand template than ``hand_model`` (default: the built-in
+    hand) is refused: its hand layer and pose prior belong to that hand. With
+    ``weights_only_init`` (``direg3d-train --init``, fine-tuning) its learnt weights are taken
+    anyway and the hand's constants (template, pose prior) come from ``hand_model``.
+    """
+    ck = read_checkpoint(path)
+    model = hand_model or HandModel.default()
+    made_on = ck.get("template_id", "")
+    state = ck["state_dict"]
+    if made_on != model.template_id:
+        if not weights_only_init:
+            raise ValueError(
+                f"checkpoint {path}: made on hand template {made_on!r}, but this hand is "
+                f"{model.template_id!r} ({RETIRED_TEMPLATES.get(made_on, 'another hand')}); its "
+                "outputs would be wrong: retrain, or fine-tune from it (direg3d-train --init)"
+            )
+        hand_constants = ("pose_mean", "layer.")
+        state = {k: v for k, v in state.items() if not k.startswith(hand_constants)}
+    net = Direg3dNet(model, NetworkConfig(**ck["network"]))
+    missing, unexpected = net.load_state_dict(state, strict=made_on == model.template_id)
+    if unexpected or any(not k.startswith(("pose_mean", "layer.")) for k in missing):
+        raise ValueError(f"checkpoint {path}: weights do not fit the network ({unexpected[:3]})")
     net.eval()
     return net, Normalizers.from_dict(ck["normalizers"]), ck
 
@@ -107,7 +139,7 @@ def slim_checkpoint(
     ``network``: :class:`NetworkConfig` fields to change that need no retraining (inference
     settings such as ``keypoints_param_weight``); an unknown field is an error.
     """
-    ck = torch.load(Path(src), map_location="cpu", weights_only=False)
+    ck = read_checkpoint(Path(src))
     ck.pop("optimizer", None)
     ck.update(note or {})
     if network:

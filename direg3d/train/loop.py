@@ -63,6 +63,9 @@ class TrainConfig:
     seed: int = 0
     labels: str = "3d"  # "3d" or "2d" (fine-tuning from 2D-only labels)
     init: Path | None = None  # start from a checkpoint's weights (fine-tuning)
+    # with --init: fit the metadata normalisers to --data instead of keeping the checkpoint's
+    # (a new world: other rigs, resolutions and distances)
+    refit_normalizers: bool = False
     resume: bool = False
     val_fraction: float = 0.03
     val_every: int = 1000
@@ -185,7 +188,9 @@ def train(cfg: TrainConfig) -> dict:
         start_step = int(ck["step"])
         wall_before = float(ck.get("wall_s", 0.0))
     elif cfg.init is not None:
-        net, norm, _ = load_checkpoint(cfg.init)
+        net, norm, _ = load_checkpoint(cfg.init, model, weights_only_init=True)
+        if cfg.refit_normalizers:
+            norm = Normalizers.fit(data)
         if cfg.backbone and cfg.backbone != net.config.backbone:
             # grow the trained network into the requested variant, outputs unchanged
             grown = dataclasses.replace(net.config, backbone=cfg.backbone)
