@@ -12,7 +12,16 @@ import platform
 from pathlib import Path
 
 #: instruction-set flags (as /proc/cpuinfo names them) that decide int8 and fp32 speed
-ISA_FLAGS = ("avx2", "fma", "avx512f", "avx512_vnni", "avx_vnni", "amx_int8")
+ISA_FLAGS = (
+    "avx2",
+    "fma",
+    "avx512f",
+    "avx512_vnni",
+    "avx_vnni",
+    "amx_int8",
+    "avx512_bf16",
+    "amx_bf16",
+)
 
 
 def cpu_description(cpuinfo: Path = Path("/proc/cpuinfo")) -> dict:
@@ -51,3 +60,15 @@ def has_vnni(description: dict | None = None) -> bool:
     non-x86 hosts give False: on the x86 ones 8-bit u8s8 products can saturate."""
     isa = (description or cpu_description())["isa"]
     return any(f in isa for f in VNNI_FLAGS)
+
+
+#: flags with which oneDNN runs bf16 convolutions and matmuls natively (else it emulates them,
+#: slower than fp32)
+BF16_FLAGS = ("avx512_bf16", "amx_bf16")
+
+
+def has_bf16(description: dict | None = None) -> bool:
+    """Whether the host (or ``description``, as :func:`cpu_description` gives it) computes bf16
+    natively: where it does, ``direg3d-train`` runs the backbone under bf16 autocast."""
+    isa = (description or cpu_description())["isa"]
+    return any(f in isa for f in BF16_FLAGS)

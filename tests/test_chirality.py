@@ -92,8 +92,9 @@ def _mano_layout_file(model: HandModel, path) -> None:
         "posedirs": np.zeros((v.shape[0], 3, 135)),
         "J_regressor": model.j_regressor,
         "weights": model.weights,
-        "kintree_table": np.array([[4294967295, 0, 1, 2, 0, 4, 5, 0, 7, 8, 0, 10, 11, 0, 13, 14],
-                                   list(range(16))]),
+        "kintree_table": np.array(
+            [[4294967295, 0, 1, 2, 0, 4, 5, 0, 7, 8, 0, 10, 11, 0, 13, 14], list(range(16))]
+        ),
         "f": model.faces.astype(np.uint32),
         "hands_components": np.eye(45),
         "hands_mean": np.zeros(45),

@@ -126,6 +126,24 @@ class Rig:
     def index(self, name: str) -> int:
         return self.names.index(self[name].name)
 
+    @property
+    def rotations(self) -> np.ndarray:
+        """R_rig_cam of every camera, (K, 3, 3): what upright crops need (``prepare_views``)."""
+        return np.stack([c.T_rig_cam[:3, :3] for c in self.cameras])
+
+    def rolled(self, degrees: float) -> Rig:
+        """The rig with every camera turned about its own optical axis by ``degrees`` (image
+        content turns the other way); the camera centres and lenses stay."""
+        from direg3d.geometry.transforms import rotation_z
+
+        roll = rotation_z(np.radians(float(degrees)))
+        cams = []
+        for c in self.cameras:
+            t = c.T_rig_cam.copy()
+            t[:3, :3] = t[:3, :3] @ roll
+            cams.append(RigCamera(c.name, c.camera, t))
+        return Rig(tuple(cams), name=f"{self.name}-roll{float(degrees):g}")
+
     # ----------------------------------------------------------------- direg3d JSON
     def to_dict(self) -> dict:
         return {

@@ -17,6 +17,7 @@ import numpy as np
 from direg3d.geometry.boxes import CROP_SIZE, check_boxes
 from direg3d.geometry.fisheye import FisheyeCamera
 from direg3d.geometry.metadata import METADATA_DIM
+from direg3d.geometry.virtual_camera import _rotations_to_optical_axis
 
 
 @dataclass(frozen=True, eq=False)
@@ -26,9 +27,11 @@ class CropViews:
     Attributes
     ----------
     boxes : np.ndarray, (N, 4) float64
-        Square boxes in the (mirrored, for left hands) image, pixels.
+        Square boxes in the image of the (mirrored, for left hands; rolled, for upright crops)
+        camera, pixels: the crops' own camera.
     rotations : np.ndarray, (N, 3, 3) float64
-        R_vc, camera (mirrored for left hands) -> virtual camera.
+        Camera (mirrored for left hands) -> virtual camera: R_vc, times the roll for upright
+        crops (then ``metadata[:, 6:15]`` holds the rolled camera's R_vc).
     metadata : np.ndarray, (N, 28) float64
         Raw metadata in DESIGN.md's order.
     affines : np.ndarray, (N, 2, 3) float64
@@ -54,8 +57,18 @@ def prepare_views(
     box_scale: float = 1.0,
     size: int = CROP_SIZE,
     params: np.ndarray | None = None,
+    rig_rotations: np.ndarray | None = None,
 ) -> CropViews:
     """Square, mirror, and compute R_vc, metadata and crop affines for N detector boxes.
+
+    With ``rig_rotations`` (R_rig_cam of each camera) every crop is upright in the headset: its
+    virtual camera is the rig's forward-looking frame (x right, y down, z forward) turned by
+    the smallest rotation onto the ray through the box centre, whatever the camera's roll on
+    the headset (docs/ARCHITECTURE.md, "Upright virtual cameras"). That virtual camera is the
+    smallest-rotation one of the camera rolled about its optical axis by some psi; the crop is
+    cut from the image of that rolled camera (the raw image turned by psi about the principal
+    point, which is exact: the lens is radial), and box, metadata and K' are that camera's, so
+    none of them depends on how the camera is rolled. Without it, psi = 0 (the camera's own up).
 
     Parameters
     ----------
@@ -69,10 +82,13 @@ def prepare_views(
         True for left hands: the box and everything after it live in the mirrored image.
     params : np.ndarray, (K, 9), optional
         ``camera_params(cameras)``, computed once by callers on a per-frame path.
+    rig_rotations : np.ndarray, (K, 3, 3), optional
+        R_rig_cam of each camera (camera -> rig frame, x right, y down, z forward).
     """
     boxes = check_boxes(boxes)
     idx = np.asarray(camera_index, dtype=np.intp)
     n = boxes.shape[0]
+    mirror = np.asarray(mirror, dtype=bool).reshape(n)
     params = (camera_params(cameras) if params is None else params)[idx]
     fx, fy, cx, cy = params[:, 0], params[:, 1], params[:, 2], params[:, 3]
     k = params[:, 4:8]
@@ -111,6 +127,26 @@ def prepare_views(
         )
     ratio = np.where(theta_d > 1e-300, np.sin(theta) / np.where(theta_d > 1e-300, theta_d, 1), 1.0)
     x, y, z = ratio * a, ratio * b, np.cos(theta)
+    rot_total = None
+    if rig_rotations is not None:
+        # R_v_rig: the smallest rotation taking the ray (rig frame) onto the rig's forward axis;
+        # camera -> virtual = R_v_rig R_rig_cam (mirrored world for left hands: M R M)
+        r = np.asarray(rig_rotations, dtype=np.float64)[idx]
+        r = np.where(mirror[:, None, None], r * _MIRROR_CONJUGATE, r)
+        ray_rig = np.einsum("nij,nj->ni", r, np.stack([x, y, z], axis=1))
+        rot_total = _rotations_to_optical_axis(ray_rig) @ r
+        # its roll psi about the ray against the camera's smallest rotation: R_total =
+        # Rz(psi) R_min(ray), and Rz(psi) R_min(ray) = R_min(Rz(psi) ray) Rz(psi)
+        r_min = _rotations_to_optical_axis(np.stack([x, y, z], axis=1))
+        q = np.einsum("nij,nkj->nik", rot_total, r_min)
+        cos_psi, sin_psi = q[:, 0, 0], q[:, 1, 0]
+        norm = np.hypot(cos_psi, sin_psi)
+        cos_psi, sin_psi = cos_psi / norm, sin_psi / norm
+        # the rolled camera's normalised coordinates and ray; its box centre in its image
+        a, b = cos_psi * a - sin_psi * b, sin_psi * a + cos_psi * b
+        x, y = cos_psi * x - sin_psi * y, sin_psi * x + cos_psi * y
+        centre_u, centre_v = cx + fx * a, cy + fy * b
+        sq = np.stack([centre_u - half, centre_v - half, centre_u + half, centre_v + half], axis=1)
     xi, yi = x / (1.0 + z), y / (1.0 + z)
 
     meta = np.zeros((n, METADATA_DIM))
@@ -133,12 +169,31 @@ def prepare_views(
     meta[:, 23] = 1.0
     meta[:, 24:28] = k
 
+    # raw pixel -> mirrored pixel (u -> 2 cx - u) -> rolled camera's pixel -> crop pixel
     affines = np.zeros((n, 2, 3))
-    affines[:, 0, 0] = sign / s
-    affines[:, 0, 2] = (cx - sign * cx - sq[:, 0]) / s
-    affines[:, 1, 1] = 1.0 / s
-    affines[:, 1, 2] = -sq[:, 1] / s
-    return CropViews(sq, meta[:, 6:15].reshape(n, 3, 3), meta, affines)
+    if rot_total is None:
+        affines[:, 0, 0] = sign / s
+        affines[:, 0, 2] = (cx - sign * cx - sq[:, 0]) / s
+        affines[:, 1, 1] = 1.0 / s
+        affines[:, 1, 2] = -sq[:, 1] / s
+        rotations = meta[:, 6:15].reshape(n, 3, 3)
+    else:
+        # the rolled camera's pixel: p' = pp + A (p_m - pp), A = K R2(psi) K^-1
+        a00, a01 = cos_psi, -sin_psi * fx / fy
+        a10, a11 = sin_psi * fy / fx, cos_psi
+        du, dv = -cx, -cy  # p_m - pp = (sign (u - cx), v - cy)
+        affines[:, 0, 0] = a00 * sign / s
+        affines[:, 0, 1] = a01 / s
+        affines[:, 0, 2] = (cx + a00 * sign * du + a01 * dv - sq[:, 0]) / s
+        affines[:, 1, 0] = a10 * sign / s
+        affines[:, 1, 1] = a11 / s
+        affines[:, 1, 2] = (cy + a10 * sign * du + a11 * dv - sq[:, 1]) / s
+        rotations = rot_total
+    return CropViews(sq, rotations, meta, affines)
+
+
+#: M R M with M = diag(-1, 1, 1), elementwise: a rotation's twin in the mirrored world.
+_MIRROR_CONJUGATE = np.array([[1.0, -1.0, -1.0], [-1.0, 1.0, 1.0], [-1.0, 1.0, 1.0]])
 
 
 def warp_crops(

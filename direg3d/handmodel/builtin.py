@@ -91,7 +91,7 @@ class _Part:
     tip: int | None = None
 
 
-def _sweep(
+def sweep(
     centres: np.ndarray,
     axis_u: np.ndarray,
     axis_v: np.ndarray,
@@ -189,7 +189,7 @@ def _finger(name: str, base: np.ndarray, direction: np.ndarray, lengths, radius:
     r_v = 0.88 * taper * cap  # fingers are a little flatter palmar-dorsally
     centres = base + pos[:, None] * d
     n = len(pos)
-    verts, faces = _sweep(
+    verts, faces = sweep(
         centres,
         np.tile(u, (n, 1)),
         np.tile(v, (n, 1)),
@@ -277,7 +277,7 @@ def _palm(f: np.ndarray, skel: dict) -> _Part:
     u_axis = np.tile([0.0, 1.0, 0.0], (n_rings, 1))
     v_axis = np.tile([0.0, 0.0, 1.0], (n_rings, 1))
     # (u, v, travel) = (y, z, x) is right-handed
-    verts, faces = _sweep(
+    verts, faces = sweep(
         centres,
         u_axis,
         v_axis,
@@ -329,7 +329,7 @@ def _web(f: np.ndarray, skel: dict) -> _Part:
     prof = np.sqrt(1 - (2 * t - 1) ** 2)
     ru = 0.45 * half * prof + 0.004
     rv = 0.0065 * _SCALE * f[0] * f[6] * prof + 0.002
-    verts, faces = _sweep(
+    verts, faces = sweep(
         centres,
         np.tile(u, (6, 1)),
         np.tile(v, (6, 1)),

@@ -63,8 +63,12 @@ class Keypoints2DHead(nn.Module):
         x = self.smooth(x)
         x = F.interpolate(x, scale_factor=2.0, mode="nearest") + self.lateral[0](maps[0])
         logits = self.logits(self.fine(x)).flatten(2)  # (N, 21, 1024)
-        m = torch.softmax(logits, dim=-1) @ self.cell_moments  # (N, 21, 3)
-        mean = m[..., :2]
-        # E|x - mean|^2 = E|x|^2 - |mean|^2 (px^2; float32 leaves ~1e-3 px^2 of rounding)
-        var = (m[..., 2] - (mean * mean).sum(-1)).clamp(min=0.0)
-        return mean, torch.sqrt(var + 1e-6), logits
+        # the moments in fp32 under bf16 autocast (training): bf16 pixel coordinates near 128
+        # would be 0.5 px apart
+        with torch.autocast(device_type=logits.device.type, enabled=False):
+            logits = logits.float()
+            m = torch.softmax(logits, dim=-1) @ self.cell_moments  # (N, 21, 3)
+            mean = m[..., :2]
+            # E|x - mean|^2 = E|x|^2 - |mean|^2 (px^2; float32 leaves ~1e-3 px^2 of rounding)
+            var = (m[..., 2] - (mean * mean).sum(-1)).clamp(min=0.0)
+            return mean, torch.sqrt(var + 1e-6), logits

@@ -183,8 +183,11 @@ class Direg3dNet(nn.Module):
         ``decoder_rows`` > 0 runs the mesh decoder (a training aid) on the first rows only,
         which is where most of a training step's head time goes otherwise.
         """
-        raw = (self.stereo_heads if stereo else self.heads)(features)
-        return self.decode_head(raw, with_decoder, decoder_rows)
+        # the heads, the hand layer and the decoder stay fp32 under bf16 autocast (training):
+        # a wrist depth or a skinned vertex in bf16 would be off by millimetres
+        with _full_precision(features):
+            raw = (self.stereo_heads if stereo else self.heads)(features.float())
+            return self.decode_head(raw, with_decoder, decoder_rows)
 
     def decode_head(
         self, raw: dict[str, torch.Tensor], with_decoder: bool = False, decoder_rows: int = 0
@@ -252,3 +255,8 @@ class Direg3dNet(nn.Module):
                 decoder_rows=(decoder_rows + 1) // 2 if decoder_rows else 0,
             )
         return mono, pair_out
+
+
+def _full_precision(t: torch.Tensor):
+    """A context without autocast on the tensor's device (a no-op where none is active)."""
+    return torch.autocast(device_type=t.device.type, enabled=False)

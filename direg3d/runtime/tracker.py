@@ -130,6 +130,7 @@ class HandTracker:
         self.cameras = [rc.camera for rc in self.rig]
         self._t_rig_cam = np.stack([rc.T_rig_cam for rc in self.rig])
         self._params = camera_params(self.cameras)
+        self._rig_rotations = self.rig.rotations  # upright crops whatever the cameras' roll
         # camera 0 -> camera 1, and its twin in the mirrored world of left hands, fixed per rig:
         # stereo_extrinsics with identity R_vc gives (C, c), so that a pair per frame needs only
         # R_ab = R_vc_b C R_vc_a^T, t_ab = R_vc_b c
@@ -314,7 +315,13 @@ class HandTracker:
         mirror = np.array([c.side == "left" for c in crops])
         try:
             views = prepare_views(
-                self.cameras, idx, boxes, mirror, self.options.box_scale, params=self._params
+                self.cameras,
+                idx,
+                boxes,
+                mirror,
+                self.options.box_scale,
+                params=self._params,
+                rig_rotations=self._rig_rotations,
             )
         except ValueError as exc:  # _collect skips such boxes; this guards rounding at the edge
             skipped.append(f"frame: {exc}")

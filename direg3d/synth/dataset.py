@@ -38,18 +38,25 @@ from __future__ import annotations
 import errno
 import json
 from collections.abc import Iterator
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
 
-from direg3d.geometry import Rig, image_to_crop_pixels, mirror_pixels, mirror_points
+from direg3d.geometry import Rig, mirror_points
 from direg3d.geometry.mirror import mirror_transform
 from direg3d.geometry.stereo import stereo_extrinsics, stereo_vectors
 from direg3d.geometry.views import prepare_views, warp_crops
 from direg3d.handmodel import HandModel
 from direg3d.synth.background import sample_background
-from direg3d.synth.render import Lighting, RenderedView, Skin, render_view
+from direg3d.synth.render import (
+    HandTexture,
+    Lighting,
+    RenderedView,
+    Skin,
+    hand_texture,
+    render_view,
+)
 from direg3d.synth.scene import (
     DetectorSimulation,
     RigDistribution,
@@ -59,7 +66,7 @@ from direg3d.synth.scene import (
 )
 from direg3d.synth.sharded import ShardedArray
 
-GENERATOR_VERSION = "direg3d-synth-1"
+GENERATOR_VERSION = "direg3d-synth-2"
 #: A keypoint is visible where the rendered surface is at most this much nearer than the
 #: keypoint itself (joint centres lie up to ~1 cm under the skin).
 VISIBILITY_TOLERANCE_M = 0.015
@@ -94,6 +101,7 @@ def render_scene(
     skins: list[Skin] | None = None,
     background: np.ndarray | None = None,
     albedo_noise: list[np.ndarray] | None = None,
+    texture: HandTexture | None = None,
 ) -> list[RenderedView]:
     """Both views of a scene (same lights, a shared background texture shifted per view).
 
@@ -101,6 +109,7 @@ def render_scene(
     (H + 16, W + 64) of the first camera) are sampled when not given (in that order, which fixes
     the data set's random stream); a sequence passes them to keep them fixed over time.
     """
+    texture = texture or hand_texture(model)
     lighting = lighting or Lighting.sample(rng)
     skins = skins or [Skin.sample(rng) for _ in scene.hands]
     noise = albedo_noise or [s.variation * rng.standard_normal(model.num_vertices) for s in skins]
@@ -117,12 +126,18 @@ def render_scene(
         else:
             view_bg, _ = sample_background(rng, cam.width, cam.height)
         hands_cam = [rc.rig_to_camera(h.vertices) for h in scene.hands]
-        views.append(render_view(cam, hands_cam, model.faces, skins, noise, lighting, view_bg, rng))
+        props = [replace(p, vertices=rc.rig_to_camera(p.vertices)) for p in scene.props]
+        views.append(
+            render_view(
+                cam, hands_cam, model.faces, skins, noise, lighting, view_bg, rng, props, texture
+            )
+        )
     return views
 
 
 def keypoint_visibility(camera, view: RenderedView, hand: int, kps_cam: np.ndarray) -> np.ndarray:
-    """(21,) bool: keypoint projects onto this hand's rendered pixels at about its depth."""
+    """(21,) bool: keypoint projects onto this hand's rendered pixels (its mesh or its forearm)
+    at about its depth."""
     pix, valid = camera.project(kps_cam)
     u = np.round(pix[:, 0]).astype(int)
     v = np.round(pix[:, 1]).astype(int)
@@ -130,17 +145,22 @@ def keypoint_visibility(camera, view: RenderedView, hand: int, kps_cam: np.ndarr
     out = np.zeros(kps_cam.shape[0], bool)
     ui, vi = u[inside], v[inside]
     dist = np.linalg.norm(kps_cam[inside], axis=1)
-    out[inside] = (view.hand_id[vi, ui] == hand) & (
+    out[inside] = (view.owner[vi, ui] == hand) & (
         view.depth[vi, ui] >= dist - VISIBILITY_TOLERANCE_M
     )
     return out
 
 
-def make_frame(rng: np.random.Generator, model: HandModel, config: SynthConfig) -> FrameRecord:
-    """Sample, render and crop one frame."""
+def make_frame(
+    rng: np.random.Generator,
+    model: HandModel,
+    config: SynthConfig,
+    texture: HandTexture | None = None,
+) -> FrameRecord:
+    """Sample, render and crop one frame (``texture``: ``hand_texture(model)``, made once)."""
     rig = config.rigs[rng.integers(len(config.rigs))] if config.rigs else None
     scene = sample_scene(rng, model, rig, config.rig_distribution, config.scene)
-    views = render_scene(scene, model, rng)
+    views = render_scene(scene, model, rng, texture=texture)
     cams = [rc.camera for rc in scene.rig]
     crops: list[dict] = []
     det_boxes, det_cam, det_hand = [], [], []
@@ -160,7 +180,7 @@ def make_frame(rng: np.random.Generator, model: HandModel, config: SynthConfig) 
         boxes = np.array(det_boxes)
         idx = np.array(det_cam)
         mirror = np.array([scene.hands[h].side == "left" for h in det_hand])
-        v = prepare_views(cams, idx, boxes, mirror)
+        v = prepare_views(cams, idx, boxes, mirror, rig_rotations=scene.rig.rotations)
         images = warp_crops(
             [vw.image for vw in views], idx, v.affines, np.empty((len(boxes), 128, 128), np.uint8)
         )
@@ -170,8 +190,7 @@ def make_frame(rng: np.random.Generator, model: HandModel, config: SynthConfig) 
             vis = keypoint_visibility(rc.camera, views[k], h, kps_cam)
             kps_net = mirror_points(kps_cam) if mirror[i] else kps_cam
             pix, _ = rc.camera.project(kps_cam)
-            if mirror[i]:
-                pix = mirror_pixels(pix, rc.camera.cx)
+            affine = v.affines[i]  # raw pixels -> crop pixels, mirror and roll included
             crops.append(
                 {
                     "camera": k,
@@ -181,7 +200,7 @@ def make_frame(rng: np.random.Generator, model: HandModel, config: SynthConfig) 
                     "image": images[i],
                     "meta": v.metadata[i],
                     "rotation": v.rotations[i],
-                    "keypoints_2d": image_to_crop_pixels(v.boxes[i : i + 1], pix[None])[0],
+                    "keypoints_2d": pix @ affine[:, :2].T + affine[:, 2],
                     "keypoints_virtual": kps_net @ v.rotations[i].T,
                     "visibility": vis,
                 }
@@ -209,7 +228,8 @@ def generate_shard(
     """Generate shard ``shard`` into ``out_dir/shard_XXXXX`` and return its counts."""
     model = model or HandModel.default()
     rng = np.random.default_rng([config.seed, shard])
-    frames = [make_frame(rng, model, config) for _ in range(config.frames_per_shard)]
+    texture = hand_texture(model)
+    frames = [make_frame(rng, model, config, texture) for _ in range(config.frames_per_shard)]
     arrays = _to_arrays(frames, config, model)
     path = Path(out_dir) / f"shard_{shard:05d}"
     path.mkdir(parents=True, exist_ok=True)

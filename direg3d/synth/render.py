@@ -14,12 +14,14 @@ gamma, 8-bit quantisation.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import cv2
 import numpy as np
 
 from direg3d.geometry import FisheyeCamera
+from direg3d.synth.props import Prop
 from direg3d.synth.raster import rasterize, vertex_normals
 
 
@@ -61,12 +63,19 @@ class Lighting:
 
 @dataclass(frozen=True)
 class Skin:
-    """One hand's surface: albedo, its per-vertex variation, and specular highlights."""
+    """One hand's surface: albedo, its per-vertex variation, specular highlights, and its
+    texture: palmar creases (at the finger joints and across the palm) darken by
+    ``crease_depth``, nails brighten by ``nail_gain`` (and shine), and a smooth pattern of
+    ``pattern_amplitude`` (wavelengths 3-12 mm, seeded by ``pattern_seed``) varies the skin."""
 
     albedo: float = 0.7
     variation: float = 0.05
     specular: float = 0.05
     shininess: float = 20.0
+    crease_depth: float = 0.0
+    nail_gain: float = 0.0
+    pattern_amplitude: float = 0.0
+    pattern_seed: int = 0
 
     @classmethod
     def sample(cls, rng: np.random.Generator) -> Skin:
@@ -75,17 +84,131 @@ class Skin:
             variation=float(rng.uniform(0.0, 0.1)),
             specular=float(rng.uniform(0.0, 0.15)),
             shininess=float(rng.uniform(5, 40)),
+            crease_depth=float(rng.uniform(0.08, 0.4)),
+            nail_gain=float(rng.uniform(0.05, 0.35)),
+            pattern_amplitude=float(rng.uniform(0.0, 0.08)),
+            pattern_seed=int(rng.integers(2**31)),
         )
 
 
 @dataclass(frozen=True, eq=False)
+class HandTexture:
+    """Per-vertex texture coordinates of a hand model (``hand_texture``), interpolated per pixel.
+
+    rest : (V, 3) the rest pose in the hand's axes (finger, little side, palm normal), metres,
+    from the wrist; joint : (V,) distance along its finger bone to the nearest finger joint
+    (inf on the palm); nail : (V,) position along the distal bone (0 at the DIP, 1 at the tip;
+    -1 elsewhere); palmar : (V,) rest normal . palm normal; palm_length : wrist -> middle MCP.
+    """
+
+    rest: np.ndarray
+    joint: np.ndarray
+    nail: np.ndarray
+    palmar: np.ndarray
+    palm_length: float
+
+
+def hand_texture(model) -> HandTexture:
+    """Texture coordinates of ``model`` (a ``HandModel``), from its rest pose's bones."""
+    from direg3d.handmodel.skeleton import BONES, Keypoint
+
+    _, kp = model.forward(np.zeros(3), np.zeros(45), np.zeros(model.num_shape), np.zeros(3))
+    v = model.v_template
+    axes = model.rest_axes
+    normals = _outward_normals(v, model.faces)
+    finger_bones = [b for b in BONES if b.parent != Keypoint.WRIST]
+    tips = {Keypoint.THUMB_TIP, Keypoint.INDEX_TIP, Keypoint.MIDDLE_TIP, Keypoint.RING_TIP}
+    tips.add(Keypoint.LITTLE_TIP)
+    best = np.full(v.shape[0], np.inf)
+    joint = np.full(v.shape[0], np.inf)
+    nail = np.full(v.shape[0], -1.0)
+    for b in finger_bones:
+        a, c = kp[b.parent], kp[b.child]
+        seg = c - a
+        length = np.linalg.norm(seg)
+        t = np.clip((v - a) @ seg / length**2, 0.0, 1.0)
+        dist = np.linalg.norm(v - (a + t[:, None] * seg), axis=1)
+        closer = dist < best
+        best[closer] = dist[closer]
+        tip = b.child in tips
+        along = (v - a) @ seg / length
+        to_joint = np.abs(along) if tip else np.minimum(np.abs(along), np.abs(length - along))
+        joint[closer] = to_joint[closer]
+        nail[closer] = np.where(tip, along[closer] / length, -1.0)
+    # vertices nearer the palm's bones than any finger bone are palm
+    palm_bones = [b for b in BONES if b.parent == Keypoint.WRIST]
+    for b in palm_bones:
+        a, c = kp[b.parent], kp[b.child]
+        seg = c - a
+        t = np.clip((v - a) @ seg / (seg @ seg), 0.0, 1.0)
+        dist = np.linalg.norm(v - (a + t[:, None] * seg), axis=1)
+        closer = dist < best
+        best[closer] = dist[closer]
+        joint[closer] = np.inf
+        nail[closer] = -1.0
+    return HandTexture(
+        rest=(v - kp[Keypoint.WRIST]) @ axes,
+        joint=joint,
+        nail=nail,
+        palmar=normals @ axes[:, 2],
+        palm_length=float(np.linalg.norm(kp[Keypoint.MIDDLE_MCP] - kp[Keypoint.WRIST])),
+    )
+
+
+def _texture_factor(
+    tex: HandTexture, skin: Skin, wts: np.ndarray, local: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Albedo and specular factors (n,) of n hand pixels of one hand (barycentric ``wts`` over
+    the vertex indices ``local``)."""
+
+    def lerp(a: np.ndarray) -> np.ndarray:
+        return np.einsum("nk,nk->n", wts, a[local])
+
+    palmar = lerp(tex.palmar)
+    q = np.einsum("nk,nkc->nc", wts, tex.rest[local])
+    joint = np.einsum("nk,nk->n", wts, np.where(np.isfinite(tex.joint), tex.joint, 1.0)[local])
+    on_finger = np.isfinite(tex.joint[local]).all(axis=1)
+    nail = lerp(tex.nail)
+    # finger joint creases (palmar side), about 1 mm wide
+    crease = on_finger * np.exp(-((joint / 0.0012) ** 2)) * np.clip(palmar * 1.5, 0.0, 1.0)
+    # three palm creases (distal, proximal, thenar), lines in the palm's (finger, side) plane
+    lp = tex.palm_length
+    x, y = q[:, 0] / lp, q[:, 1] / lp
+    lines = np.stack(
+        [x - (0.78 - 0.25 * y), x - (0.62 + 0.12 * y), (y + 0.05) - 0.45 * (x - 0.45) ** 2 * 4]
+    )
+    palm = (~on_finger) & (x > 0.15) & (x < 0.95)
+    width = 0.0015 / lp
+    crease = crease + palm * np.exp(-((lines / width) ** 2)).max(0) * np.clip(palmar, 0.0, 1.0)
+    # nails: the dorsal side of the distal phalanx, from 35 % to 95 % of it
+    nail_w = (
+        np.clip((nail - 0.35) / 0.08, 0.0, 1.0)
+        * np.clip((0.97 - nail) / 0.05, 0.0, 1.0)
+        * np.clip(-palmar * 2.0 - 0.6, 0.0, 1.0)
+    )
+    rng = np.random.default_rng(skin.pattern_seed)
+    k = rng.normal(0, 1, (3, 3))
+    k *= (2 * np.pi / rng.uniform(0.003, 0.012, 3))[:, None] / np.linalg.norm(k, axis=1)[:, None]
+    phase = rng.uniform(0, 2 * np.pi, 3)
+    pattern = np.sin(q @ k.T + phase).mean(1)
+    albedo = (
+        (1.0 - skin.crease_depth * np.clip(crease, 0.0, 1.0))
+        * (1.0 + skin.nail_gain * nail_w)
+        * (1.0 + skin.pattern_amplitude * pattern)
+    )
+    return albedo, 1.0 + 3.0 * nail_w
+
+
+@dataclass(frozen=True, eq=False)
 class RenderedView:
-    """image (H, W) uint8; hand_id (H, W) int8 (-1: background); depth (H, W) float32 metres
-    (distance from the camera centre, inf on background)."""
+    """image (H, W) uint8; hand_id (H, W) int8: the hand mesh seen at each pixel (-1: none);
+    owner (H, W) int8: the hand whose mesh, forearm or sleeve is seen (-1: none); depth (H, W)
+    float32 metres (distance from the camera centre of whatever is seen, inf on background)."""
 
     image: np.ndarray
     hand_id: np.ndarray
     depth: np.ndarray
+    owner: np.ndarray
 
 
 def render_view(
@@ -97,42 +220,80 @@ def render_view(
     lighting: Lighting,
     background: np.ndarray,
     rng: np.random.Generator,
+    props_cam: Sequence[Prop] = (),
+    texture: HandTexture | None = None,
 ) -> RenderedView:
-    """Render hands (vertices (V, 3) in this camera's frame, metres) over a background."""
+    """Render hands (vertices (V, 3) in this camera's frame, metres) and props (their vertices
+    in this camera's frame too) over a background; ``texture``: the hand model's creases and
+    nails (none without it)."""
     h, w = camera.height, camera.width
+    n_hands = len(hands_cam)
+    # one mesh of everything: the hands first, then the props
+    meshes = [(v, faces) for v in hands_cam] + [(p.vertices, p.faces) for p in props_cam]
+    offsets = np.cumsum([0] + [m[0].shape[0] for m in meshes])
+    verts = np.concatenate([m[0] for m in meshes]) if meshes else np.zeros((0, 3))
+    all_faces = (
+        np.concatenate([m[1] + o for m, o in zip(meshes, offsets[:-1], strict=True)])
+        if meshes
+        else np.zeros((0, 3), np.int64)
+    )
+    face_mesh = (
+        np.concatenate([np.full(m[1].shape[0], i, np.int32) for i, m in enumerate(meshes)])
+        if meshes
+        else np.zeros(0, np.int32)
+    )
     zbuf = np.full((h, w), np.inf, np.float32)
     face_buf = np.full((h, w), -1, np.int32)
     bary = np.zeros((h, w, 2), np.float32)
-    n_f = faces.shape[0]
-    for i, verts in enumerate(hands_cam):
+    if meshes:
         pix, valid = camera.project(verts)
-        rasterize(pix, np.linalg.norm(verts, axis=1), valid, faces, i * n_f, zbuf, face_buf, bary)
+        rasterize(pix, np.linalg.norm(verts, axis=1), valid, all_faces, 0, zbuf, face_buf, bary)
     radiance = background * lighting.background_level
     covered = face_buf >= 0
     hand_id = np.full((h, w), -1, np.int8)
+    owner = np.full((h, w), -1, np.int8)
     if covered.any():
         ys, xs = np.nonzero(covered)
         fid = face_buf[ys, xs]
-        hand = fid // n_f
-        hand_id[ys, xs] = hand
-        local = faces[fid % n_f]
+        mesh = face_mesh[fid]
+        is_hand = mesh < n_hands
+        hand_id[ys[is_hand], xs[is_hand]] = mesh[is_hand]
+        owners = np.array([*range(n_hands), *(p.owner for p in props_cam)], np.int8)
+        owner[ys, xs] = owners[mesh]
+        tri = all_faces[fid]
         b = bary[ys, xs].astype(np.float64)
         wts = np.stack([1.0 - b[:, 0] - b[:, 1], b[:, 0], b[:, 1]], axis=1)
-        all_verts = np.stack(hands_cam)  # (Hn, V, 3)
-        normals = np.stack([_outward_normals(v, faces) for v in hands_cam])
-        p = np.einsum("nk,nkc->nc", wts, all_verts[hand[:, None], local])
-        nrm = np.einsum("nk,nkc->nc", wts, normals[hand[:, None], local])
+        normals = _outward_normals_meshes(verts, all_faces, face_mesh, len(meshes))
+        p = np.einsum("nk,nkc->nc", wts, verts[tri])
+        nrm = np.einsum("nk,nkc->nc", wts, normals[tri])
         nrm /= np.linalg.norm(nrm, axis=1, keepdims=True) + 1e-12
         dist = np.linalg.norm(p, axis=1)
         to_light = -p / dist[:, None]
-        ndotl = np.einsum("nc,nc->n", nrm, to_light)
         # interpolated normals can tilt away at silhouettes: shade them as grazing
-        ndotl = np.clip(ndotl, 0.0, 1.0)
+        ndotl = np.clip(np.einsum("nc,nc->n", nrm, to_light), 0.0, 1.0)
         ndotd = np.clip(nrm @ np.asarray(lighting.light_dir), 0.0, 1.0)
-        noise = np.stack(albedo_noise)[hand[:, None], local]  # (n, 3) per-vertex variation
-        alb = np.array([s.albedo for s in skins])[hand] * (1.0 + np.einsum("nk,nk->n", wts, noise))
-        spec = np.array([s.specular for s in skins])[hand]
-        shin = np.array([s.shininess for s in skins])[hand]
+        # per-vertex albedo and per-mesh specular and shininess
+        vert_albedo, mesh_spec, mesh_shin = [], [], []
+        for i in range(n_hands):
+            vert_albedo.append(skins[i].albedo * (1.0 + albedo_noise[i]))
+            mesh_spec.append(skins[i].specular)
+            mesh_shin.append(skins[i].shininess)
+        for prop in props_cam:
+            skin = skins[prop.owner] if prop.skin and 0 <= prop.owner < n_hands else None
+            vert_albedo.append(prop.albedo * (skin.albedo if skin else 1.0))
+            mesh_spec.append(prop.specular * (skin.specular if skin else 1.0))
+            mesh_shin.append(skin.shininess if skin else 10.0)
+        alb = np.einsum("nk,nk->n", wts, np.concatenate(vert_albedo)[tri])
+        spec = np.asarray(mesh_spec)[mesh]
+        shin = np.asarray(mesh_shin)[mesh]
+        if texture is not None:
+            for i in range(n_hands):
+                sel = np.nonzero(mesh == i)[0]
+                if sel.size:
+                    local = tri[sel] - offsets[i]
+                    fa, fs = _texture_factor(texture, skins[i], wts[sel], local)
+                    alb[sel] *= fa
+                    spec[sel] *= fs
         near = lighting.emitter / (dist * dist)
         value = alb * (lighting.ambient + near * ndotl + lighting.directional * ndotd)
         value += spec * near * ndotl**shin
@@ -140,7 +301,21 @@ def render_view(
         radiance[ys, xs] = value.astype(np.float32)
     img = _sensor(camera, radiance, lighting, rng)
     depth = np.where(covered, zbuf, np.inf).astype(np.float32)
-    return RenderedView(img, hand_id, depth)
+    return RenderedView(img, hand_id, depth, owner)
+
+
+def _outward_normals_meshes(
+    vertices: np.ndarray, faces: np.ndarray, face_mesh: np.ndarray, n_meshes: int
+) -> np.ndarray:
+    """:func:`_outward_normals` of several meshes concatenated into one (vertex sets disjoint),
+    in one pass: each mesh's sign from its own signed volume."""
+    tri = vertices[faces]
+    vol = np.einsum("ij,ij->i", tri[:, 0], np.cross(tri[:, 1], tri[:, 2]))
+    sign = np.where(np.bincount(face_mesh, vol, minlength=n_meshes) >= 0, 1.0, -1.0)
+    normals = vertex_normals(vertices, faces)
+    vert_mesh = np.zeros(vertices.shape[0], np.int64)
+    vert_mesh[faces[:, 0]] = face_mesh
+    return normals * sign[vert_mesh][:, None]
 
 
 def _outward_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:

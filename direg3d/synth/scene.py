@@ -8,36 +8,50 @@ the mirrored wrist position. Its stored parameters are those of that right hand.
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 
 import numpy as np
 
 from direg3d.geometry import FisheyeCamera, Rig, RigCamera, default_rig
 from direg3d.geometry.transforms import make_transform, rotation_x, rotation_y, rotation_z
 from direg3d.handmodel import HandModel, PoseSampler
+from direg3d.handmodel.builtin import SHAPE_SIGMAS
+from direg3d.handmodel.kinematics import rodrigues
+from direg3d.synth.props import Prop, PropOptions, forearm, scene_object
 
 RIG_MIRROR = np.diag([-1.0, 1.0, 1.0])
 
 
 @dataclass(frozen=True)
 class RigDistribution:
-    """Per-frame rig variation around a base rig, so that the metadata sees many lenses.
+    """Per-frame rig variation around a base rig, so that the metadata sees many lenses and
+    mountings.
 
     Focal length x exp(N(0, focal_rel_sd)); principal point +N(0, principal_px_sd) px;
-    k_i + N(0, k_sd[i]); resolution drawn from ``resolutions`` (principal point re-centred);
-    each camera's mounting rotated by N(0, sd) degrees of yaw, pitch and roll; baseline scaled to
+    k_i + N(0, k_sd[i]); resolution and the focal length's scale drawn from ``resolutions``
+    (principal point re-centred: 640x480-class cameras and 1280x1024 ones of the same field of
+    view); each camera's mounting rotated by N(0, sd) degrees of yaw and pitch (the cant toward
+    the hands), then rolled about its optical axis: by any angle (the same for both cameras,
+    plus N(0, roll_deg_sd)) with ``any_roll_p``, else by N(0, roll_deg_sd); baseline scaled to
     U(baseline_m).
     """
 
     focal_rel_sd: float = 0.06
     principal_px_sd: float = 6.0
     k_sd: tuple[float, float, float, float] = (0.012, 0.004, 0.0012, 0.0003)
-    resolutions: tuple[tuple[int, int], ...] = ((640, 480), (640, 400), (720, 540))
-    resolution_p: tuple[float, ...] = (0.7, 0.15, 0.15)
-    yaw_deg_sd: float = 4.0
-    pitch_deg_sd: float = 5.0
+    resolutions: tuple[tuple[int, int, float], ...] = (
+        (640, 480, 1.0),
+        (640, 400, 1.0),
+        (720, 540, 1.12),
+        (640, 512, 1.0),
+        (1280, 1024, 2.1),
+    )
+    resolution_p: tuple[float, ...] = (0.55, 0.1, 0.1, 0.19, 0.06)
+    yaw_deg_sd: float = 5.0
+    pitch_deg_sd: float = 8.0
     roll_deg_sd: float = 2.0
-    baseline_m: tuple[float, float] = (0.08, 0.12)
+    any_roll_p: float = 0.6
+    baseline_m: tuple[float, float] = (0.06, 0.12)
 
     def sample(self, rng: np.random.Generator, base: Rig) -> Rig:
         res = self.resolutions[rng.choice(len(self.resolutions), p=self.resolution_p)]
@@ -45,21 +59,22 @@ class RigDistribution:
         centre = base_t.mean(0)
         span = np.linalg.norm(base_t[-1] - base_t[0])
         scale = rng.uniform(*self.baseline_m) / span if span > 0 else 1.0
+        rig_roll = rng.uniform(0.0, 360.0) if rng.random() < self.any_roll_p else 0.0
         cams = []
         for c in base:
             cam = c.camera
-            f = math.exp(rng.normal(0, self.focal_rel_sd))
+            f = math.exp(rng.normal(0, self.focal_rel_sd)) * res[2]
             k = tuple(float(v + rng.normal(0, s)) for v, s in zip(cam.k, self.k_sd, strict=True))
             cx = (res[0] - 1) / 2 + rng.normal(0, self.principal_px_sd)
             cy = (res[1] - 1) / 2 + rng.normal(0, self.principal_px_sd)
             new = FisheyeCamera(cam.fx * f, cam.fy * f, cx, cy, k, res[0], res[1], cam.max_theta)
-            jitter = (
-                rotation_y(math.radians(rng.normal(0, self.yaw_deg_sd)))
-                @ rotation_x(math.radians(rng.normal(0, self.pitch_deg_sd)))
-                @ rotation_z(math.radians(rng.normal(0, self.roll_deg_sd)))
+            jitter = rotation_y(math.radians(rng.normal(0, self.yaw_deg_sd))) @ rotation_x(
+                math.radians(rng.normal(0, self.pitch_deg_sd))
             )
+            roll = rotation_z(math.radians(rig_roll + rng.normal(0, self.roll_deg_sd)))
             t = centre + (c.T_rig_cam[:3, 3] - centre) * scale
-            cams.append(RigCamera(c.name, new, make_transform(jitter @ c.T_rig_cam[:3, :3], t)))
+            rot = jitter @ c.T_rig_cam[:3, :3] @ roll  # the roll is about the camera's own axis
+            cams.append(RigCamera(c.name, new, make_transform(rot, t)))
         return Rig(tuple(cams), name=f"{base.name}-sampled")
 
     def to_dict(self) -> dict:
@@ -87,8 +102,8 @@ class DetectorSimulation:
         count = int(mask.sum())
         if count < self.min_pixels or rng.random() < self.miss_p:
             return None
-        ys, xs = np.nonzero(mask)
-        x0, x1, y0, y1 = xs.min() - 0.5, xs.max() + 0.5, ys.min() - 0.5, ys.max() + 0.5
+        cols, rows = np.nonzero(mask.any(axis=0))[0], np.nonzero(mask.any(axis=1))[0]
+        x0, x1, y0, y1 = cols[0] - 0.5, cols[-1] + 0.5, rows[0] - 0.5, rows[-1] + 0.5
         if rng.random() < self.truncate_p:
             side = rng.integers(0, 4)
             cut = rng.uniform(0.1, 0.35)
@@ -108,11 +123,15 @@ class DetectorSimulation:
 
 @dataclass(frozen=True)
 class SceneOptions:
-    """Hands per frame: P(0, 1, 2) = hand_count_p; share of peripheral placements."""
+    """Hands per frame: P(0, 1, 2) = hand_count_p; share of peripheral placements; with
+    ``overlap_p`` a second hand is placed 7-13 cm from the first (the two overlap in the
+    images); forearms, sleeves and objects as ``props`` says."""
 
     hand_count_p: tuple[float, float, float] = (0.04, 0.36, 0.60)
     periphery_share: float = 0.15
     min_wrist_gap_m: float = 0.07
+    overlap_p: float = 0.15
+    props: PropOptions = field(default_factory=PropOptions)
 
 
 @dataclass(eq=False)
@@ -127,6 +146,32 @@ class SceneHand:
 class Scene:
     rig: Rig
     hands: list[SceneHand] = field(default_factory=list)
+    props: list[Prop] = field(default_factory=list)  # forearms, sleeves, objects (rig frame)
+
+
+def hand_axes(model: HandModel, global_orient: np.ndarray) -> np.ndarray:
+    """A right hand's finger, little-side and palm-normal axes (3, 3 columns) in the rig frame."""
+    return rodrigues(np.asarray(global_orient)) @ model.rest_axes
+
+
+def hand_props(
+    rng: np.random.Generator,
+    model: HandModel,
+    hand: SceneHand,
+    owner: int,
+    options: PropOptions,
+) -> list[Prop]:
+    """A hand's forearm (and sleeve), mirrored with the hand for a left one."""
+    if rng.random() >= options.forearm_p:
+        return []
+    axes = hand_axes(model, hand.params["global_orient"])
+    shape = np.asarray(hand.params["shape"])
+    size = float(np.exp(np.clip(shape[0], -3, 3) * SHAPE_SIGMAS[0]))
+    wrist = hand.keypoints[0] @ RIG_MIRROR if hand.side == "left" else hand.keypoints[0]
+    props = forearm(rng, wrist, axes, size, owner, options)
+    if hand.side == "left":
+        props = [replace(p, vertices=p.vertices @ RIG_MIRROR) for p in props]
+    return props
 
 
 def sample_scene(
@@ -144,13 +189,23 @@ def sample_scene(
     sampler = PoseSampler(model, int(rng.integers(2**62)))
     n = int(rng.choice(3, p=options.hand_count_p))
     sides = ["right", "left"] if n == 2 else [("right", "left")[rng.integers(2)]] * n
+    overlap = n == 2 and rng.random() < options.overlap_p
+    j0 = model.j_regressor[0] @ model.v_template
     hands: list[SceneHand] = []
     for side in sides:
         for _ in range(10):  # keep two wrists apart (hands may still overlap in the image)
             p = sampler.sample_hands(1)
-            if rng.random() < options.periphery_share:
+            if overlap and hands:
+                # next to the first hand, in its (mirrored, for this side) right-hand space
+                d = rng.normal(0, 1, 3)
+                target = hands[0].keypoints[0] + d / np.linalg.norm(d) * rng.uniform(0.07, 0.13)
+                shaped = model.v_template + model.shapedirs @ p["shape"][0]
+                wrist_now = p["transl"][0] + model.j_regressor[0] @ shaped
+                target = target @ RIG_MIRROR if side == "left" else target
+                p["transl"] = p["transl"] + (target - wrist_now)
+            elif rng.random() < options.periphery_share:
                 # push toward the edge of the field of view, partly out of view at times
-                wrist = p["transl"][0] + model.j_regressor[0] @ model.v_template
+                wrist = p["transl"][0] + j0
                 push = np.array([rng.normal(0.2, 0.15), rng.normal(0.05, 0.2), 0.0])
                 p["transl"] = p["transl"] + push * np.array([1, 1, 0]) * (wrist[2] / 0.45)
             params = {k: v[0] for k, v in p.items()}
@@ -162,4 +217,14 @@ def sample_scene(
             ):
                 break
         hands.append(SceneHand(side, params, verts, kps))
-    return Scene(rig, hands)
+    props: list[Prop] = []
+    for i, hand in enumerate(hands):
+        props += hand_props(rng, model, hand, i, options.props)
+    if hands and rng.random() < options.props.object_p:
+        hand = hands[rng.integers(len(hands))]
+        axes = hand_axes(model, hand.params["global_orient"])
+        normal = axes[:, 2] @ RIG_MIRROR if hand.side == "left" else axes[:, 2]
+        palm = 0.5 * (hand.keypoints[0] + hand.keypoints[9])
+        centres = np.array([c.T_rig_cam[:3, 3] for c in rig])
+        props.append(scene_object(rng, palm, normal, centres))
+    return Scene(rig, hands, props)
