@@ -33,7 +33,7 @@ def preprocess_fused(rig, frames, boxes_per_camera, out_crops, out_meta):
     idx = np.array([0, 0, 1, 1])
     boxes = np.concatenate([boxes_per_camera[n] for n in rig.names])
     mirror = np.array([False, True, False, True])
-    views = prepare_views(cams, idx, boxes, mirror)
+    views = prepare_views(cams, idx, boxes, mirror, rig_rotations=rig.rotations)
     out_meta[:4] = views.metadata
     warp_crops(images, idx, views.affines, out_crops)
 

@@ -98,7 +98,7 @@ def test_metadata_round_trip(small_export):
         json.loads(meta["keypoint_order"])[0] == "wrist"
         and len(json.loads(meta["keypoint_order"])) == 21
     )
-    assert meta["hand_template_id"] == "direg3d-builtin-hand-v1"
+    assert meta["hand_template_id"] == "direg3d-builtin-hand-v2"
     norm = json.loads(meta["normalization"])
     np.testing.assert_allclose(norm["meta"]["minimum"], small_export["norm"].meta.minimum)
     q = json.loads(meta["quantization"])

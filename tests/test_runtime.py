@@ -66,6 +66,7 @@ def _torch_outputs(setup):
         idx,
         np.array([d.box for d in dets]),
         np.array([d.side == "left" for d in dets]),
+        rig_rotations=rig.rotations,
     )
     crops = warp_crops(
         [setup["frames"][n] for n in rig.names],

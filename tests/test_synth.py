@@ -53,11 +53,22 @@ def test_stored_2d_keypoints_are_projections(dataset):
         cam = d.camera(f, k)
         kc = np.asarray(d["hand_keypoints_cam"][h, k], np.float64)
         left = d["crop_side"][c] == 1
-        views = prepare_views([cam], np.array([0]), d["crop_box"][c][None], np.array([left]))
-        pix, _ = cam.project(mirror_points(kc) if left else kc)
-        s = (views.boxes[0, 2] - views.boxes[0, 0]) / 128
-        expect = (pix - views.boxes[0, :2]) / s
+        rot = np.asarray(d["frame_T_rig_cam"][f, k])[None, :3, :3]
+        views = prepare_views(
+            [cam], np.array([0]), d["crop_box"][c][None], np.array([left]), rig_rotations=rot
+        )
+        np.testing.assert_allclose(d["crop_meta"][c], views.metadata[0], rtol=1e-6, atol=1e-6)
+        pix, _ = cam.project(kc)
+        expect = pix @ views.affines[0, :, :2].T + views.affines[0, :, 2]
         np.testing.assert_allclose(d["crop_keypoints_2d"][c], expect, atol=1e-3)
+        # ... which is the projection of the virtual-frame keypoints through the crop's own
+        # camera (R_vc and K' of the metadata), as the projection loss computes it
+        m = np.asarray(d["crop_meta"][c], np.float64)
+        kp = m[15:24].reshape(3, 3)
+        crop_cam = cam.with_intrinsics(kp[0, 0], kp[1, 1], kp[0, 2], kp[1, 2], 128, 128)
+        kvirt = np.asarray(d["crop_keypoints_virtual"][c], np.float64)
+        by_cam, _ = crop_cam.project(kvirt @ m[6:15].reshape(3, 3))
+        np.testing.assert_allclose(d["crop_keypoints_2d"][c], by_cam, atol=1e-2)
         # and the virtual-frame keypoints are R_vc times the (mirrored) camera-frame ones
         kv = (mirror_points(kc) if left else kc) @ d["crop_rotation"][c].T
         np.testing.assert_allclose(d["crop_keypoints_virtual"][c], kv, atol=1e-5)
@@ -70,7 +81,8 @@ def test_stored_crop_and_meta_equal_geometry(dataset):
         cam = d.camera(f, k)
         frame = np.ascontiguousarray(d["frame_images"][f, k, : cam.height, : cam.width])
         left = np.array([d["crop_side"][c] == 1])
-        views = prepare_views([cam], np.array([0]), d["crop_box"][c][None], left)
+        rot = np.asarray(d["frame_T_rig_cam"][f, k])[None, :3, :3]
+        views = prepare_views([cam], np.array([0]), d["crop_box"][c][None], left, rig_rotations=rot)
         crop = warp_crops([frame], np.array([0]), views.affines, np.zeros((1, 128, 128), np.uint8))
         np.testing.assert_array_equal(crop[0], d["crop_image"][c])
         np.testing.assert_allclose(views.metadata[0], d["crop_meta"][c], rtol=1e-12, atol=1e-12)
@@ -79,12 +91,19 @@ def test_stored_crop_and_meta_equal_geometry(dataset):
 def test_visible_keypoints_on_silhouette(dataset):
     d = SynthDataset(dataset / "a")
     from direg3d.synth.dataset import SynthConfig, make_frame
+    from direg3d.synth.render import hand_texture
 
     # re-render shard 0 (deterministic) and check visibility against its hand masks
     rig = default_rig()
     rng = np.random.default_rng([5, 0])
     model = HandModel.default()
-    fr = make_frame(rng, model, SynthConfig(seed=5, rigs=(rig,)))
+    fr = make_frame(
+        rng,
+        model,
+        SynthConfig(seed=5, rigs=(rig,)),
+        hand_texture(model),
+        np.random.default_rng([5, 0, 0, 1]),
+    )
     assert fr.crops, "the first frame has detections"
     for c in fr.crops:
         rc = fr.scene.rig.cameras[c["camera"]]

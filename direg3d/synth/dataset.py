@@ -156,10 +156,16 @@ def make_frame(
     model: HandModel,
     config: SynthConfig,
     texture: HandTexture | None = None,
+    scene_rng: np.random.Generator | None = None,
 ) -> FrameRecord:
-    """Sample, render and crop one frame (``texture``: ``hand_texture(model)``, made once)."""
-    rig = config.rigs[rng.integers(len(config.rigs))] if config.rigs else None
-    scene = sample_scene(rng, model, rig, config.rig_distribution, config.scene)
+    """Sample, render and crop one frame (``texture``: ``hand_texture(model)``, made once).
+
+    ``scene_rng`` draws the scene (rig, hands, props) apart from the rendering's ``rng``, so
+    that the same seeds give the same hands through any fixed rig, whatever its resolution.
+    """
+    srng = rng if scene_rng is None else scene_rng
+    rig = config.rigs[srng.integers(len(config.rigs))] if config.rigs else None
+    scene = sample_scene(srng, model, rig, config.rig_distribution, config.scene)
     views = render_scene(scene, model, rng, texture=texture)
     cams = [rc.camera for rc in scene.rig]
     crops: list[dict] = []
@@ -229,7 +235,10 @@ def generate_shard(
     model = model or HandModel.default()
     rng = np.random.default_rng([config.seed, shard])
     texture = hand_texture(model)
-    frames = [make_frame(rng, model, config, texture) for _ in range(config.frames_per_shard)]
+    frames = [
+        make_frame(rng, model, config, texture, np.random.default_rng([config.seed, shard, i, 1]))
+        for i in range(config.frames_per_shard)
+    ]
     arrays = _to_arrays(frames, config, model)
     path = Path(out_dir) / f"shard_{shard:05d}"
     path.mkdir(parents=True, exist_ok=True)
@@ -286,6 +295,8 @@ def _to_arrays(frames: list[FrameRecord], config: SynthConfig, model: HandModel)
         vals = out[name]
         if name == "hand_vertices_rig":
             tail = (model.num_vertices, 3)
+        if not vals:  # a shard without hands or crops: (0, ...) arrays, reshaped below
+            tail = tuple(max(t, 0) for t in tail)
         arrays[name] = np.asarray(vals, dtype=dtype).reshape((len(vals), *tail))
     arrays["frame_cameras"] = arrays["frame_cameras"].reshape(len(frames), n_k, 10)
     arrays["frame_T_rig_cam"] = arrays["frame_T_rig_cam"].reshape(len(frames), n_k, 4, 4)

@@ -26,12 +26,24 @@ def save_checkpoint(path: Path, net: Direg3dNet, norm: Normalizers, extra: dict)
             "network": asdict(net.config),
             "template_id": net.layer.template_id,
             "state_dict": net.state_dict(),
-            "normalizers": norm.to_dict(),
-            **extra,
+            "normalizers": _plain(norm.to_dict()),
+            **_plain(extra),
         },
         tmp,
     )
     tmp.replace(path)
+
+
+def _plain(value):
+    """``value`` with NumPy scalars and arrays as Python numbers and lists (tensors kept), so
+    that the checkpoint reads back with ``weights_only=True``."""
+    if isinstance(value, dict):
+        return {k: _plain(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return type(value)(_plain(v) for v in value)
+    if isinstance(value, (np.generic, np.ndarray)):
+        return value.tolist()
+    return value
 
 
 def read_checkpoint(path: Path) -> dict:

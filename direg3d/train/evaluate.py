@@ -220,11 +220,31 @@ def truth_rig(data: SynthDataset, crops: np.ndarray) -> np.ndarray:
     )
 
 
+#: Wrist distances from the crop's camera (first view's, for a pair) of ``by_distance_m``.
+DISTANCE_EDGES_M = (0.2, 0.35, 0.5, 0.7, 1.0)
+
+
+def distance_rows(mkpe_mm: np.ndarray, wrist_m: np.ndarray) -> list[dict]:
+    """Per-hand MKPE (N,) mm binned by wrist distance (N,) m: ``{"low", "high", "count",
+    "mkpe_mm"}`` per bin of :data:`DISTANCE_EDGES_M` (NaN where a bin is empty)."""
+    rows = []
+    for lo, hi in zip(DISTANCE_EDGES_M[:-1], DISTANCE_EDGES_M[1:], strict=True):
+        sel = (wrist_m >= lo) & (wrist_m < hi)
+        mk = float(mkpe_mm[sel].mean()) if sel.any() else float("nan")
+        rows.append({"low": lo, "high": hi, "count": int(sel.sum()), "mkpe_mm": round(mk, 3)})
+    return rows
+
+
 def _report(data: SynthDataset, crops: np.ndarray, kv: np.ndarray, with_floor: bool) -> dict:
     pred = prediction_to_rig(data, crops, kv)
     gt = truth_rig(data, crops)
     rep = summarise(pred, gt)
-    rep["pck"] = pck_curve(errors_mm(pred, gt)).round(4).tolist()
+    err = errors_mm(pred, gt)
+    rep["pck"] = pck_curve(err).round(4).tolist()
+    wrist = np.linalg.norm(rig_to_crop_camera(gt, crop_t_rig_cam(data, crops))[:, 0], axis=1)
+    rep["by_distance_m"] = distance_rows(err.mean(1), wrist)
+    near = wrist < DISTANCE_EDGES_M[3]
+    rep["mkpe_within_0.7m_mm"] = float(err[near].mean()) if near.any() else float("nan")
     if with_floor:
         left = np.asarray(data["crop_side"])[crops] == 1
         rot = np.asarray(data["crop_rotation"])[crops]
