@@ -69,7 +69,7 @@ def measure(cfg: RollConfig) -> dict:
                 run(SynthCommand(out, cfg.frames, cfg.seed, cfg.workers, 150, (rig_file,)))
             rows[name] = _row(evaluate(predict, SynthDataset(out)))
     base = rows["default_roll0"]
-    for name, row in rows.items():
+    for row in rows.values():
         for head in row:
             row[head]["ratio_to_roll0"] = round(row[head]["mkpe_mm"] / base[head]["mkpe_mm"], 4)
     for head in rows["quest3_like"]:
