@@ -89,8 +89,9 @@ def _track_sequence(config: DemoConfig, tracker, model, seed: int, picture: bool
     from direg3d.runtime import Detection
     from direg3d.synth.background import sample_background
     from direg3d.synth.dataset import render_scene
+    from direg3d.synth.props import PropOptions
     from direg3d.synth.render import Lighting, Skin
-    from direg3d.synth.scene import RIG_MIRROR, DetectorSimulation, Scene, SceneHand
+    from direg3d.synth.scene import RIG_MIRROR, DetectorSimulation, Scene, SceneHand, hand_props
 
     rng = np.random.default_rng(seed)
     rig = tracker.options.rig
@@ -115,7 +116,13 @@ def _track_sequence(config: DemoConfig, tracker, model, seed: int, picture: bool
             if side == "left":
                 verts, kps = verts @ RIG_MIRROR, kps @ RIG_MIRROR
             hands.append(SceneHand(side, seq[f], verts, kps))
-        scene = Scene(rig, hands)
+        # forearms (a sleeve at times) that keep their build over the sequence
+        props = [
+            p
+            for h, hand in enumerate(hands)
+            for p in hand_props(np.random.default_rng([seed, h]), model, hand, h, PropOptions())
+        ]
+        scene = Scene(rig, hands, props)
         views = render_scene(scene, model, rng, lighting, skins, background, noise)
         frames = {rc.name: v.image for rc, v in zip(rig, views, strict=True)}
         dets = []

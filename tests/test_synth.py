@@ -320,3 +320,62 @@ def test_fisheye_edges_are_straight_enough():
     verts, _ = model.forward(np.zeros(3), np.zeros(45), np.zeros(10), np.array([-0.25, 0.1, 0.2]))
     # straight edges in the image: the fisheye bends them by well under a pixel (ARCHITECTURE.md)
     assert edge_bend_px(cam, verts, model.faces) < 0.6
+
+
+def test_forearm_and_objects_occlude_but_are_not_hand_pixels():
+    """A forearm (owned by its hand) and an object render, hide what is behind them, and never
+    count as hand-mesh pixels (the detector's boxes stay the hand's)."""
+    from direg3d.synth.props import Prop, PropOptions
+    from direg3d.synth.render import hand_texture
+    from direg3d.synth.scene import SceneHand, hand_axes, hand_props
+
+    model = HandModel.default()
+    cam = default_rig()["left"].camera
+    params = {
+        "global_orient": np.array([0.3, 2.5, 0.2]),
+        "pose": np.zeros(45),
+        "shape": np.zeros(10),
+        "transl": np.array([0.02, 0.05, 0.35]),
+    }
+    verts, kps = model.forward(**params)
+    hand = SceneHand("right", params, verts, kps)
+    forearm = hand_props(np.random.default_rng(0), model, hand, 0, PropOptions(sleeve_p=0.0))
+    assert len(forearm) == 1 and forearm[0].owner == 0 and forearm[0].skin
+    # the forearm leaves the wrist away from the fingers
+    axis = forearm[0].vertices.mean(0) - kps[0]
+    assert axis @ hand_axes(model, params["global_orient"])[:, 0] < -0.05
+    bg = np.zeros((480, 640), np.float32)
+    light = Lighting(read_noise=0.0, shot_noise=0.0, vignetting=0.0)
+    skin = [Skin(variation=0.0, crease_depth=0.3, nail_gain=0.3)]
+    zero = [np.zeros(model.num_vertices)]
+    tex = hand_texture(model)
+    rng = np.random.default_rng(0)
+    bare = render_view(cam, [verts], model.faces, skin, zero, light, bg, rng, (), tex)
+    with_arm = render_view(cam, [verts], model.faces, skin, zero, light, bg, rng, forearm, tex)
+    assert ((with_arm.owner == 0) & (with_arm.hand_id < 0)).sum() > 200  # forearm pixels
+    assert (with_arm.hand_id == 0).sum() <= (bare.hand_id == 0).sum()
+    # a plate between the camera and the hand hides it
+    c = kps[9] * 0.5
+    plate = Prop(
+        np.array(
+            [c + [-0.08, -0.08, 0], c + [0.08, -0.08, 0], c + [0.08, 0.08, 0], c + [-0.08, 0.08, 0]]
+        ),
+        np.array([[0, 1, 2], [0, 2, 3]]),
+        np.full(4, 0.5),
+        0.0,
+    )
+    hidden = render_view(cam, [verts], model.faces, skin, zero, light, bg, rng, (plate,), tex)
+    assert (hidden.hand_id == 0).sum() < 0.2 * (bare.hand_id == 0).sum()
+    # the plate's pixels belong to no hand, yet have a depth (they occlude keypoints)
+    assert ((hidden.owner == -1) & np.isfinite(hidden.depth)).sum() > 500
+
+
+def test_texture_darkens_creases_and_brightens_nails():
+    from direg3d.synth.render import hand_texture
+
+    model = HandModel.default()
+    tex = hand_texture(model)
+    assert np.isfinite(tex.joint).sum() > 0.5 * model.num_vertices  # fingers
+    nails = (tex.nail > 0.4) & (tex.palmar < -0.6)
+    assert 10 < nails.sum() < 0.1 * model.num_vertices
+    assert tex.palm_length > 0.07

@@ -86,7 +86,7 @@ class HandTrackerOptions:
     min_confidence: float = 0.1
     box_scale: float = 1.0
     tracking_padding: float = 1.25
-    max_distance_m: float = 1.0
+    max_distance_m: float = 1.25
     warmup_runs: int = 10
     hand_size_m: float | None = None
     mono_scale: MonoScaleSettings = field(default_factory=MonoScaleSettings)
