@@ -45,8 +45,7 @@ def make(setup, path="fp32", **kw):
         rig=setup["rig"],
         min_confidence=0.0,
         warmup_runs=1,
-        filter=OneEuroSettings(enabled=False),
-        **kw,
+        **{"filter": OneEuroSettings(enabled=False), **kw},
     )
     return HandTracker.create(opts)
 
@@ -378,3 +377,93 @@ def test_one_euro_smooths_jitter_and_follows_motion():
     f.reset()
     moving = [f(np.array([t / 60 * 1.0, 0, 0]), t / 60) for t in range(120)]
     assert abs(moving[-1][0] - 119 / 60) < 0.02  # 1 m/s: lag under 2 cm
+
+
+# ---------------------------------------------------------------------- no input poisons it
+def test_bad_timestamps_raise_and_leave_the_tracker_as_it_was(setup):
+    opts = {"filter": OneEuroSettings()}
+    with make(setup, **opts) as fresh, make(setup, **opts) as tracker:
+        tracker.track(setup["frames"], setup["dets"], 0.0)
+        fresh.track(setup["frames"], setup["dets"], 0.0)
+        for bad in (float("nan"), float("inf"), -1.0, None, "0.1", True):
+            with pytest.raises(ValueError, match="timestamp"):
+                tracker.track(setup["frames"], setup["dets"], bad)
+        a = tracker.track(setup["frames"], setup["dets"], 1 / 30)
+        b = fresh.track(setup["frames"], setup["dets"], 1 / 30)
+        assert len(a.hands) == len(b.hands) > 0
+        for ha, hb in zip(a.hands, b.hands, strict=True):
+            np.testing.assert_array_equal(ha.keypoints, hb.keypoints)
+            assert np.isfinite(ha.keypoints).all()
+
+
+def test_editing_a_result_does_not_move_the_track(setup):
+    with make(setup) as tracker, make(setup) as ref:
+        r = tracker.track(setup["frames"], setup["dets"], 0.0)
+        ref.track(setup["frames"], setup["dets"], 0.0)
+        for h in r.hands:
+            with pytest.raises(ValueError):
+                h.keypoints += 0.25  # read-only
+        # the next frame without detections: boxes predicted from the previous hands
+        a = tracker.track(setup["frames"], [], 0.1)
+        b = ref.track(setup["frames"], [], 0.1)
+        for ha, hb in zip(a.hands, b.hands, strict=True):
+            np.testing.assert_array_equal(ha.keypoints, hb.keypoints)
+
+
+def test_one_tracker_entered_from_two_threads_raises_never_wrong(setup):
+    import threading
+
+    with make(setup) as tracker, make(setup) as ref:
+        expected = ref.track(setup["frames"], setup["dets"], 0.0)
+        errors, results = [], []
+
+        def work(offset):
+            for i in range(12):
+                try:
+                    results.append(tracker.track(setup["frames"], setup["dets"], offset + 0.0 * i))
+                except RuntimeError as exc:
+                    errors.append(str(exc))
+
+        threads = [threading.Thread(target=work, args=(0.0,)) for _ in range(2)]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join()
+        assert results, "some calls ran"
+        assert all("another" in e for e in errors)
+        for r in results:  # whatever ran, ran whole: same frame, same result
+            for h, e in zip(r.hands, expected.hands, strict=True):
+                np.testing.assert_allclose(h.keypoints, e.keypoints, atol=1e-9)
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "name"),
+    [
+        ({"tracking_padding": 0.0}, "tracking_padding"),
+        ({"tracking_padding": float("nan")}, "tracking_padding"),
+        ({"max_distance_m": -1.0}, "max_distance_m"),
+        ({"warmup_runs": -1}, "warmup_runs"),
+        ({"threads": 2.5}, "threads"),
+    ],
+)
+def test_bad_options_fail_at_creation_naming_them(setup, kwargs, name):
+    with pytest.raises(ValueError, match=name):
+        HandTrackerOptions(model_path=setup["fp32"], rig=setup["rig"], **kwargs)
+
+
+def test_bad_settings_and_detections_name_the_argument():
+    with pytest.raises(ValueError, match="beta"):
+        OneEuroSettings(beta=float("nan"))
+    with pytest.raises(ValueError, match="hold"):
+        BudgetSettings(hold=0)
+    for kwargs, name in (
+        ({"score": 1.5}, "score"),
+        ({"score": None}, "score"),
+        ({"score": "high"}, "score"),
+        ({"box": None}, "box"),
+        ({"box": (1, 2, 3)}, "box"),
+        ({"side": "middle"}, "side"),
+    ):
+        args = {"camera": "left", "side": "right", "box": (0, 0, 10, 10), "score": 0.5} | kwargs
+        with pytest.raises(ValueError, match=name):
+            Detection(**args)

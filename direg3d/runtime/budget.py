@@ -34,6 +34,10 @@ class BudgetSettings:
     def __post_init__(self) -> None:
         if not self.budget_ms > 0:
             raise ValueError(f"budget_ms: expected > 0, got {self.budget_ms!r}")
+        if not isinstance(self.hold, int) or isinstance(self.hold, bool) or self.hold < 1:
+            raise ValueError(f"hold: expected a whole number of frames >= 1, got {self.hold!r}")
+        if not isinstance(self.window, int) or isinstance(self.window, bool):
+            raise ValueError(f"window: expected a whole number of frames, got {self.window!r}")
         if self.window < 10:
             raise ValueError(f"window: expected >= 10 frames, got {self.window!r}")
         if not 0 < self.recover_fraction < 1:

@@ -26,7 +26,10 @@ class OneEuroSettings:
         for name in ("min_cutoff_hz", "derivative_cutoff_hz"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name}: expected > 0, got {getattr(self, name)!r}")
-        if self.beta < 0:
+        for name in ("min_cutoff_hz", "derivative_cutoff_hz", "beta"):
+            if not math.isfinite(getattr(self, name)):
+                raise ValueError(f"{name}: expected a finite number, got {getattr(self, name)!r}")
+        if not self.beta >= 0:
             raise ValueError(f"beta: expected >= 0, got {self.beta!r}")
 
 

@@ -23,6 +23,25 @@ class Detection:
     box: tuple[float, float, float, float]
     score: float = 1.0
 
+    def __post_init__(self) -> None:
+        if not isinstance(self.camera, str):
+            raise ValueError(f"camera: expected a rig camera name, got {self.camera!r}")
+        if self.side not in SIDES:
+            raise ValueError(f"side: expected 'left' or 'right', got {self.side!r}")
+        try:
+            box = np.asarray(self.box, dtype=np.float64)
+        except (TypeError, ValueError):
+            raise ValueError(
+                f"box: expected 4 numbers (x0, y0, x1, y1), got {self.box!r}"
+            ) from None
+        if box.shape != (4,):
+            raise ValueError(f"box: expected 4 numbers (x0, y0, x1, y1), got {self.box!r}")
+        score = self.score
+        if isinstance(score, bool) or not isinstance(score, (int, float, np.number)):
+            raise ValueError(f"score: expected a number in [0, 1], got {score!r}")
+        if not 0.0 <= float(score) <= 1.0:
+            raise ValueError(f"score: expected a number in [0, 1], got {score!r}")
+
 
 @dataclass(frozen=True)
 class FrameTimings:
@@ -62,6 +81,14 @@ class HandResult:
     stereo: bool
     from_detection: bool = True
     mono_scale: float = 1.0
+
+    def __post_init__(self) -> None:
+        # read-only copies: the tracker keeps the result to predict the next frame's boxes, so
+        # an app editing one in place must not move the track
+        for name in ("keypoints", "vertices", "confidence", "pose", "shape", "global_rotation"):
+            a = np.array(getattr(self, name), dtype=np.float64)
+            a.setflags(write=False)
+            object.__setattr__(self, name, a)
 
 
 @dataclass(frozen=True, eq=False)

@@ -18,6 +18,7 @@ any of these.
 from __future__ import annotations
 
 import math
+import threading
 import time
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
@@ -97,8 +98,17 @@ class HandTrackerOptions:
             raise ValueError(
                 f"hand_size_m: expected a bone-length sum in [0.5, 1.2] m, got {self.hand_size_m}"
             )
-        if self.threads < 1:
-            raise ValueError(f"threads: expected >= 1, got {self.threads}")
+        if not isinstance(self.threads, int) or isinstance(self.threads, bool) or self.threads < 1:
+            raise ValueError(f"threads: expected a whole number >= 1, got {self.threads!r}")
+        if not isinstance(self.warmup_runs, int) or self.warmup_runs < 0:
+            raise ValueError(f"warmup_runs: expected a whole number >= 0, got {self.warmup_runs!r}")
+        if not 1.0 <= self.tracking_padding <= 3.0:
+            raise ValueError(
+                f"tracking_padding: expected in [1, 3] (box side / hand extent), got "
+                f"{self.tracking_padding!r}"
+            )
+        if not 0.0 < self.max_distance_m < 10.0:
+            raise ValueError(f"max_distance_m: expected in (0, 10) m, got {self.max_distance_m!r}")
         if not 0 <= self.min_confidence < 1:
             raise ValueError(f"min_confidence: expected in [0, 1), got {self.min_confidence}")
         if not 0.5 <= self.box_scale <= 3:
@@ -147,6 +157,8 @@ class HandTracker:
         self._meta = np.zeros((4, 28), np.float32)
         self.budget = LatencyBudget(o.budget)
         self._filters = {s: OneEuroFilter(o.filter) for s in SIDES}
+        self._timestamp: float | None = None  # the last tracked frame's, seconds
+        self._busy = threading.Lock()
         self._last: dict[str, HandResult] = {}
         self._mono_scale = None  # hand_size_m's fixed factor; None: the online estimate
         self.scale_calibration = MonoScaleCalibration(o.mono_scale)
@@ -190,6 +202,7 @@ class HandTracker:
 
     def reset(self) -> None:
         self._last.clear()
+        self._timestamp = None
         for f in self._filters.values():
             f.reset()
 
@@ -294,13 +307,47 @@ class HandTracker:
     def track(
         self, frames: Mapping[str, np.ndarray], detections: Sequence[Detection], timestamp: float
     ) -> HandTrackerResult:
-        """Track one frame. See the module docstring for validation and skips."""
+        """Track one frame. See the module docstring for validation and skips.
+
+        ``timestamp``: seconds, finite and not before the previous frame's (``reset()`` starts
+        a new sequence). Bad input raises ``ValueError`` before anything changes, so the next
+        valid frame is tracked as if the bad one never came. One tracker serves one thread at a
+        time: a call entered while another runs raises ``RuntimeError`` (use a tracker per
+        thread, or serialise the calls).
+        """
+        if not self._busy.acquire(blocking=False):
+            raise RuntimeError(
+                "tracker: track() entered while another call runs (from another thread); use "
+                "one HandTracker per thread or serialise the calls"
+            )
+        try:
+            return self._track(frames, detections, timestamp)
+        finally:
+            self._busy.release()
+
+    def _track(
+        self, frames: Mapping[str, np.ndarray], detections: Sequence[Detection], timestamp: float
+    ) -> HandTrackerResult:
         if self.model.session is None:
             raise ValueError("tracker: closed; create a new HandTracker")
         t0 = time.perf_counter()
+        if isinstance(timestamp, bool) or not isinstance(timestamp, (int, float, np.number)):
+            raise ValueError(f"timestamp: expected seconds as a number, got {timestamp!r}")
+        if not math.isfinite(float(timestamp)):
+            raise ValueError(f"timestamp: expected finite seconds, got {timestamp!r}")
+        if self._timestamp is not None and float(timestamp) < self._timestamp:
+            raise ValueError(
+                f"timestamp: expected seconds >= the previous frame's {self._timestamp}, got "
+                f"{timestamp!r} (call reset() to start a new sequence)"
+            )
+        if isinstance(detections, (str, bytes)) or not isinstance(detections, Sequence):
+            raise ValueError(
+                f"detections: expected a sequence of Detection, got {type(detections).__name__}"
+            )
         images = self._check_frames(frames)
         skipped: list[str] = []
         crops = self._collect(images, list(detections), skipped)
+        self._timestamp = float(timestamp)
         level = self.budget.level
         crops = self._shed(crops, level)
         if not crops:
