@@ -187,6 +187,27 @@ def test_vnni_variant_is_the_same_split_with_8_bit_weights(tmp_path, small_expor
         run(both)
 
 
+def test_int8_without_calibration_renders_a_seeded_set(tmp_path, small_export, monkeypatch):
+    """``direg3d-export --int8`` as written on the card: no --calibration, so it renders a
+    seeded synthetic set and says so (the shipped model's int8 size is checked in
+    test_assets.py: this tiny one is mostly graph constants)."""
+    from direg3d.export import cli
+
+    monkeypatch.setattr(cli, "CALIBRATION_FRAMES", 40)  # the test's budget, not the default's
+    report = cli.run(
+        cli.ExportConfig(
+            checkpoint=small_export["checkpoint"],
+            out=tmp_path / "o",
+            int8=True,
+            calibration_count=16,
+        )
+    )
+    assert report["calibration_rendered"]["seed"] == cli.CALIBRATION_SEED
+    assert (tmp_path / "o" / "calibration_data" / "card.json").is_file()
+    assert report["files"]["int8"] == "direg3d_int8.onnx"
+    assert report["size_bytes"]["int8"] < report["size_bytes"]["fp32"]
+
+
 def test_export_cli_exit_code(tmp_path):
     import subprocess
     import sys

@@ -92,6 +92,25 @@ def data_inputs(data, n: int, p: int) -> dict[str, np.ndarray]:
     }
 
 
+#: ``direg3d-export --int8`` without ``--calibration`` renders this many frames of this seed
+#: (a seed no training set uses) with the synthetic generator and calibrates on them
+CALIBRATION_FRAMES = 300
+CALIBRATION_SEED = 9090
+
+
+def _render_calibration_set(out: Path) -> Path:
+    from direg3d.synth.cli import SynthCommand
+    from direg3d.synth.cli import run as synth
+
+    if not (out / "card.json").is_file():
+        tqdm.write(
+            f"direg3d-export: no --calibration given: rendering {CALIBRATION_FRAMES} synthetic "
+            f"frames (seed {CALIBRATION_SEED}) into {out} to calibrate on"
+        )
+        synth(SynthCommand(out, CALIBRATION_FRAMES, CALIBRATION_SEED, 2, 150))
+    return out
+
+
 def run(cfg: ExportConfig) -> dict:
     from direg3d.synth.dataset import SynthDataset
     from direg3d.train.checkpoint import load_checkpoint
@@ -131,10 +150,15 @@ def run(cfg: ExportConfig) -> dict:
     report["machine"] = cpu_description()  # latency and int8 accuracy depend on the CPU
     steps.update()
     if cfg.int8:
-        if cfg.calibration is None:
-            raise ValueError(
-                "calibration: --int8 needs --calibration DIR (a direg3d-synth data set)"
-            )
+        calibration = cfg.calibration
+        if calibration is None:
+            calibration = _render_calibration_set(cfg.out / "calibration_data")
+            report["calibration_rendered"] = {
+                "frames": CALIBRATION_FRAMES,
+                "seed": CALIBRATION_SEED,
+                "path": str(calibration),
+            }
+        report["calibration"] = str(calibration)
         settings = QuantizationSettings(
             method=cfg.method,
             reduce_range=cfg.reduce_range,
@@ -147,7 +171,7 @@ def run(cfg: ExportConfig) -> dict:
             + (() if cfg.quantize_stereo_fusion else STEREO_FUSION_PREFIXES),
         )
         reader = SynthCalibrationReader(
-            SynthDataset(cfg.calibration),
+            SynthDataset(calibration),
             cfg.calibration_count,
             stereo_only=cfg.method != CalibrationMethod.MINMAX,
         )
