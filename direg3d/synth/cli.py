@@ -34,11 +34,27 @@ class SynthCommand:
     store_frames: bool = False
     preview: bool = False
 
+    def __post_init__(self) -> None:
+        for name in ("frames", "workers", "frames_per_shard"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+                raise ValueError(f"{name}: expected a whole number >= 1, got {value!r}")
+        if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
+            raise ValueError(f"seed: expected a whole number >= 0, got {self.seed!r}")
+        if Path(self.out).exists() and not Path(self.out).is_dir():
+            raise ValueError(f"out: {self.out} is a file, expected a folder")
+        for rig in self.rigs:
+            if not Path(rig).is_file():
+                raise ValueError(f"rig: no such file {rig}")
+
 
 def _load_rig(path: Path) -> Rig:
-    if path.suffix in (".yaml", ".yml") and "cam0" in path.read_text():
-        return Rig.from_kalibr(path)
-    return Rig.load(path)
+    try:
+        if path.suffix in (".yaml", ".yml") and "cam0" in path.read_text():
+            return Rig.from_kalibr(path)
+        return Rig.load(path)
+    except (OSError, UnicodeDecodeError, KeyError, TypeError) as exc:
+        raise ValueError(f"rig {path}: cannot read it ({type(exc).__name__}: {exc})") from None
 
 
 def _work(args) -> dict:
@@ -179,19 +195,20 @@ def main(argv: list[str] | None = None) -> None:
             raise SystemExit(f"direg3d-synth: {exc}") from None
         print(json.dumps({k: card[k] for k in ("frames", "hands", "crops", "stereo_pairs")}))
         return
-    if a.frames <= 0:
-        parser.error(f"--frames: expected a positive number, got {a.frames}")
-    cmd = SynthCommand(
-        out=a.out,
-        frames=a.frames,
-        seed=a.seed,
-        workers=a.workers,
-        frames_per_shard=a.frames_per_shard,
-        rigs=tuple(a.rig),
-        store_frames=a.store_frames,
-        preview=a.preview,
-    )
-    card = run(cmd)
+    try:
+        cmd = SynthCommand(
+            out=a.out,
+            frames=a.frames,
+            seed=a.seed,
+            workers=a.workers,
+            frames_per_shard=a.frames_per_shard,
+            rigs=tuple(a.rig),
+            store_frames=a.store_frames,
+            preview=a.preview,
+        )
+        card = run(cmd)
+    except ValueError as exc:
+        raise SystemExit(f"direg3d-synth: {exc}") from None
     print(
         json.dumps(
             {

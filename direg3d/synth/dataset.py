@@ -383,7 +383,15 @@ class SynthDataset:
             for f in sorted(shard.glob("*.npy")):
                 files.setdefault(f.stem, []).append(f)
         # make per-shard indices global
-        self._shard_sizes = [json.loads((s / "shard.json").read_text()) for s in shards]
+        self._shard_sizes = []
+        for shard in shards:
+            try:
+                self._shard_sizes.append(json.loads((shard / "shard.json").read_text()))
+            except (OSError, ValueError) as exc:
+                raise ValueError(
+                    f"{shard}: no readable shard.json ({type(exc).__name__}): an incomplete or "
+                    "foreign data set"
+                ) from None
         offsets = {
             key: np.cumsum([0] + [s[key] for s in self._shard_sizes])[:-1]
             for key in ("frames", "hands", "crops")

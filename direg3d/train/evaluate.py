@@ -301,6 +301,12 @@ class EvalConfig:
     first_frames: int = 0  # > 0: only the crops of the data set's first frames
     ray_fusion: bool = True  # a network with the 2D head: fuse its rays (as the runtime does)
 
+    def __post_init__(self) -> None:
+        if self.batch < 1:
+            raise ValueError(f"batch: expected >= 1, got {self.batch}")
+        if self.first_frames < 0:
+            raise ValueError(f"first_frames: expected >= 0, got {self.first_frames}")
+
 
 def first_frames_crops(data: SynthDataset, frames: int) -> np.ndarray | None:
     """Crop indices of the first ``frames`` frames (``None``, all crops, for 0).
@@ -352,8 +358,10 @@ def main(argv: list[str] | None = None) -> None:
         help="with a 2D head: report the 3D keypoints fused with its rays (the runtime's output)",
     )
     a = p.parse_args(argv)
-    cfg = EvalConfig(a.model, a.data, a.out, a.batch, a.zero_metadata, a.first_frames, a.ray_fusion)
     try:
+        cfg = EvalConfig(
+            a.model, a.data, a.out, a.batch, a.zero_metadata, a.first_frames, a.ray_fusion
+        )
         data = SynthDataset(cfg.data)
         crops = first_frames_crops(data, cfg.first_frames)
         predict = load_predictor(cfg.model, cfg.zero_metadata)

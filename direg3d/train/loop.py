@@ -152,6 +152,15 @@ def _check_config(cfg: TrainConfig) -> None:
         raise ValueError(f"labels: expected '3d' or '2d', got {cfg.labels!r}")
     if cfg.schedule not in ("steps", "time"):
         raise ValueError(f"schedule: expected 'steps' or 'time', got {cfg.schedule!r}")
+    for name in ("steps", "batch", "val_every", "log_every"):
+        if getattr(cfg, name) < 1:
+            raise ValueError(f"{name}: expected >= 1, got {getattr(cfg, name)}")
+    if cfg.pairs < 0 or 2 * cfg.pairs > cfg.batch:
+        raise ValueError(f"pairs: expected 0 .. batch / 2 = {cfg.batch // 2}, got {cfg.pairs}")
+    if not cfg.lr > 0:
+        raise ValueError(f"lr: expected > 0, got {cfg.lr}")
+    if not 0 <= cfg.val_fraction < 1:
+        raise ValueError(f"val_fraction: expected in [0, 1), got {cfg.val_fraction}")
     if cfg.bf16 not in ("auto", "on", "off"):
         raise ValueError(f"bf16: expected 'auto', 'on' or 'off', got {cfg.bf16!r}")
     if cfg.schedule == "time" and cfg.max_minutes <= 0:
