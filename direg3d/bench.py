@@ -33,10 +33,22 @@ class BenchConfig:
     frames: int = 500
     warmup: int = 30
     json: Path | None = None
-    png: Path | None = Path("benchmarks/results/latency_hist.png")
+    png: Path | None = None  # the latency histogram, written only where asked
     budget_ms: float = 9.0
     soak: int = 0
     torch_eager: bool = True
+
+    def __post_init__(self) -> None:
+        if self.frames < 1:
+            raise ValueError(f"frames: expected >= 1, got {self.frames}")
+        if self.soak < 0:
+            raise ValueError(f"soak: expected >= 0 frames, got {self.soak}")
+        if self.warmup < 0:
+            raise ValueError(f"warmup: expected >= 0, got {self.warmup}")
+        if self.threads < 1:
+            raise ValueError(f"threads: expected >= 1, got {self.threads}")
+        if not self.budget_ms > 0:
+            raise ValueError(f"budget_ms: expected > 0, got {self.budget_ms}")
 
 
 def _resolve(model: str) -> Path:
@@ -276,18 +288,18 @@ def main(argv: list[str] | None = None) -> None:
     )
     p.add_argument("--no-torch", action="store_true")
     a = p.parse_args(argv)
-    cfg = BenchConfig(
-        crops=a.crops,
-        models=tuple(a.model or d.models),
-        threads=a.threads,
-        frames=a.frames,
-        json=a.json,
-        png=a.png,
-        budget_ms=a.budget_ms,
-        soak=a.soak,
-        torch_eager=not a.no_torch,
-    )
     try:
+        cfg = BenchConfig(
+            crops=a.crops,
+            models=tuple(a.model or d.models),
+            threads=a.threads,
+            frames=a.frames,
+            json=a.json,
+            png=a.png,
+            budget_ms=a.budget_ms,
+            soak=a.soak,
+            torch_eager=not a.no_torch,
+        )
         out = run(cfg)
     except ValueError as exc:
         raise SystemExit(f"direg3d-bench: {exc}") from None

@@ -280,7 +280,11 @@ def main(argv: list[str] | None = None) -> None:
     except ValueError as exc:  # the config names the option; the CLI adds the dashes
         name, _, why = str(exc).partition(":")
         p.error(f"--{name.replace('_', '-')}:{why}")
-    print(json.dumps(run(cfg), indent=1))
+    try:
+        summary = run(cfg)
+    except ValueError as exc:  # a missing or unreadable model names itself
+        raise SystemExit(f"direg3d-demo: {exc}") from None
+    print(json.dumps(summary, indent=1))
 
 
 if __name__ == "__main__":
