@@ -21,9 +21,9 @@ import numpy as np
 from tqdm import tqdm
 
 from direg3d.export.onnx_export import INPUTS, example_inputs
-from direg3d.export.predictor import make_session
 from direg3d.machine import cpu_description
 from direg3d.reports import report_or_exit
+from direg3d.runtime.predictor import make_session
 
 
 @dataclass(frozen=True)

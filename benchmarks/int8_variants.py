@@ -21,7 +21,6 @@ import numpy as np
 from direg3d.calibration import SynthCalibrationReader
 from direg3d.export.cli import latency_ms
 from direg3d.export.onnx_export import export_onnx
-from direg3d.export.predictor import OnnxPredictor
 from direg3d.export.quantize import (
     FIRST_STAGE_PREFIX,
     STEREO_FUSION_PREFIXES,
@@ -30,6 +29,7 @@ from direg3d.export.quantize import (
     quantize_int8,
 )
 from direg3d.machine import cpu_description
+from direg3d.runtime.predictor import OnnxPredictor
 from direg3d.synth.dataset import SynthDataset
 from direg3d.train.checkpoint import load_checkpoint
 from direg3d.train.evaluate import evaluate

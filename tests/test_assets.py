@@ -15,15 +15,15 @@ from direg3d.assets import (  # noqa: E402
     DEFAULT_INT8,
     DEFAULT_INT8_VNNI,
 )
+from direg3d.contract import OUTPUTS_2D  # noqa: E402
 from direg3d.export.cli import data_inputs  # noqa: E402
-from direg3d.export.graph import OUTPUTS_2D  # noqa: E402
 from direg3d.export.onnx_export import (  # noqa: E402
     INPUTS,
     export_onnx,
     read_metadata,
     torch_reference,
 )
-from direg3d.export.predictor import make_session  # noqa: E402
+from direg3d.runtime.predictor import make_session  # noqa: E402
 from direg3d.train.checkpoint import load_checkpoint  # noqa: E402
 
 

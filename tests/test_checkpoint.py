@@ -51,12 +51,16 @@ def test_retired_template_checkpoint_refused_but_usable_for_fine_tuning(tmp_path
 
 
 def test_retired_template_onnx_refused(tmp_path, small_export):
+    import json
+
     from direg3d.runtime.session import ModelSession
 
     model = onnx.load(small_export["fp32"])
     for prop in model.metadata_props:
-        if prop.key == "hand_template_id":
-            prop.value = "direg3d-builtin-hand-v1"
+        if prop.key == "contract":
+            prop.value = json.dumps(
+                {**json.loads(prop.value), "hand_template_id": "direg3d-builtin-hand-v1"}
+            )
     path = tmp_path / "v1.onnx"
     onnx.save(model, path)
     with pytest.raises(ValueError, match="retired"):

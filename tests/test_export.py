@@ -8,12 +8,12 @@ import pytest
 pytest.importorskip("torch")
 
 from direg3d.export.onnx_export import INPUTS, example_inputs, read_metadata, torch_reference  # noqa: E402
-from direg3d.export.predictor import make_session  # noqa: E402
 from direg3d.export.quantize import (  # noqa: E402
     FIRST_STAGE_PREFIX,
     QuantizationSettings,
     node_counts,
 )
+from direg3d.runtime.predictor import make_session  # noqa: E402
 
 
 @pytest.mark.parametrize("n, p", [(1, 0), (2, 1), (3, 1), (4, 0), (4, 2)])
@@ -56,7 +56,7 @@ def test_graph_decodes_crops_and_pairs_in_one_batch_as_the_network_does(small_ex
     must equal the network's own forward pass (mono and stereo heads decoded apart)."""
     import torch
 
-    from direg3d.export.graph import OUTPUTS
+    from direg3d.contract import OUTPUTS
 
     net, norm = small_export["net"], small_export["norm"]
     ex = example_inputs(n, p, seed=11)
@@ -92,19 +92,51 @@ def test_fixed_variant_masks(small_export):
 
 
 def test_metadata_round_trip(small_export):
+    from direg3d.contract import FORMAT_VERSION, ModelContract
+
     meta = read_metadata(small_export["int8"])
-    assert meta["format_version"] == "direg3d-onnx-1"
-    assert (
-        json.loads(meta["keypoint_order"])[0] == "wrist"
-        and len(json.loads(meta["keypoint_order"])) == 21
-    )
-    assert meta["hand_template_id"] == "direg3d-builtin-hand-v2"
+    assert meta["format_version"] == FORMAT_VERSION
+    contract = ModelContract.from_json(meta["contract"])
+    assert contract.keypoint_order[0] == "wrist" and len(contract.keypoint_order) == 21
+    assert contract.hand_template_id == "direg3d-builtin-hand-v2"
+    assert contract.mean_hand_size_m == pytest.approx(small_export["net"].mean_hand_size_m)
+    assert (contract.crop_size, contract.metadata_dim, contract.stereo_dim) == (128, 28, 12)
+    assert (contract.max_crops, contract.max_pairs) == (4, 2) and contract.keypoints_2d
     norm = json.loads(meta["normalization"])
     np.testing.assert_allclose(norm["meta"]["minimum"], small_export["norm"].meta.minimum)
     q = json.loads(meta["quantization"])
     assert q["format"] == "QDQ" and q["activations"] == "uint8" and q["reduce_range"] is True
-    assert json.loads(meta["input_spec"])["max_crops"] == 4
     assert json.loads(read_metadata(small_export["fp32"])["quantization"]) is None
+
+
+def test_session_checks_the_contract_and_names_what_differs(small_export, tmp_path):
+    import onnx
+
+    from direg3d.runtime.session import ModelSession
+
+    session = ModelSession(small_export["fp32"])
+    assert session.contract.max_crops == 4
+    model = onnx.load(small_export["fp32"])
+    cases = {
+        "crop_size": lambda c: {**c, "crop_size": 96},
+        "keypoints_2d": lambda c: {**c, "keypoints_2d": False},  # outputs then differ
+    }
+    for name, change in cases.items():
+        m = onnx.ModelProto()
+        m.CopyFrom(model)
+        for prop in m.metadata_props:
+            if prop.key == "contract":
+                prop.value = json.dumps(change(json.loads(prop.value)))
+        path = tmp_path / f"{name}.onnx"
+        onnx.save(m, path)
+        with pytest.raises(ValueError, match="crop_size|outputs"):
+            ModelSession(path)
+    m = onnx.ModelProto()
+    m.CopyFrom(model)
+    m.graph.output[0].name = "points"  # renamed outputs: refused at load, not in track()
+    onnx.save(m, tmp_path / "renamed.onnx")
+    with pytest.raises(ValueError):
+        ModelSession(tmp_path / "renamed.onnx")
 
 
 def test_int8_agrees_with_fp32(small_export):

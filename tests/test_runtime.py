@@ -54,7 +54,8 @@ def _torch_outputs(setup):
     """The tracker's crops of the setup frame (by score) through the torch graph, mono only."""
     import torch
 
-    from direg3d.export.graph import InferenceGraph, output_names
+    from direg3d.contract import output_names
+    from direg3d.export.graph import InferenceGraph
     from direg3d.geometry.views import prepare_views, warp_crops
 
     rig = setup["rig"]

@@ -20,9 +20,8 @@ from tqdm import tqdm
 
 from direg3d.assets import DEFAULT_CHECKPOINT
 from direg3d.calibration.readers import CalibrationMethod, SynthCalibrationReader
-from direg3d.export.graph import OUTPUTS, OUTPUTS_2D
+from direg3d.contract import OUTPUTS, OUTPUTS_2D
 from direg3d.export.onnx_export import INPUTS, example_inputs, export_onnx, torch_reference
-from direg3d.export.predictor import OnnxPredictor, make_session
 from direg3d.export.quantize import (
     FIRST_STAGE_PREFIX,
     KEYPOINTS_2D_PREFIXES,
@@ -33,6 +32,7 @@ from direg3d.export.quantize import (
     quantize_int8,
 )
 from direg3d.machine import cpu_description
+from direg3d.runtime.predictor import OnnxPredictor, make_session
 
 
 @dataclass(frozen=True)

@@ -20,11 +20,10 @@ from __future__ import annotations
 import torch
 from torch import nn
 
+from direg3d.contract import OUTPUTS
 from direg3d.model import Direg3dNet
 from direg3d.train.data import Normalizers
 
-OUTPUTS = ("keypoints", "logvar", "vertices", "rotation", "pose", "shape", "wrist")
-OUTPUTS_2D = ("keypoints_2d", "keypoints_2d_spread")
 # the graph's ``keypoints`` are the network's reported ones (the head / hand-layer blend)
 _SOURCE = {"keypoints": "keypoints_reported"}
 
@@ -77,9 +76,3 @@ class InferenceGraph(nn.Module):
                 for i, o in enumerate(outs)
             ]
         return tuple(outs)
-
-
-def output_names(with_decoder: bool = False, keypoints_2d: bool = False) -> list[str]:
-    names = list(OUTPUTS) + [f"pair_{k}" for k in OUTPUTS]
-    names += list(OUTPUTS_2D) if keypoints_2d else []
-    return names + ["vertices_decoder"] if with_decoder else names

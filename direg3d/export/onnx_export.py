@@ -10,24 +10,30 @@ import numpy as np
 import onnx
 import torch
 
-from direg3d.export.graph import InferenceGraph, output_names
-from direg3d.handmodel.skeleton import Keypoint
+from direg3d.contract import (
+    CROP_SIZE,
+    FORMAT_VERSION,
+    INPUTS,
+    METADATA_DIM,
+    STEREO_DIM,
+    ModelContract,
+    output_names,
+)
+from direg3d.export.graph import InferenceGraph
 from direg3d.model import Direg3dNet
 from direg3d.train.data import Normalizers
 
-FORMAT_VERSION = "direg3d-onnx-1"
 OPSET = 17
-INPUTS = ("crops", "meta", "pairs", "stereo")
 
 
 def example_inputs(n: int = 4, p: int = 2, seed: int = 0) -> dict[str, np.ndarray]:
     rng = np.random.default_rng(seed)
     pairs = np.array([[0, 1], [2, 3]], np.int64)[:p] % max(n, 1)
     return {
-        "crops": rng.integers(0, 255, (n, 1, 128, 128), dtype=np.uint8),
-        "meta": rng.normal(0, 1, (n, 28)).astype(np.float32),
+        "crops": rng.integers(0, 255, (n, 1, CROP_SIZE, CROP_SIZE), dtype=np.uint8),
+        "meta": rng.normal(0, 1, (n, METADATA_DIM)).astype(np.float32),
         "pairs": pairs,
-        "stereo": rng.normal(0, 0.1, (p, 12)).astype(np.float32),
+        "stereo": rng.normal(0, 0.1, (p, STEREO_DIM)).astype(np.float32),
     }
 
 
@@ -75,34 +81,26 @@ def export_onnx(
     return path
 
 
+def model_contract(net: Direg3dNet, fixed: bool = False, with_decoder: bool = False):
+    """The :class:`~direg3d.contract.ModelContract` of ``net`` exported this way."""
+    return ModelContract(
+        hand_template_id=net.layer.template_id,
+        mean_hand_size_m=net.mean_hand_size_m,
+        keypoints_2d=net.config.keypoints_2d,
+        fixed=fixed,
+        with_decoder=with_decoder and net.decoder is not None,
+    )
+
+
 def model_metadata(net: Direg3dNet, norm: Normalizers, fixed: bool, with_decoder: bool) -> dict:
+    contract = model_contract(net, fixed, with_decoder)
     return {
         "format_version": FORMAT_VERSION,
-        "keypoint_order": json.dumps([k.name.lower() for k in Keypoint]),
-        "hand_template_id": net.layer.template_id,
+        "contract": contract.to_json(),
+        "hand_template_id": contract.hand_template_id,
         "normalization": json.dumps(norm.to_dict()),
-        "input_spec": json.dumps(
-            {
-                "crops": ["uint8", [4 if fixed else "N", 1, 128, 128]],
-                "meta": [
-                    "float32",
-                    [4 if fixed else "N", 28],
-                    "raw 28-D metadata, DESIGN.md order",
-                ],
-                "pairs": ["int64", [2 if fixed else "P", 2], "crop indices, view a then b"],
-                "stereo": ["float32", [2 if fixed else "P", 12], "raw R_ab row-major, t_ab metres"],
-                **(
-                    {"crop_valid": ["float32", [4]], "pair_valid": ["float32", [2]]}
-                    if fixed
-                    else {}
-                ),
-                "max_crops": 4,
-                "max_pairs": 2,
-                "frame": "outputs in each crop's virtual camera frame (pairs: view a), metres",
-            }
-        ),
         "variant": "fixed" if fixed else "dynamic",
-        "with_decoder": json.dumps(with_decoder),
+        "with_decoder": json.dumps(contract.with_decoder),
         "network": json.dumps(net.config.__dict__),
         "quantization": json.dumps(None),
     }

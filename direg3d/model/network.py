@@ -131,6 +131,8 @@ class Direg3dNet(nn.Module):
             nn.ReLU(inplace=True),
         )
         self.layer = HandLayer(hand_model)
+        # the mean hand's size (sum of its 20 bone lengths, metres): what a mono crop assumes
+        self.mean_hand_size_m = float(hand_model.mean_hand_size())
         self.register_buffer(
             "pose_mean", torch.as_tensor(hand_model.hands_mean, dtype=torch.float32)
         )

@@ -1,7 +1,8 @@
 """A lean onnxruntime wrapper for the exported model: names, shapes and metadata cached at load.
 
 The session is injectable (tests pass their own); everything the runtime needs comes from the
-model's own metadata_props, never guessed from shapes or node names.
+model's own metadata_props, never guessed from shapes or node names: the model's contract
+(``direg3d.contract``), checked against the graph's inputs and outputs at load.
 """
 
 from __future__ import annotations
@@ -12,9 +13,8 @@ from pathlib import Path
 import numpy as np
 import onnxruntime as ort
 
+from direg3d.contract import FORMAT_VERSION, ModelContract
 from direg3d.handmodel.builtin import RETIRED_TEMPLATES
-
-FORMAT_VERSION = "direg3d-onnx-1"
 
 
 def session_options(threads: int) -> ort.SessionOptions:
@@ -31,7 +31,8 @@ def session_options(threads: int) -> ort.SessionOptions:
 
 
 class ModelSession:
-    """Runs batches of <= 4 crops and <= 2 stereo pairs in one ``session.run``."""
+    """Runs batches of up to ``contract.max_crops`` crops and ``contract.max_pairs`` stereo
+    pairs in one ``session.run``; the evaluation runs through it too, with the same settings."""
 
     def __init__(
         self, path: str | Path, threads: int = 2, session: ort.InferenceSession | None = None
@@ -50,35 +51,51 @@ class ModelSession:
                 ) from None
         self.session = session
         meta = session.get_modelmeta().custom_metadata_map
+        source = f"model_path {self.path}"
         if meta.get("format_version") != FORMAT_VERSION:
             raise ValueError(
-                f"model_path {self.path}: not a direg3d model (format_version "
-                f"{meta.get('format_version')!r}, expected {FORMAT_VERSION!r})"
+                f"{source}: not a direg3d model of this version (format_version "
+                f"{meta.get('format_version')!r}, expected {FORMAT_VERSION!r}): re-export it"
             )
         self.metadata = meta
-        self.fixed = meta.get("variant") == "fixed"
-        self.template_id = meta.get("hand_template_id", "")
+        self.contract = ModelContract.from_json(meta.get("contract", ""), source)
+        self.template_id = self.contract.hand_template_id
         if self.template_id in RETIRED_TEMPLATES:
             raise ValueError(
-                f"model_path {self.path}: made on hand template {self.template_id!r}, which is "
-                f"retired: {RETIRED_TEMPLATES[self.template_id]}; export a model trained on "
-                "the current hand"
+                f"{source}: made on hand template {self.template_id!r}, which is retired: "
+                f"{RETIRED_TEMPLATES[self.template_id]}; export a model trained on the current hand"
             )
+        self.contract.check(source)
+        self.contract.check_session(session, source)
+        self.fixed = self.contract.fixed
         self.quantization = json.loads(meta.get("quantization", "null"))
         self.input_names = [i.name for i in session.get_inputs()]
         self.output_names = [o.name for o in session.get_outputs()]
-        self._crop_valid = np.zeros(4, np.float32)
-        self._pair_valid = np.zeros(2, np.float32)
-        self._pairs_fixed = np.array([[0, 1], [2, 3]], np.int64)
-        self._stereo_fixed = np.zeros((2, 12), np.float32)
+        c = self.contract
+        self._crop_valid = np.zeros(c.max_crops, np.float32)
+        self._pair_valid = np.zeros(c.max_pairs, np.float32)
+        self._pairs_fixed = (
+            np.stack([np.arange(0, 2 * c.max_pairs, 2), np.arange(1, 2 * c.max_pairs, 2)], 1)
+            % c.max_crops
+        )
+        self._stereo_fixed = np.zeros((c.max_pairs, c.stereo_dim), np.float32)
+        self._pad = np.zeros((c.max_crops, 1, c.crop_size, c.crop_size), np.uint8)
 
     def run(
         self, crops: np.ndarray, meta: np.ndarray, pairs: np.ndarray, stereo: np.ndarray
     ) -> dict[str, np.ndarray]:
-        """crops (N, 1, 128, 128) uint8, meta (N, 28) float32 raw, pairs (P, 2) int64, stereo
-        (P, 12) float32 raw -> outputs by name (pair outputs have P rows)."""
+        """crops (N, 1, S, S) uint8, meta (N, 28) float32 raw, pairs (P, 2) int64, stereo
+        (P, 12) float32 raw -> outputs by name (pair outputs have P rows); S, N <= max_crops and
+        P <= max_pairs as the contract says."""
         n, p = crops.shape[0], pairs.shape[0]
+        c = self.contract
+        if not 1 <= n <= c.max_crops or p > c.max_pairs:
+            raise ValueError(
+                f"crops, pairs: expected 1..{c.max_crops} crops and 0..{c.max_pairs} pairs, got "
+                f"{n} and {p}"
+            )
         if self.fixed:
+            m = c.max_crops
             self._crop_valid[:] = 0
             self._crop_valid[:n] = 1
             self._pair_valid[:] = 0
@@ -86,10 +103,8 @@ class ModelSession:
             self._pairs_fixed[:p] = pairs
             self._stereo_fixed[:p] = stereo
             feed = {
-                "crops": crops
-                if n == 4
-                else np.concatenate([crops, np.zeros((4 - n, 1, 128, 128), np.uint8)]),
-                "meta": meta if n == 4 else np.concatenate([meta, np.repeat(meta[:1], 4 - n, 0)]),
+                "crops": crops if n == m else np.concatenate([crops, self._pad[: m - n]]),
+                "meta": meta if n == m else np.concatenate([meta, np.repeat(meta[:1], m - n, 0)]),
                 "pairs": self._pairs_fixed,
                 "stereo": self._stereo_fixed,
                 "crop_valid": self._crop_valid,
@@ -101,9 +116,10 @@ class ModelSession:
         return dict(zip(self.output_names, self.session.run(None, feed), strict=True))
 
     def warm_up(self, runs: int = 10) -> None:
-        crops = np.zeros((4, 1, 128, 128), np.uint8)
-        meta = np.zeros((4, 28), np.float32)
-        pairs = np.array([[0, 1], [2, 3]], np.int64)
-        stereo = np.zeros((2, 12), np.float32)
+        c = self.contract
+        crops = self._pad
+        meta = np.zeros((c.max_crops, c.metadata_dim), np.float32)
+        pairs = self._pairs_fixed.copy()
+        stereo = np.zeros((c.max_pairs, c.stereo_dim), np.float32)
         for _ in range(runs):
             self.run(crops, meta, pairs, stereo)

@@ -153,8 +153,9 @@ class HandTracker:
             ):
                 c_rot, c_t = stereo_extrinsics(eye, ts[0], eye, ts[1])
                 self._cam_ab[side] = (c_rot[0], c_t[0])
-        self._crops = np.zeros((4, 1, 128, 128), np.uint8)
-        self._meta = np.zeros((4, 28), np.float32)
+        c = self.model.contract  # sizes and limits come from the model, not constants
+        self._crops = np.zeros((c.max_crops, 1, c.crop_size, c.crop_size), np.uint8)
+        self._meta = np.zeros((c.max_crops, c.metadata_dim), np.float32)
         self.budget = LatencyBudget(o.budget)
         self._filters = {s: OneEuroFilter(o.filter) for s in SIDES}
         self._timestamp: float | None = None  # the last tracked frame's, seconds
@@ -163,9 +164,7 @@ class HandTracker:
         self._mono_scale = None  # hand_size_m's fixed factor; None: the online estimate
         self.scale_calibration = MonoScaleCalibration(o.mono_scale)
         if o.hand_size_m is not None:
-            from direg3d.handmodel import HandModel
-
-            self._mono_scale = o.hand_size_m / HandModel.default().mean_hand_size()
+            self._mono_scale = o.hand_size_m / c.mean_hand_size_m
         if o.warmup_runs:
             self.model.warm_up(o.warmup_runs)
 
@@ -367,6 +366,7 @@ class HandTracker:
                 boxes,
                 mirror,
                 self.options.box_scale,
+                size=self.model.contract.crop_size,
                 params=self._params,
                 rig_rotations=self._rig_rotations,
             )
@@ -376,7 +376,7 @@ class HandTracker:
             return HandTrackerResult(
                 timestamp, (), self._timings(total, 0, 0, total), tuple(skipped)
             )
-        warp_crops(images, idx, views.affines, self._crops[:n, 0])
+        warp_crops(images, idx, views.affines, self._crops[:n, 0], self.model.contract.crop_size)
         self._meta[:n] = views.metadata
         pairs, stereo, pair_sides = self._pairs(crops, views.rotations, level)
         t1 = time.perf_counter()
@@ -404,7 +404,7 @@ class HandTracker:
             out[pre + "keypoints"] = new
 
     def _shed(self, crops: list[_Crop], level: int) -> list[_Crop]:
-        crops = sorted(crops, key=lambda c: -c.score)[:4]
+        crops = sorted(crops, key=lambda c: -c.score)[: self.model.contract.max_crops]
         if level >= 1:  # one view per hand
             seen, keep = set(), []
             for c in crops:
@@ -430,7 +430,7 @@ class HandTracker:
                     stereo.append(np.concatenate([r_ab.reshape(9), rb @ c_t]))
                     sides.append(side)
         p = np.array(pairs, np.int64).reshape(-1, 2)
-        s = np.array(stereo, np.float32).reshape(-1, 12)
+        s = np.array(stereo, np.float32).reshape(-1, self.model.contract.stereo_dim)
         return p, s, sides
 
     def _postprocess(

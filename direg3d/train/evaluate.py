@@ -330,7 +330,7 @@ def load_predictor(path: Path, zero_metadata: bool = False) -> Predictor:
     if not path.is_file():
         raise ValueError(f"model: no such file {path}")
     if path.suffix == ".onnx":
-        from direg3d.export.predictor import OnnxPredictor
+        from direg3d.runtime.predictor import OnnxPredictor
 
         return OnnxPredictor(path)
     from direg3d.train.checkpoint import TorchPredictor

@@ -1,0 +1,136 @@
+"""The exported model's contract: what the exporter writes and the runtime checks (torch-free).
+
+One place for the format version, the input and output names, their dtypes and shapes, the
+crop size, the metadata and stereo layouts, the batch limits, the keypoint order, the hand
+template and its mean size. ``direg3d-export`` stores a :class:`ModelContract` as JSON in the
+ONNX file's metadata (key ``contract``); ``runtime.ModelSession`` reads it back, checks it
+against the graph's own inputs and outputs, and the runtime sizes its buffers from it.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass, field
+
+from direg3d.handmodel.skeleton import Keypoint
+
+FORMAT_VERSION = "direg3d-onnx-2"
+CROP_SIZE = 128  # crops are CROP_SIZE x CROP_SIZE, one channel, uint8
+METADATA_DIM = 28  # DESIGN.md's metadata vector, raw (the graph normalises it)
+STEREO_DIM = 12  # R_ab row-major, t_ab metres, raw
+MAX_CROPS = 4  # two hands x two cameras
+MAX_PAIRS = 2
+NUM_KEYPOINTS = 21
+INPUTS = ("crops", "meta", "pairs", "stereo")
+FIXED_INPUTS = ("crop_valid", "pair_valid")  # the static 4 / 2 variant's validity masks
+#: per crop; the pair outputs are the same with a ``pair_`` prefix, then the 2D head's
+OUTPUTS = ("keypoints", "logvar", "vertices", "rotation", "pose", "shape", "wrist")
+OUTPUTS_2D = ("keypoints_2d", "keypoints_2d_spread")
+_ORT_TYPES = {"uint8": "tensor(uint8)", "float32": "tensor(float)", "int64": "tensor(int64)"}
+
+
+def output_names(with_decoder: bool = False, keypoints_2d: bool = False) -> list[str]:
+    """The graph's outputs in order: crop outputs, pair outputs, the 2D head's, the decoder's."""
+    names = list(OUTPUTS) + [f"pair_{k}" for k in OUTPUTS]
+    names += list(OUTPUTS_2D) if keypoints_2d else []
+    return names + ["vertices_decoder"] if with_decoder else names
+
+
+@dataclass(frozen=True)
+class ModelContract:
+    """What an exported direg3d model takes and gives.
+
+    Outputs are in each crop's virtual camera frame (a pair's: its first view's), metres; the
+    keypoints in ``keypoint_order``; ``mean_hand_size_m`` is the sum of the 20 bone lengths of
+    the mean hand the network assumes for a hand seen by one camera.
+    """
+
+    hand_template_id: str
+    mean_hand_size_m: float
+    keypoints_2d: bool = False
+    fixed: bool = False
+    with_decoder: bool = False
+    format_version: str = FORMAT_VERSION
+    crop_size: int = CROP_SIZE
+    metadata_dim: int = METADATA_DIM
+    stereo_dim: int = STEREO_DIM
+    max_crops: int = MAX_CROPS
+    max_pairs: int = MAX_PAIRS
+    keypoint_order: tuple[str, ...] = field(
+        default_factory=lambda: tuple(k.name.lower() for k in Keypoint)
+    )
+
+    def inputs(self) -> dict[str, tuple[str, tuple]]:
+        """Input name -> (dtype, shape); "N" and "P" are the dynamic crop and pair counts."""
+        n, p = (self.max_crops, self.max_pairs) if self.fixed else ("N", "P")
+        spec = {
+            "crops": ("uint8", (n, 1, self.crop_size, self.crop_size)),
+            "meta": ("float32", (n, self.metadata_dim)),
+            "pairs": ("int64", (p, 2)),
+            "stereo": ("float32", (p, self.stereo_dim)),
+        }
+        if self.fixed:
+            spec["crop_valid"] = ("float32", (self.max_crops,))
+            spec["pair_valid"] = ("float32", (self.max_pairs,))
+        return spec
+
+    def outputs(self) -> list[str]:
+        return output_names(self.with_decoder, self.keypoints_2d)
+
+    def to_json(self) -> str:
+        return json.dumps(asdict(self))
+
+    @classmethod
+    def from_json(cls, text: str, source: str = "model") -> ModelContract:
+        try:
+            data = json.loads(text)
+            data["keypoint_order"] = tuple(data["keypoint_order"])
+            return cls(**data)
+        except (TypeError, ValueError, KeyError) as exc:
+            raise ValueError(f"{source}: its contract is unreadable ({exc})") from None
+
+    def check(self, source: str) -> None:
+        """Refuse a contract this build cannot run (another format, layout or keypoint order)."""
+        ours = ModelContract(self.hand_template_id, self.mean_hand_size_m)
+        for name in (
+            "format_version",
+            "crop_size",
+            "metadata_dim",
+            "stereo_dim",
+            "max_crops",
+            "max_pairs",
+            "keypoint_order",
+        ):
+            if getattr(self, name) != getattr(ours, name):
+                raise ValueError(
+                    f"{source}: contract {name} is {getattr(self, name)!r}, this direg3d expects "
+                    f"{getattr(ours, name)!r}"
+                )
+        if not 0.3 < self.mean_hand_size_m < 2.0:
+            raise ValueError(
+                f"{source}: contract mean_hand_size_m {self.mean_hand_size_m!r} is not a hand's"
+            )
+
+    def check_session(self, session, source: str) -> None:
+        """The ONNX graph's own inputs and outputs are the contract's, by name, dtype and
+        static dimension; what differs is named."""
+        got_in = {i.name: i for i in session.get_inputs()}
+        want_in = self.inputs()
+        if list(got_in) != list(want_in):
+            raise ValueError(
+                f"{source}: inputs {list(got_in)} differ from the contract's {list(want_in)}"
+            )
+        for name, (dtype, shape) in want_in.items():
+            i = got_in[name]
+            if i.type != _ORT_TYPES[dtype]:
+                raise ValueError(f"{source}: input {name!r} is {i.type}, the contract says {dtype}")
+            fixed = [(a, b) for a, b in zip(i.shape, shape, strict=False) if isinstance(b, int)]
+            if len(i.shape) != len(shape) or any(a != b for a, b in fixed):
+                raise ValueError(
+                    f"{source}: input {name!r} has shape {i.shape}, the contract says {list(shape)}"
+                )
+        got_out = [o.name for o in session.get_outputs()]
+        if got_out != self.outputs():
+            raise ValueError(
+                f"{source}: outputs {got_out} differ from the contract's {self.outputs()}"
+            )
