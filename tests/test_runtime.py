@@ -468,3 +468,29 @@ def test_bad_settings_and_detections_name_the_argument():
         args = {"camera": "left", "side": "right", "box": (0, 0, 10, 10), "score": 0.5} | kwargs
         with pytest.raises(ValueError, match=name):
             Detection(**args)
+
+
+def test_skips_are_typed_and_a_refused_box_skips_alone(setup, monkeypatch):
+    from direg3d.runtime import tracker as tracker_module
+    from direg3d.runtime.results import Handedness, Skip, SkipReason
+
+    assert Handedness.LEFT == "left" and Handedness("right") is Handedness.RIGHT
+    bad = [Detection("left", "right", (50, 50, 40, 80), 0.9)]
+    with make(setup, detection_free=False) as tracker:
+        res = tracker.track(setup["frames"], bad + list(setup["dets"]), 0.0)
+        skip = res.skipped[0]
+        assert isinstance(skip, Skip) and skip.reason is SkipReason.DEGENERATE_BOX
+        assert (skip.detection, skip.camera, skip.side) == (0, "left", "right")
+        # a box prepare_views refuses (here: every left-hand box) is skipped alone
+        real = tracker_module.prepare_views
+
+        def refuse_left(cameras, idx, boxes, mirror, *a, **k):
+            if np.asarray(mirror).any():
+                raise ValueError("boxes[0]: centre lies outside the lens' valid angle")
+            return real(cameras, idx, boxes, mirror, *a, **k)
+
+        monkeypatch.setattr(tracker_module, "prepare_views", refuse_left)
+        res = tracker.track(setup["frames"], setup["dets"], 0.1)
+        assert [h.side for h in res.hands] == ["right"]
+        assert {s.reason for s in res.skipped} == {SkipReason.OUTSIDE_LENS}
+        assert all(s.side == "left" for s in res.skipped)

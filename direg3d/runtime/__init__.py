@@ -3,7 +3,15 @@
 from direg3d.geometry.ray_fusion import RayFusionSettings
 from direg3d.runtime.budget import BudgetSettings, LatencyBudget
 from direg3d.runtime.filters import OneEuroFilter, OneEuroSettings
-from direg3d.runtime.results import Detection, FrameTimings, HandResult, HandTrackerResult
+from direg3d.runtime.results import (
+    Detection,
+    FrameTimings,
+    Handedness,
+    HandResult,
+    HandTrackerResult,
+    Skip,
+    SkipReason,
+)
 from direg3d.runtime.scale import MonoScaleCalibration, MonoScaleSettings
 from direg3d.runtime.session import ModelSession
 from direg3d.runtime.tracker import HandTracker, HandTrackerOptions
@@ -13,6 +21,7 @@ __all__ = [
     "Detection",
     "FrameTimings",
     "HandResult",
+    "Handedness",
     "HandTracker",
     "HandTrackerOptions",
     "HandTrackerResult",
@@ -23,4 +32,6 @@ __all__ = [
     "OneEuroFilter",
     "OneEuroSettings",
     "RayFusionSettings",
+    "Skip",
+    "SkipReason",
 ]

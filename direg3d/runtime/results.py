@@ -3,11 +3,49 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from enum import Enum
 
 import numpy as np
 
 #: the hand sides, as ``Detection.side`` and ``HandResult.side`` name them
 SIDES = ("right", "left")
+
+
+class Handedness(str, Enum):
+    """A hand's side; its values are the strings ``Detection.side`` and ``HandResult.side``
+    take (``Handedness.LEFT == "left"``)."""
+
+    RIGHT = "right"
+    LEFT = "left"
+
+
+class SkipReason(str, Enum):
+    """Why a box was not tracked, for an app to branch on."""
+
+    BAD_BOX = "bad_box"  # not 4 finite numbers
+    DEGENERATE_BOX = "degenerate_box"  # x1 <= x0 or y1 <= y0
+    OFF_IMAGE = "off_image"  # entirely outside the image
+    OUTSIDE_LENS = "outside_lens"  # centred past the lens' valid angle: no virtual camera
+    NO_FRAME = "no_frame"  # its camera's frame was not given
+    DUPLICATE = "duplicate"  # another box of the same hand in the same camera scored higher
+
+
+class Skip(str):
+    """One skipped box: reads as its message (a ``str``) and carries a typed ``reason``, the
+    ``detection`` index (None for a box predicted from the last frame), ``camera`` and
+    ``side``."""
+
+    reason: SkipReason
+    detection: int | None
+    camera: str
+    side: str
+
+    def __new__(
+        cls, message: str, reason: SkipReason, detection: int | None, camera: str, side: str
+    ) -> Skip:
+        obj = super().__new__(cls, message)
+        obj.reason, obj.detection, obj.camera, obj.side = reason, detection, camera, side
+        return obj
 
 
 @dataclass(frozen=True)
@@ -93,7 +131,8 @@ class HandResult:
 
 @dataclass(frozen=True, eq=False)
 class HandTrackerResult:
-    """All hands of one frame, the frame's timings, and what was skipped and why."""
+    """All hands of one frame, the frame's timings, and what was skipped and why
+    (:class:`Skip`: a message with a typed reason)."""
 
     timestamp: float
     hands: tuple[HandResult, ...]

@@ -39,6 +39,8 @@ from direg3d.runtime.results import (
     FrameTimings,
     HandResult,
     HandTrackerResult,
+    Skip,
+    SkipReason,
 )
 from direg3d.runtime.scale import MonoScaleCalibration, MonoScaleSettings
 from direg3d.runtime.session import ModelSession
@@ -127,6 +129,7 @@ class _Crop:
     box: np.ndarray
     score: float
     from_detection: bool
+    detection: int | None = None  # index in the frame's detections (None: predicted)
 
 
 class HandTracker:
@@ -251,28 +254,43 @@ class HandTracker:
             cam = self.cameras[k]
             why = None
             if box.shape != (4,) or not np.isfinite(box).all():
-                why = "box is not 4 finite numbers"
+                why = (SkipReason.BAD_BOX, "box is not 4 finite numbers")
             elif box[2] <= box[0] or box[3] <= box[1]:
-                why = "box is degenerate (x1 <= x0 or y1 <= y0)"
+                why = (SkipReason.DEGENERATE_BOX, "box is degenerate (x1 <= x0 or y1 <= y0)")
             elif box[2] < 0 or box[3] < 0 or box[0] >= cam.width or box[1] >= cam.height:
-                why = "box is entirely off the image"
+                why = (SkipReason.OFF_IMAGE, "box is entirely off the image")
             elif not cam.in_lens(0.5 * (box[:2] + box[2:])):
-                why = "box centre lies outside the lens' valid angle (no virtual camera there)"
+                why = (
+                    SkipReason.OUTSIDE_LENS,
+                    "box centre lies outside the lens' valid angle (no virtual camera there)",
+                )
             elif images[k] is None:
-                why = f"no frame for camera {d.camera!r}"
-            elif not math.isfinite(d.score):
-                why = "score is not finite"
+                why = (SkipReason.NO_FRAME, f"no frame for camera {d.camera!r}")
             if why:
-                skipped.append(f"detections[{i}] ({d.camera}, {d.side}): {why}")
+                skipped.append(
+                    Skip(
+                        f"detections[{i}] ({d.camera}, {d.side}): {why[1]}",
+                        why[0],
+                        i,
+                        d.camera,
+                        d.side,
+                    )
+                )
                 continue
             key = (k, d.side)
             if key in best:
                 skipped.append(
-                    f"detections[{i}] ({d.camera}, {d.side}): duplicate hand, kept the higher score"
+                    Skip(
+                        f"detections[{i}] ({d.camera}, {d.side}): duplicate hand, kept the higher score",
+                        SkipReason.DUPLICATE,
+                        i,
+                        d.camera,
+                        d.side,
+                    )
                 )
                 if best[key].score >= d.score:
                     continue
-            best[key] = _Crop(k, d.side, box, float(d.score), True)
+            best[key] = _Crop(k, d.side, box, float(d.score), True, i)
         if self.options.detection_free:
             for side, hand in self._last.items():
                 for k in range(len(self.cameras)):
@@ -355,27 +373,14 @@ class HandTracker:
             return HandTrackerResult(
                 timestamp, (), self._timings(total, 0, 0, total), tuple(skipped)
             )
-        n = len(crops)
-        idx = np.array([c.camera for c in crops])
-        boxes = np.stack([c.box for c in crops])
-        mirror = np.array([c.side == "left" for c in crops])
-        try:
-            views = prepare_views(
-                self.cameras,
-                idx,
-                boxes,
-                mirror,
-                self.options.box_scale,
-                size=self.model.contract.crop_size,
-                params=self._params,
-                rig_rotations=self._rig_rotations,
-            )
-        except ValueError as exc:  # _collect skips such boxes; this guards rounding at the edge
-            skipped.append(f"frame: {exc}")
+        crops, views = self._views(crops, skipped)
+        if views is None:
             total = (time.perf_counter() - t0) * 1e3
             return HandTrackerResult(
                 timestamp, (), self._timings(total, 0, 0, total), tuple(skipped)
             )
+        n = len(crops)
+        idx = np.array([c.camera for c in crops])
         warp_crops(images, idx, views.affines, self._crops[:n, 0], self.model.contract.crop_size)
         self._meta[:n] = views.metadata
         pairs, stereo, pair_sides = self._pairs(crops, views.rotations, level)
@@ -402,6 +407,46 @@ class HandTracker:
             shift = (new - out[pre + "keypoints"]).mean(axis=1, keepdims=True)
             out[pre + "vertices"] = out[pre + "vertices"] + shift
             out[pre + "keypoints"] = new
+
+    def _views(self, crops: list[_Crop], skipped: list[str]):
+        """``prepare_views`` of the crops; a box it refuses (a centre a rounding past the lens'
+        valid angle: _collect and _predict_box test the centre, not the mirrored one) is
+        skipped alone, and the frame's other hands go on. Returns (crops, views or None)."""
+
+        def views_of(cs: list[_Crop]):
+            return prepare_views(
+                self.cameras,
+                np.array([c.camera for c in cs]),
+                np.stack([c.box for c in cs]),
+                np.array([c.side == "left" for c in cs]),
+                self.options.box_scale,
+                size=self.model.contract.crop_size,
+                params=self._params,
+                rig_rotations=self._rig_rotations,
+            )
+
+        try:
+            return crops, views_of(crops)
+        except ValueError:
+            pass
+        kept = []
+        for c in crops:
+            try:
+                views_of([c])
+                kept.append(c)
+            except ValueError as exc:
+                name = self.rig.names[c.camera]
+                what = f"detections[{c.detection}]" if c.from_detection else "predicted box"
+                skipped.append(
+                    Skip(
+                        f"{what} ({name}, {c.side}): {exc}",
+                        SkipReason.OUTSIDE_LENS,
+                        c.detection,
+                        name,
+                        c.side,
+                    )
+                )
+        return (kept, views_of(kept)) if kept else (kept, None)
 
     def _shed(self, crops: list[_Crop], level: int) -> list[_Crop]:
         crops = sorted(crops, key=lambda c: -c.score)[: self.model.contract.max_crops]
