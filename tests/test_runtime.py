@@ -494,3 +494,28 @@ def test_skips_are_typed_and_a_refused_box_skips_alone(setup, monkeypatch):
         assert [h.side for h in res.hands] == ["right"]
         assert {s.reason for s in res.skipped} == {SkipReason.OUTSIDE_LENS}
         assert all(s.side == "left" for s in res.skipped)
+
+
+def test_filtered_mesh_and_rotation_follow_the_filtered_skeleton(setup):
+    """With the One Euro filter on, the mesh and the hand rotation move with the filtered
+    keypoints (one rigid motion), so mesh and skeleton agree as they do unfiltered."""
+    moved = {k: np.roll(v, 24, axis=1) for k, v in setup["frames"].items()}
+    dets2 = [
+        Detection(d.camera, d.side, (d.box[0] + 24, d.box[1], d.box[2] + 24, d.box[3]), d.score)
+        for d in setup["dets"]
+    ]
+    with make(setup, filter=OneEuroSettings()) as on, make(setup) as off:
+        for t, frames, dets in ((0.0, setup["frames"], setup["dets"]), (1 / 30, moved, dets2)):
+            a = on.track(frames, dets, t)
+            b = off.track(frames, dets, t)
+        for ha, hb in zip(a.hands, b.hands, strict=True):
+            assert np.abs(ha.keypoints - hb.keypoints).max() > 1e-4  # the filter acted
+            off_a = ha.vertices.mean(0) - ha.keypoints.mean(0)
+            off_b = hb.vertices.mean(0) - hb.keypoints.mean(0)
+            np.testing.assert_allclose(np.linalg.norm(off_a), np.linalg.norm(off_b), atol=1e-9)
+            # the mesh's shape is the unfiltered one's, moved rigidly
+            da = np.linalg.norm(ha.vertices[:, None] - ha.vertices[None, :50], axis=-1)
+            db = np.linalg.norm(hb.vertices[:, None] - hb.vertices[None, :50], axis=-1)
+            np.testing.assert_allclose(da, db, atol=1e-9)
+            r = ha.global_rotation
+            np.testing.assert_allclose(abs(np.linalg.det(r)), 1.0, atol=1e-5)  # float32 output

@@ -63,3 +63,16 @@ def transform_points(transform: np.ndarray, points: np.ndarray) -> np.ndarray:
     transform = check_shape(transform, (4, 4), "transform")
     points = check_last_dim(points, 3, "points")
     return points @ transform[:3, :3].T + transform[:3, 3]
+
+
+def kabsch_rotations(p: np.ndarray, g: np.ndarray) -> np.ndarray:
+    """Rotations r (N, 3, 3) with r @ p_k ~ g_k in least squares, for centred point sets
+    (N, K, 3) (Kabsch; a reflection is never returned)."""
+    h = np.einsum("nki,nkj->nij", p, g)
+    u, s, vt = np.linalg.svd(h)
+    d = np.sign(
+        np.linalg.det(np.einsum("nij,njk->nik", vt.transpose(0, 2, 1), u.transpose(0, 2, 1)))
+    )
+    corr = np.ones_like(s)
+    corr[:, -1] = d
+    return np.einsum("nji,nj,nkj->nik", vt, corr, u)  # V diag U^T

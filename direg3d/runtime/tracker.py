@@ -30,6 +30,7 @@ from direg3d.geometry import Rig, default_rig
 from direg3d.geometry.mirror import MIRROR_CAMERA, mirror_transform
 from direg3d.geometry.ray_fusion import RayFusionSettings, fuse_frame
 from direg3d.geometry.stereo import stereo_extrinsics
+from direg3d.geometry.transforms import kabsch_rotations
 from direg3d.geometry.views import camera_params, prepare_views, warp_crops
 from direg3d.runtime.budget import BudgetSettings, LatencyBudget
 from direg3d.runtime.filters import OneEuroFilter, OneEuroSettings
@@ -522,7 +523,13 @@ class HandTracker:
                 continue
             if pre:  # both views' mono predictions against the metric stereo result
                 self._learn_scale(side, out, pairs[p], p, stereo[p])
+            raw = kps
             kps = self._filters[side](kps, timestamp)
+            # the mesh and the hand's rotation follow the filtered skeleton: the rigid motion
+            # that takes the raw keypoints onto the filtered ones (identity when unfiltered)
+            mr, mk = raw.mean(0), kps.mean(0)
+            turn = kabsch_rotations((raw - mr)[None], (kps - mk)[None])[0]
+            verts = (verts - mr) @ turn.T + mk
             hand = HandResult(
                 side=side,
                 keypoints=kps,
@@ -530,7 +537,7 @@ class HandTracker:
                 confidence=conf,
                 pose=out[pre + "pose"][row].copy(),
                 shape=out[pre + "shape"][row].copy(),
-                global_rotation=r @ out[pre + "rotation"][row],
+                global_rotation=turn @ r @ out[pre + "rotation"][row],
                 views=views,
                 stereo=pre == "pair_",
                 from_detection=any(crops[j].from_detection for j in mine),

@@ -6,6 +6,7 @@ from __future__ import annotations
 import numpy as np
 
 from direg3d.geometry.mirror import MIRROR_CAMERA
+from direg3d.geometry.transforms import kabsch_rotations
 from direg3d.handmodel.skeleton import hand_size
 
 PCK_THRESHOLDS_MM = np.linspace(0.0, 50.0, 101)
@@ -33,18 +34,6 @@ def pck_curve(err_mm: np.ndarray) -> np.ndarray:
     return np.array([(err_mm <= t).mean() for t in PCK_THRESHOLDS_MM])
 
 
-def _kabsch(p: np.ndarray, g: np.ndarray) -> np.ndarray:
-    """Rotation r (N, 3, 3) with r @ p_k ~ g_k for centred point sets (N, K, 3)."""
-    h = np.einsum("nki,nkj->nij", p, g)
-    u, s, vt = np.linalg.svd(h)
-    d = np.sign(
-        np.linalg.det(np.einsum("nij,njk->nik", vt.transpose(0, 2, 1), u.transpose(0, 2, 1)))
-    )
-    corr = np.ones_like(s)
-    corr[:, -1] = d
-    return np.einsum("nji,nj,nkj->nik", vt, corr, u)  # V diag U^T
-
-
 def procrustes_align(
     pred: np.ndarray, gt: np.ndarray, scale: bool = True, rotation: bool = True
 ) -> np.ndarray:
@@ -53,7 +42,7 @@ def procrustes_align(
     mp, mg = pred.mean(1, keepdims=True), gt.mean(1, keepdims=True)
     p, g = pred - mp, gt - mg
     if rotation:
-        p = np.einsum("nij,nkj->nki", _kabsch(p, g), p)
+        p = np.einsum("nij,nkj->nki", kabsch_rotations(p, g), p)
     if scale:
         k = (p * g).sum((1, 2)) / (p**2).sum((1, 2))
         p = k[:, None, None] * p
@@ -62,7 +51,7 @@ def procrustes_align(
 
 def rotation_error_deg(pred: np.ndarray, gt: np.ndarray) -> np.ndarray:
     """Angle (N,) of the rotation that best aligns each centred pred (N, K, 3) to gt, degrees."""
-    r = _kabsch(pred - pred.mean(1, keepdims=True), gt - gt.mean(1, keepdims=True))
+    r = kabsch_rotations(pred - pred.mean(1, keepdims=True), gt - gt.mean(1, keepdims=True))
     cos = (np.trace(r, axis1=1, axis2=2) - 1.0) / 2.0
     return np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
 
