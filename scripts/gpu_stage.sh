@@ -29,7 +29,7 @@ LR=${LR:-1.6e-3}
 WARMUP=${WARMUP:-300}
 INIT=${INIT:-direg3d/assets/direg3d_default.pt}
 BACKBONE=${BACKBONE:-}            # empty: the checkpoint's; another name grows it
-HEAD_2D_ARGS=${HEAD_2D_ARGS:---keypoints-2d --lr-2d-head-scale 4 --w-keypoints-2d-head 1.5}
+RECIPE=${RECIPE:-recipes/gpu_stage.json}  # the 2D head, its learning-rate scale, loss weights
                                   # stage 14's 2D-head flags; empty for a network without the head
 WORKERS=${WORKERS:-$(($(nproc) - 2))}
 WORK=${WORK:-/tmp/direg3d_gpu}
@@ -50,7 +50,7 @@ torch.cuda.get_device_name() if torch.cuda.is_available() else 'cpu')"
     "$PY" -m direg3d.train.loop --data "$WORK/train" --init "$INIT" ${BACKBONE:+--backbone "$BACKBONE"} \
         --out "$WORK/run" --steps "$STEPS" --schedule time --max-minutes "$TRAIN_MINUTES" \
         --batch "$BATCH" --pairs "$PAIRS" --lr "$LR" --warmup "$WARMUP" --seed "$SEED" \
-        --val-every 1000000 --w-bone-length 1.5 --weight-decay 5e-3 $HEAD_2D_ARGS
+        --val-every 1000000 --recipe "$RECIPE"
     "$PY" -c "
 from direg3d.train.checkpoint import slim_checkpoint
 slim_checkpoint('$WORK/run/last.pt', '$OUT/gpu_stage.pt', {'note': 'scripts/gpu_stage.sh, seed $SEED'})

@@ -19,6 +19,13 @@ TINY = ["--backbone", "resnet6_w8", "--batch", "8", "--pairs", "2", "--warmup", 
 TINY += ["--threads", "1", "--log-every", "1", "--val-fraction", "0.2"]
 
 
+def recipe(folder, **fields) -> list[str]:
+    """``--recipe FILE`` with these TrainConfig fields (the experiment-specific settings)."""
+    path = folder / f"recipe_{len(list(folder.glob('recipe_*.json')))}.json"
+    path.write_text(json.dumps(fields))
+    return ["--recipe", str(path)]
+
+
 @pytest.fixture(scope="module")
 def data_run(tmp_path_factory):
     out = tmp_path_factory.mktemp("train") / "run"
@@ -60,7 +67,8 @@ def test_two_d_labels_fine_tuning(data_run, tmp_path):
     out = tmp_path / "ft"
     main(
         ["--data", str(data_run / "data"), "--out", str(out), "--init", str(data_run / "best.pt")]
-        + ["--labels", "2d", "--steps", "3", "--val-every", "3", "--preload", *TINY]
+        + ["--labels", "2d", "--steps", "3", "--val-every", "3", *TINY]
+        + recipe(tmp_path, preload=True)
     )
     assert json.loads((out / "train_summary.json").read_text())["config"]["preload"] is True
     logged = [r for r in csv.DictReader((out / "log.csv").open()) if r["loss"]]
@@ -168,7 +176,8 @@ def test_init_adds_the_2d_head_and_trains_it(data_run, tmp_path):
     out = tmp_path / "kp2d"
     main(
         ["--data", str(data_run / "data"), "--out", str(out), "--init", str(data_run / "last.pt")]
-        + ["--keypoints-2d", "--lr-2d-head-scale", "5", "--steps", "3", "--val-every", "3", *TINY]
+        + ["--keypoints-2d", "--steps", "3", "--val-every", "3", *TINY]
+        + recipe(tmp_path, lr_2d_head_scale=5.0)
     )
     ck = torch.load(out / "last.pt", map_location="cpu", weights_only=True)
     assert ck["network"]["keypoints_2d"] is True
@@ -196,8 +205,8 @@ def test_train_only_the_2d_head_leaves_the_3d_network_untouched(data_run, tmp_pa
     out = tmp_path / "frozen"
     main(
         ["--data", str(data_run / "data"), "--out", str(out), "--init", str(data_run / "last.pt")]
-        + ["--keypoints-2d", "--init-2d-head", str(head_run / "last.pt")]
-        + ["--train-only", "keypoints_2d", "--steps", "3", "--val-every", "3", *TINY]
+        + ["--keypoints-2d", "--steps", "3", "--val-every", "3", *TINY]
+        + recipe(tmp_path, init_2d_head=str(head_run / "last.pt"), train_only="keypoints_2d")
     )
     src = torch.load(data_run / "last.pt", map_location="cpu", weights_only=True)["state_dict"]
     head = torch.load(head_run / "last.pt", map_location="cpu", weights_only=True)["state_dict"]
@@ -207,14 +216,14 @@ def test_train_only_the_2d_head_leaves_the_3d_network_untouched(data_run, tmp_pa
     moved = [k for k in got if k.startswith("keypoints_2d.") and not torch.equal(got[k], head[k])]
     assert moved, "the head trained, starting from the copied one"
     with pytest.raises(SystemExit):
-        main(["--synth-frames", "4", "--train-only", "keypoints_2d", *TINY])
+        main(["--synth-frames", "4", *TINY, *recipe(tmp_path, train_only="keypoints_2d")])
 
 
 def test_train_only_the_stereo_branch_leaves_the_rest_untouched(data_run, tmp_path, capsys):
     out = tmp_path / "stereo"
     main(
         ["--data", str(data_run / "data"), "--out", str(out), "--init", str(data_run / "last.pt")]
-        + ["--train-only", "stereo", "--steps", "3", "--val-every", "3", *TINY]
+        + ["--steps", "3", "--val-every", "3", *TINY, *recipe(tmp_path, train_only="stereo")]
     )
     src = torch.load(data_run / "last.pt", map_location="cpu", weights_only=True)["state_dict"]
     got = torch.load(out / "last.pt", map_location="cpu", weights_only=True)["state_dict"]
@@ -226,5 +235,30 @@ def test_train_only_the_stereo_branch_leaves_the_rest_untouched(data_run, tmp_pa
         k.startswith("stereo_heads.") for k in moved
     )
     with pytest.raises(SystemExit):
-        main(["--synth-frames", "4", "--train-only", "mono", *TINY])
-    assert "--train-only: expected one of ['keypoints_2d', 'stereo']" in capsys.readouterr().err
+        main(["--synth-frames", "4", *TINY, *recipe(tmp_path, train_only="mono")])
+
+
+def test_recipe_sets_the_config_and_flags_override_it(tmp_path):
+    from direg3d.train.loop import config_from_args
+
+    r = recipe(tmp_path, lr=1e-3, steps=7, weights={"bone_length": 1.5}, refit_normalizers=True)
+    cfg = config_from_args(["--data", "x", *r, "--steps", "9"])
+    assert cfg.lr == 1e-3 and cfg.steps == 9 and cfg.refit_normalizers
+    assert cfg.weights.bone_length == 1.5 and cfg.weights.keypoints == 1.0
+    for bad, named in (({"lr_typo": 1}, "lr_typo"), ({"weights": {"bone": 1}}, "weights")):
+        with pytest.raises(SystemExit, match=named):
+            config_from_args(["--data", "x", *recipe(tmp_path, **bad)])
+    with pytest.raises(SystemExit, match="train_only: expected one of"):
+        config_from_args(["--data", "x", *recipe(tmp_path, train_only="mono")])
+
+
+def test_the_repositorys_recipes_load():
+    from pathlib import Path
+
+    from direg3d.train.loop import config_from_args
+
+    recipes = sorted((Path(__file__).resolve().parents[1] / "recipes").glob("*.json"))
+    assert recipes
+    for path in recipes:
+        cfg = config_from_args(["--data", "x", "--recipe", str(path)])
+        assert cfg.weights.bone_length == 1.5, path.name

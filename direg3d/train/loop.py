@@ -1,4 +1,4 @@
-"""``direg3d-train``: one config dataclass, CLI flags override it.
+"""``direg3d-train``: one config dataclass; a recipe file sets it, CLI flags override it.
 
 Reads a ``direg3d-synth`` data set (or generates a small one on the fly with ``--synth-frames``),
 trains with the paper's losses, logs every term to CSV (and TensorBoard where installed), saves
@@ -480,31 +480,96 @@ def plot_curves(log_path: Path, out: Path) -> None:
     plt.close(fig)
 
 
-def main(argv: list[str] | None = None) -> None:
-    p = argparse.ArgumentParser(prog="direg3d-train", description=__doc__.splitlines()[0])
-    for f in dataclasses.fields(TrainConfig):
-        if f.name == "weights":
-            continue
-        default = f.default
-        flag = "--" + f.name.replace("_", "-")
-        if isinstance(default, bool):
-            p.add_argument(flag, action=argparse.BooleanOptionalAction, default=default)
-        elif f.name in ("data", "init", "out", "init_2d_head"):
-            p.add_argument(flag, type=Path, default=default)
-        else:
-            p.add_argument(flag, type=type(default), default=default)
-    for f in dataclasses.fields(LossWeights):
-        p.add_argument(
-            f"--w-{f.name.replace('_', '-')}", type=float, default=f.default, dest=f"w_{f.name}"
-        )
-    a = vars(p.parse_args(argv))
-    weights = LossWeights(**{f.name: a.pop(f"w_{f.name}") for f in dataclasses.fields(LossWeights)})
-    cfg = TrainConfig(**a, weights=weights)
+#: the flags ``direg3d-train`` keeps; every other TrainConfig field (and the loss weights) is
+#: set in a recipe file (``--recipe``), where a run's experiment-specific settings belong
+CLI_FIELDS = (
+    "data",
+    "out",
+    "init",
+    "resume",
+    "synth_frames",
+    "backbone",
+    "keypoints_2d",
+    "labels",
+    "steps",
+    "batch",
+    "pairs",
+    "lr",
+    "weight_decay",
+    "warmup",
+    "seed",
+    "schedule",
+    "max_minutes",
+    "val_fraction",
+    "val_every",
+    "log_every",
+    "threads",
+    "bf16",
+)
+_PATHS = ("data", "init", "out", "init_2d_head")
+
+
+def load_recipe(path: Path) -> dict:
+    """A recipe: JSON (or YAML) of TrainConfig fields, the loss weights under ``weights``."""
+    path = Path(path)
+    if not path.is_file():
+        raise ValueError(f"recipe: no such file {path}")
     try:
+        text = path.read_text()
+        if path.suffix in (".yaml", ".yml"):
+            import yaml
+
+            data = yaml.safe_load(text)
+        else:
+            data = json.loads(text)
+    except (OSError, ValueError) as exc:
+        raise ValueError(f"recipe {path}: not readable ({exc})") from None
+    if not isinstance(data, dict):
+        raise ValueError(f"recipe {path}: expected a mapping of TrainConfig fields")
+    fields = {f.name for f in dataclasses.fields(TrainConfig)}
+    unknown = set(data) - fields
+    if unknown:
+        raise ValueError(
+            f"recipe {path}: unknown fields {sorted(unknown)} (TrainConfig's: {sorted(fields)})"
+        )
+    weights = data.pop("weights", {}) or {}
+    names = {f.name for f in dataclasses.fields(LossWeights)}
+    if not isinstance(weights, dict) or set(weights) - names:
+        raise ValueError(f"recipe {path}: weights: expected LossWeights fields {sorted(names)}")
+    data = {k: Path(v) if k in _PATHS and v is not None else v for k, v in data.items()}
+    return {**data, "weights": LossWeights(**weights)}
+
+
+def config_from_args(argv: list[str] | None = None) -> TrainConfig:
+    """TrainConfig from ``--recipe`` (if any), then the flags given on the command line."""
+    p = argparse.ArgumentParser(prog="direg3d-train", description=__doc__.splitlines()[0])
+    p.add_argument("--recipe", type=Path, default=None, help="JSON/YAML of TrainConfig fields")
+    types = {f.name: f for f in dataclasses.fields(TrainConfig)}
+    for name in CLI_FIELDS:
+        default = types[name].default
+        flag = "--" + name.replace("_", "-")
+        if isinstance(default, bool):
+            p.add_argument(flag, action=argparse.BooleanOptionalAction, default=None)
+        elif name in _PATHS:
+            p.add_argument(flag, type=Path, default=None)
+        else:
+            p.add_argument(flag, type=type(default), default=None)
+    a = vars(p.parse_args(argv))
+    recipe = a.pop("recipe")
+    try:
+        base = load_recipe(recipe) if recipe is not None else {}
+        cfg = TrainConfig(**{**base, **{k: v for k, v in a.items() if v is not None}})
         _check_config(cfg)
     except ValueError as exc:
         name, _, rest = str(exc).partition(":")
-        p.error(f"--{name.replace('_', '-')}:{rest}")
+        if name in CLI_FIELDS:  # a flag can mend it: name it the way argparse does
+            p.error(f"--{name.replace('_', '-')}:{rest}")
+        raise SystemExit(f"direg3d-train: {exc}") from None
+    return cfg
+
+
+def main(argv: list[str] | None = None) -> None:
+    cfg = config_from_args(argv)
     try:
         summary = train(cfg)
     except ValueError as exc:
