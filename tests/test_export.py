@@ -352,3 +352,17 @@ def test_2d_head_float_by_default_and_its_convolutions_int8_on_request():
     assert all(s.selected(n) for n in convs)
     # the logits and the softmax / soft-argmax stay fp32 either way
     assert not s.selected("/keypoints_2d/logits/Conv") and not s.selected("/keypoints_2d/Softmax")
+
+
+def test_settings_file_sets_the_quantization_knobs(tmp_path):
+    from direg3d.calibration.readers import CalibrationMethod
+    from direg3d.export.cli import config_from_args
+
+    path = tmp_path / "q.json"
+    path.write_text(json.dumps({"method": "percentile", "reduce_range": False, "threads": 1}))
+    cfg = config_from_args(["--settings", str(path), "--int8", "--threads", "2"])
+    assert cfg.method is CalibrationMethod("percentile") and not cfg.reduce_range
+    assert cfg.int8 and cfg.threads == 2  # a flag overrides the file
+    path.write_text(json.dumps({"int8_typo": True}))
+    with pytest.raises(SystemExit, match="int8_typo"):
+        config_from_args(["--settings", str(path)])

@@ -1,18 +1,23 @@
-"""``direg3d-export [--int8] [--checkpoint PATH] [--calibration DATA] [--method M] [--out DIR]``.
+"""``direg3d-export [--int8] [--vnni-variant] [--fixed] [--checkpoint PATH] [--calibration DATA]
+[--test-data DATA] [--settings FILE] [--out DIR]``.
 
 Exports the fp32 inference graph (and with ``--fixed`` the static 4-crop/2-pair variant),
 verifies it (``onnx.checker`` full check; onnxruntime vs torch on the same inputs), quantizes it
-to int8 with calibration crops from a ``direg3d-synth`` data set (with ``--vnni-variant`` also
-the 8-bit-weight build for VNNI CPUs), and prints one report: file sizes, fp32 vs int8 latency
-for 4 crops, MKPE fp32 vs int8 on a test set, node counts, the machine it was measured on.
+to int8 with calibration crops from a ``direg3d-synth`` data set, or without ``--calibration``
+from a seeded synthetic set it renders (with ``--vnni-variant`` also the 8-bit-weight build for
+VNNI CPUs), and prints one report: file sizes, fp32 vs int8 latency for 4 crops, MKPE fp32 vs
+int8 on a test set, node counts, the machine it was measured on. The quantization experiments'
+knobs (``ExportConfig`` fields: calibration method and count, reduce_range, which layers go
+int8) come from ``--settings FILE`` (JSON).
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import time
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -112,21 +117,37 @@ def _render_calibration_set(out: Path) -> Path:
 
 
 def run(cfg: ExportConfig) -> dict:
-    from direg3d.synth.dataset import SynthDataset
+    """Export, verify and report: fp32 (checked against torch), int8 builds, their MKPE."""
     from direg3d.train.checkpoint import load_checkpoint
-    from direg3d.train.evaluate import evaluate
 
-    net, norm, ck = load_checkpoint(cfg.checkpoint)
+    net, norm, _ = load_checkpoint(cfg.checkpoint)
     cfg.out.mkdir(parents=True, exist_ok=True)
     report: dict = {"checkpoint": str(cfg.checkpoint)}
-    steps = tqdm(total=4 if cfg.int8 else 2, desc="direg3d-export")
+    with tqdm(total=3 if cfg.int8 else 2, desc="direg3d-export") as steps:
+        fp32 = export_fp32(cfg, net, norm, report)
+        steps.update()
+        if cfg.int8:
+            export_int8(cfg, fp32, report)
+        steps.update()
+        if cfg.test_data is not None:
+            evaluate_builds(cfg, report)
+        steps.update()
+    (cfg.out / "export_report.json").write_text(json.dumps(report, indent=1))
+    return report
+
+
+def export_fp32(cfg: ExportConfig, net, norm, report: dict) -> Path:
+    """The fp32 graph (and the fixed variant), checked output by output against torch on the
+    test (or calibration) crops, or random inputs; its latency."""
+    from direg3d.synth.dataset import SynthDataset
+
     fp32 = export_onnx(net, norm, cfg.out / f"{cfg.name}_fp32.onnx", with_decoder=cfg.with_decoder)
-    steps.update()
     sess = make_session(fp32, cfg.threads)
     diffs, diffs_px = [], []
     source = cfg.test_data or cfg.calibration
     real = SynthDataset(source) if source is not None else None
     metric = 2 * len(OUTPUTS)  # the 3D outputs (metres, radians) come first, 2D ones (pixels) next
+    n2d = len(OUTPUTS_2D) if net.config.keypoints_2d else 0
     for n, p in ((4, 2), (1, 0), (2, 1), (3, 0)):
         ex = data_inputs(real, n, p) if real is not None else example_inputs(n, p, seed=n)
         out = sess.run(None, {k: ex[k] for k in INPUTS})
@@ -134,7 +155,6 @@ def run(cfg: ExportConfig) -> dict:
         err = [
             float(np.abs(a - b).max()) if a.size else 0.0 for a, b in zip(out, ref, strict=False)
         ]
-        n2d = len(OUTPUTS_2D) if net.config.keypoints_2d else 0
         diffs.append(max(err[:metric] + err[metric + n2d :]))
         diffs_px.append(max(err[metric : metric + n2d], default=0.0))
     report["fp32_vs_torch_max_abs_m"] = max(diffs)
@@ -148,153 +168,161 @@ def run(cfg: ExportConfig) -> dict:
         report["files"]["fp32_fixed"] = fixed.name
     report["latency_4crops_ms"] = {"fp32": latency_ms(fp32, cfg.threads)}
     report["machine"] = cpu_description()  # latency and int8 accuracy depend on the CPU
-    steps.update()
-    if cfg.int8:
-        calibration = cfg.calibration
-        if calibration is None:
-            calibration = _render_calibration_set(cfg.out / "calibration_data")
-            report["calibration_rendered"] = {
-                "frames": CALIBRATION_FRAMES,
-                "seed": CALIBRATION_SEED,
-                "path": str(calibration),
+    return fp32
+
+
+def quantization_settings(cfg: ExportConfig, reduce_range: bool | None = None):
+    """The :class:`QuantizationSettings` an ExportConfig asks for."""
+    return QuantizationSettings(
+        method=cfg.method,
+        reduce_range=cfg.reduce_range if reduce_range is None else reduce_range,
+        calibration_count=cfg.calibration_count,
+        quantize_heads=cfg.quantize_heads,
+        quantize_stem=cfg.quantize_stem,
+        int8_float_weights=cfg.int8_float_weights,
+        prefixes=QUANTIZED_PREFIXES + (KEYPOINTS_2D_PREFIXES if cfg.quantize_2d_head else ()),
+        fp32_prefixes=(() if cfg.quantize_first_stage else (FIRST_STAGE_PREFIX,))
+        + (() if cfg.quantize_stereo_fusion else STEREO_FUSION_PREFIXES),
+    )
+
+
+def export_int8(cfg: ExportConfig, fp32: Path, report: dict) -> None:
+    """The int8 build (and with ``vnni_variant`` the 8-bit-weight one), calibrated on
+    ``calibration`` or a seeded synthetic set rendered for it; sizes, latency, node counts."""
+    from direg3d.synth.dataset import SynthDataset
+
+    if cfg.vnni_variant and not cfg.reduce_range:
+        raise ValueError(
+            "vnni_variant: the main int8 file already has 8-bit weights "
+            "(--no-reduce-range); expected one of the two flags, got both"
+        )
+    calibration = cfg.calibration
+    if calibration is None:
+        calibration = _render_calibration_set(cfg.out / "calibration_data")
+        report["calibration_rendered"] = {
+            "frames": CALIBRATION_FRAMES,
+            "seed": CALIBRATION_SEED,
+            "path": str(calibration),
+        }
+    report["calibration"] = str(calibration)
+    settings = quantization_settings(cfg)
+    reader = SynthCalibrationReader(
+        SynthDataset(calibration),
+        cfg.calibration_count,
+        stereo_only=cfg.method != CalibrationMethod.MINMAX,
+    )
+    int8 = quantize_int8(fp32, cfg.out / f"{cfg.name}_int8.onnx", reader, settings)
+    report["files"]["int8"] = int8.name
+    report["size_bytes"]["int8"] = int8.stat().st_size
+    report["size_ratio_int8_fp32"] = int8.stat().st_size / fp32.stat().st_size
+    report["latency_4crops_ms"]["int8"] = latency_ms(int8, cfg.threads)
+    report["latency_ratio_int8_fp32"] = (
+        report["latency_4crops_ms"]["int8"]["p50"] / report["latency_4crops_ms"]["fp32"]["p50"]
+    )
+    report["node_counts"] = {"int8": node_counts(int8), "fp32": node_counts(fp32)}
+    report["quantization"] = json.loads(settings.to_json())
+    if cfg.vnni_variant:
+        vnni_settings = quantization_settings(cfg, reduce_range=False)
+        reader.rewind()
+        vnni = quantize_int8(fp32, cfg.out / f"{cfg.name}_int8_vnni.onnx", reader, vnni_settings)
+        report["files"]["int8_vnni"] = vnni.name
+        report["size_bytes"]["int8_vnni"] = vnni.stat().st_size
+        report["latency_4crops_ms"]["int8_vnni"] = latency_ms(vnni, cfg.threads)
+        report["quantization_int8_vnni"] = json.loads(vnni_settings.to_json())
+
+
+def evaluate_builds(cfg: ExportConfig, report: dict) -> None:
+    """MKPE of every build on the first ``test_crops`` crops of ``test_data``, and the int8
+    builds' cost against fp32."""
+    from direg3d.synth.dataset import SynthDataset
+    from direg3d.train.evaluate import evaluate
+
+    test = SynthDataset(cfg.test_data)
+    crops = np.arange(min(cfg.test_crops, test.num_crops))
+    report["mkpe_mm"] = {}
+    for key in ("fp32", "int8", "int8_vnni"):
+        if key in report["files"]:
+            rep = evaluate(OnnxPredictor(cfg.out / report["files"][key], cfg.threads), test, crops)
+            report["mkpe_mm"][key] = {
+                "mono": rep["mono"]["mkpe_mm"],
+                "stereo": rep.get("stereo", {}).get("mkpe_mm"),
             }
-        report["calibration"] = str(calibration)
-        settings = QuantizationSettings(
-            method=cfg.method,
-            reduce_range=cfg.reduce_range,
-            calibration_count=cfg.calibration_count,
-            quantize_heads=cfg.quantize_heads,
-            quantize_stem=cfg.quantize_stem,
-            int8_float_weights=cfg.int8_float_weights,
-            prefixes=QUANTIZED_PREFIXES + (KEYPOINTS_2D_PREFIXES if cfg.quantize_2d_head else ()),
-            fp32_prefixes=(() if cfg.quantize_first_stage else (FIRST_STAGE_PREFIX,))
-            + (() if cfg.quantize_stereo_fusion else STEREO_FUSION_PREFIXES),
-        )
-        reader = SynthCalibrationReader(
-            SynthDataset(calibration),
-            cfg.calibration_count,
-            stereo_only=cfg.method != CalibrationMethod.MINMAX,
-        )
-        int8 = quantize_int8(fp32, cfg.out / f"{cfg.name}_int8.onnx", reader, settings)
-        steps.update()
-        report["files"]["int8"] = int8.name
-        report["size_bytes"]["int8"] = int8.stat().st_size
-        report["size_ratio_int8_fp32"] = int8.stat().st_size / fp32.stat().st_size
-        report["latency_4crops_ms"]["int8"] = latency_ms(int8, cfg.threads)
-        report["latency_ratio_int8_fp32"] = (
-            report["latency_4crops_ms"]["int8"]["p50"] / report["latency_4crops_ms"]["fp32"]["p50"]
-        )
-        report["node_counts"] = {"int8": node_counts(int8), "fp32": node_counts(fp32)}
-        report["quantization"] = json.loads(settings.to_json())
-        if cfg.vnni_variant:
-            if not cfg.reduce_range:
-                raise ValueError(
-                    "vnni_variant: the main int8 file already has 8-bit weights "
-                    "(--no-reduce-range); expected one of the two flags, got both"
-                )
-            vnni_settings = replace(settings, reduce_range=False)
-            reader.rewind()
-            vnni = quantize_int8(
-                fp32, cfg.out / f"{cfg.name}_int8_vnni.onnx", reader, vnni_settings
-            )
-            report["files"]["int8_vnni"] = vnni.name
-            report["size_bytes"]["int8_vnni"] = vnni.stat().st_size
-            report["latency_4crops_ms"]["int8_vnni"] = latency_ms(vnni, cfg.threads)
-            report["quantization_int8_vnni"] = json.loads(vnni_settings.to_json())
-        steps.update()
-    if cfg.test_data is not None:
-        test = SynthDataset(cfg.test_data)
-        crops = np.arange(min(cfg.test_crops, test.num_crops))
-        report["mkpe_mm"] = {}
-        for key in ("fp32", "int8", "int8_vnni"):
-            if key in report["files"]:
-                rep = evaluate(
-                    OnnxPredictor(cfg.out / report["files"][key], cfg.threads), test, crops
-                )
-                report["mkpe_mm"][key] = {
-                    "mono": rep["mono"]["mkpe_mm"],
-                    "stereo": rep.get("stereo", {}).get("mkpe_mm"),
-                }
-        for key in ("int8", "int8_vnni"):
-            if key in report["mkpe_mm"]:
-                report[f"mkpe_{key}_minus_fp32_mm"] = {
-                    k: report["mkpe_mm"][key][k] - report["mkpe_mm"]["fp32"][k]
-                    for k in ("mono", "stereo")
-                    if report["mkpe_mm"][key][k] is not None
-                }
-    steps.close()
-    (cfg.out / "export_report.json").write_text(json.dumps(report, indent=1))
-    return report
+    for key in ("int8", "int8_vnni"):
+        if key in report["mkpe_mm"]:
+            report[f"mkpe_{key}_minus_fp32_mm"] = {
+                k: report["mkpe_mm"][key][k] - report["mkpe_mm"]["fp32"][k]
+                for k in ("mono", "stereo")
+                if report["mkpe_mm"][key][k] is not None
+            }
 
 
-def main(argv: list[str] | None = None) -> None:
+#: the flags ``direg3d-export`` keeps; the quantization experiments' knobs (which layers go
+#: int8, calibration method and count, reduce_range, float weights) are ExportConfig fields set
+#: in a settings file (``--settings FILE``, JSON)
+CLI_FIELDS = (
+    "checkpoint",
+    "out",
+    "int8",
+    "vnni_variant",
+    "fixed",
+    "calibration",
+    "test_data",
+    "threads",
+    "name",
+)
+_PATHS = ("checkpoint", "out", "calibration", "test_data")
+
+
+def load_settings(path: Path) -> dict:
+    """ExportConfig fields from a JSON file (``method`` by name)."""
+    path = Path(path)
+    try:
+        data = json.loads(path.read_text())
+    except (OSError, ValueError) as exc:
+        raise ValueError(f"settings {path}: not readable ({exc})") from None
+    fields = {f.name for f in dataclasses.fields(ExportConfig)}
+    if not isinstance(data, dict) or set(data) - fields:
+        bad = sorted(set(data) - fields) if isinstance(data, dict) else data
+        raise ValueError(f"settings {path}: unknown ExportConfig fields {bad}")
+    if "method" in data:
+        data["method"] = CalibrationMethod(data["method"])
+    return {k: Path(v) if k in _PATHS and v is not None else v for k, v in data.items()}
+
+
+def config_from_args(argv: list[str] | None = None) -> ExportConfig:
     d = ExportConfig()
     p = argparse.ArgumentParser(prog="direg3d-export", description=__doc__.splitlines()[0])
-    p.add_argument("--checkpoint", type=Path, default=d.checkpoint)
-    p.add_argument("--out", type=Path, default=d.out)
-    p.add_argument("--int8", action="store_true")
-    p.add_argument("--calibration", type=Path, default=None, help="direg3d-synth data set")
-    p.add_argument("--test-data", type=Path, default=None, help="data set for MKPE fp32 vs int8")
-    p.add_argument("--method", choices=[m.value for m in CalibrationMethod], default=d.method.value)
-    p.add_argument("--no-reduce-range", action="store_true", help="8-bit weights (VNNI CPUs)")
-    p.add_argument("--calibration-count", type=int, default=d.calibration_count)
+    p.add_argument("--settings", type=Path, default=None, help="JSON of ExportConfig fields")
+    p.add_argument("--checkpoint", type=Path, default=None, help=f"default {d.checkpoint}")
+    p.add_argument("--out", type=Path, default=None, help=f"default {d.out}")
+    p.add_argument("--int8", action="store_true", default=None)
     p.add_argument(
         "--vnni-variant",
         action="store_true",
+        default=None,
         help="also write NAME_int8_vnni.onnx with 8-bit weights, for VNNI CPUs",
     )
+    p.add_argument("--fixed", action="store_true", default=None, help="also the static 4/2 variant")
     p.add_argument(
-        "--int8-heads", action="store_true", help="quantize the heads' FC layers (activations too)"
+        "--calibration",
+        type=Path,
+        default=None,
+        help="direg3d-synth data set (default with --int8: a seeded set rendered on the spot)",
     )
-    p.add_argument(
-        "--int8-stem", action="store_true", help="quantize the 1-channel stem (activations too)"
-    )
-    p.add_argument(
-        "--int8-first-stage",
-        action="store_true",
-        help="quantize the first residual stage too (slower than fp32 on AVX2 without VNNI)",
-    )
-    p.add_argument(
-        "--int8-stereo-fusion",
-        action="store_true",
-        help="quantize the stereo branch's FC layers too (costs stereo accuracy, no speed)",
-    )
-    p.add_argument(
-        "--int8-2d-head",
-        action="store_true",
-        help="quantize the 2D head's convolutions (its softmax and soft-argmax stay fp32)",
-    )
-    p.add_argument(
-        "--fp32-float-weights",
-        action="store_true",
-        help="keep fp32 weights in the float nodes (default: int8 weights, fp32 arithmetic)",
-    )
-    p.add_argument("--fixed", action="store_true", help="also export the static 4/2 variant")
-    p.add_argument("--with-decoder", action="store_true", help="keep the mesh decoder output")
-    p.add_argument("--threads", type=int, default=d.threads)
-    p.add_argument("--name", default=d.name)
-    a = p.parse_args(argv)
-    cfg = ExportConfig(
-        checkpoint=a.checkpoint,
-        out=a.out,
-        int8=a.int8,
-        calibration=a.calibration,
-        test_data=a.test_data,
-        method=CalibrationMethod(a.method),
-        reduce_range=not a.no_reduce_range,
-        quantize_heads=a.int8_heads,
-        quantize_stem=a.int8_stem,
-        int8_float_weights=not a.fp32_float_weights,
-        quantize_first_stage=a.int8_first_stage,
-        quantize_stereo_fusion=a.int8_stereo_fusion,
-        quantize_2d_head=a.int8_2d_head,
-        calibration_count=a.calibration_count,
-        vnni_variant=a.vnni_variant,
-        fixed=a.fixed,
-        with_decoder=a.with_decoder,
-        threads=a.threads,
-        name=a.name,
-    )
+    p.add_argument("--test-data", type=Path, default=None, help="data set for MKPE fp32 vs int8")
+    p.add_argument("--threads", type=int, default=None)
+    p.add_argument("--name", default=None)
+    a = vars(p.parse_args(argv))
+    settings = a.pop("settings")
+    try:
+        base = load_settings(settings) if settings is not None else {}
+        return ExportConfig(**{**base, **{k: v for k, v in a.items() if v is not None}})
+    except (TypeError, ValueError) as exc:
+        raise SystemExit(f"direg3d-export: {exc}") from None
+
+
+def main(argv: list[str] | None = None) -> None:
+    cfg = config_from_args(argv)
     try:
         report = run(cfg)
     except ValueError as exc:
