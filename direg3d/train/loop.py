@@ -168,6 +168,8 @@ def _check_config(cfg: TrainConfig) -> None:
 
 
 def train(cfg: TrainConfig) -> dict:
+    """One training run: data, network, optimizer, the steps (logged, validated, saved), the
+    summary. Returns the summary (also written to ``out/train_summary.json``)."""
     _check_config(cfg)
     world = int(os.environ.get("WORLD_SIZE", "1"))
     rank = int(os.environ.get("RANK", "0"))
@@ -182,6 +184,102 @@ def train(cfg: TrainConfig) -> dict:
         torch.set_num_threads(cfg.threads)
     torch.manual_seed(cfg.seed)
     cfg.out.mkdir(parents=True, exist_ok=True)
+    data = open_data(cfg, rank, world)
+    train_idx, val_idx = split_validation(data, cfg.val_fraction, cfg.seed)
+    net, norm, start_step, wall_before, ck = build_network(cfg, data)
+    net.to(device).train()
+    _freeze_modes(net, cfg)
+    if cfg.channels_last:
+        net.to(memory_format=torch.channels_last)
+    ddp_net = net
+    if world > 1:
+        ddp_net = torch.nn.parallel.DistributedDataParallel(net, find_unused_parameters=True)
+    opt = make_optimizer(net, cfg)
+    if cfg.resume and start_step:
+        opt.load_state_dict(ck["optimizer"])
+    batcher = Batcher(data, norm, cfg.seed + start_step, train_idx, rank, world)
+    batches = batcher.stream(cfg.batch, cfg.pairs)
+    gen = torch.Generator().manual_seed(cfg.seed + start_step)
+    log = _RunLog(cfg, enabled=rank == 0)
+    best = float("inf")
+    t0 = time.perf_counter()
+    bar = tqdm(
+        range(start_step, cfg.steps),
+        initial=start_step,
+        total=cfg.steps,
+        disable=rank != 0,
+        desc="direg3d-train",
+    )
+    history = []
+    use_bf16 = _use_bf16(cfg, device)
+    if rank == 0:
+        tqdm.write(f"bf16 autocast: {'on' if use_bf16 else 'off'} ({cfg.bf16})")
+    step = start_step
+    for step in bar:
+        elapsed = wall_before + time.perf_counter() - t0  # training wall time, all runs, s
+        lr = _lr(step, cfg, elapsed)
+        for g in opt.param_groups:
+            g["lr"] = lr * g.get("lr_scale", 1.0)
+        b = next(batches)
+        crops = photometric_augment(b["crops"], gen) if cfg.augment else b["crops"]
+        if cfg.channels_last:
+            crops = crops.contiguous(memory_format=torch.channels_last)
+        meta = torch.zeros_like(b["meta"]) if cfg.no_metadata else b["meta"]
+        b = {k: v.to(device) for k, v in b.items()}
+        with torch.autocast(device.type, dtype=torch.bfloat16, enabled=use_bf16):
+            mono, pair = ddp_net(
+                crops.to(device),
+                meta.to(device),
+                b["pairs"],
+                b["stereo"],
+                with_decoder=cfg.decoder,
+                decoder_rows=cfg.decoder_rows,
+            )
+        loss, logs = step_losses(mono, pair, b, cfg, net.pose_mean)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(net.parameters(), 5.0)
+        opt.step()
+        if rank == 0 and (step % cfg.log_every == 0 or step == cfg.steps - 1):
+            wall = round(wall_before + time.perf_counter() - t0, 1)
+            bar.set_postfix(**log.step(step, lr, loss, logs, wall))
+        # "steps": max_minutes bounds this run alone; "time": the schedule's budget, all runs
+        budget_used = (wall_before if cfg.schedule == "time" else 0.0) + time.perf_counter() - t0
+        timed_out = (cfg.max_minutes > 0 and budget_used > 60 * cfg.max_minutes) or (
+            cfg.stop_at > 0 and step + 1 >= cfg.stop_at
+        )
+        last = step == cfg.steps - 1 or timed_out
+        if rank == 0 and ((step + 1) % cfg.val_every == 0 or last):
+            extra = {
+                "step": step + 1,
+                "optimizer": opt.state_dict(),
+                "config": _jsonable(cfg),
+                "wall_s": wall_before + time.perf_counter() - t0,
+            }
+            val = validate_and_save(net, norm, data, val_idx, cfg, extra, best)
+            best = min(best, val["val_mono_mkpe_mm"])
+            history.append({"step": step + 1, **val})
+            log.validation(step, val)
+        if timed_out:
+            break
+    batches.close()
+    summary = {
+        "steps": step + 1,
+        "wall_s": round(wall_before + time.perf_counter() - t0, 1),  # over all resumes
+        "best_val_mono_mkpe_mm": best,
+        "machine": {**cpu_description(), "device": str(device)},
+        "history": history,
+        "config": _jsonable(cfg),
+    }
+    if rank == 0:
+        (cfg.out / "train_summary.json").write_text(json.dumps(summary, indent=1))
+        if log.close():
+            plot_curves(log.path, cfg.out / "loss_curves.png")
+    return summary
+
+
+def open_data(cfg: TrainConfig, rank: int = 0, world: int = 1) -> SynthDataset:
+    """The training set: ``data``, or a small one generated into ``out/data``."""
     data_path = cfg.data
     if cfg.synth_frames:
         data_path = cfg.out / "data"
@@ -204,10 +302,15 @@ def train(cfg: TrainConfig) -> dict:
     data = SynthDataset(data_path)
     if cfg.preload:
         tqdm.write(f"preloaded {data.preload() / 1e9:.2f} GB of {data_path} into RAM")
-    train_idx, val_idx = split_validation(data, cfg.val_fraction, cfg.seed)
+    return data
+
+
+def build_network(cfg: TrainConfig, data: SynthDataset):
+    """The network and its normalisers: resumed, grown from ``init``, or fresh; with
+    ``train_only`` every other weight frozen. Returns (net, norm, start step, wall time before
+    this run in seconds, the resumed checkpoint's dict or None)."""
     model = HandModel.default()
-    start_step = 0
-    wall_before = 0.0  # training wall time before a resume, seconds
+    start_step, wall_before, ck = 0, 0.0, None
     if cfg.resume and (cfg.out / "last.pt").is_file():
         net, norm, ck = load_checkpoint(cfg.out / "last.pt")
         start_step = int(ck["step"])
@@ -241,187 +344,131 @@ def train(cfg: TrainConfig) -> dict:
         trained = tuple(m + "." for m in TRAIN_ONLY[cfg.train_only])
         for name, p in net.named_parameters():
             p.requires_grad_(name.startswith(trained))
-    net.to(device).train()
-    _freeze_modes(net, cfg)
-    if cfg.channels_last:
-        net.to(memory_format=torch.channels_last)
-    ddp_net = net
-    if world > 1:
-        ddp_net = torch.nn.parallel.DistributedDataParallel(net, find_unused_parameters=True)
+    return net, norm, start_step, wall_before, ck
+
+
+def make_optimizer(net: Direg3dNet, cfg: TrainConfig) -> torch.optim.Optimizer:
+    """AdamW over the trainable weights; the 2D head's at ``lr_2d_head_scale`` x the rate."""
     head = {id(p) for p in (net.keypoints_2d.parameters() if net.keypoints_2d else ())}
     trainable = [p for p in net.parameters() if p.requires_grad]
     groups = [
         {"params": [p for p in trainable if id(p) not in head], "lr_scale": 1.0},
         {"params": [p for p in trainable if id(p) in head], "lr_scale": cfg.lr_2d_head_scale},
     ]
-    opt = torch.optim.AdamW(
+    return torch.optim.AdamW(
         [g for g in groups if g["params"]], lr=cfg.lr, weight_decay=cfg.weight_decay
     )
-    if cfg.resume and start_step:
-        opt.load_state_dict(ck["optimizer"])
-    batcher = Batcher(data, norm, cfg.seed + start_step, train_idx, rank, world)
-    batches = batcher.stream(cfg.batch, cfg.pairs)
-    gen = torch.Generator().manual_seed(cfg.seed + start_step)
-    log_path = cfg.out / "log.csv"
-    writer = None
-    if rank == 0:
-        try:
-            from torch.utils.tensorboard import SummaryWriter
 
-            writer = SummaryWriter(str(cfg.out / "tb"))
-        except ImportError:
-            writer = None
-    fields: list[str] | None = None
-    best = float("inf")
-    t0 = time.perf_counter()
-    pose_mean = net.pose_mean
+
+def step_losses(mono: dict, pair: dict | None, b: dict, cfg: TrainConfig, pose_mean):
+    """The batch's loss (mono terms on every crop, stereo terms and the cross-view
+    reprojection on every pair) and its terms, as detached tensors (read on logged steps only:
+    ``.item()`` waits for the device)."""
     labels_3d = cfg.labels == "3d"
-    bar = tqdm(
-        range(start_step, cfg.steps),
-        initial=start_step,
-        total=cfg.steps,
-        disable=rank != 0,
-        desc="direg3d-train",
-    )
-    history = []
-    use_bf16 = _use_bf16(cfg, device)
-    if rank == 0:
-        tqdm.write(f"bf16 autocast: {'on' if use_bf16 else 'off'} ({cfg.bf16})")
-    step = start_step
-    for step in bar:
-        elapsed = wall_before + time.perf_counter() - t0  # training wall time, all runs, s
-        lr = _lr(step, cfg, elapsed)
-        for g in opt.param_groups:
-            g["lr"] = lr * g.get("lr_scale", 1.0)
-        b = next(batches)
-        crops = photometric_augment(b["crops"], gen) if cfg.augment else b["crops"]
-        if cfg.channels_last:
-            crops = crops.contiguous(memory_format=torch.channels_last)
-        meta = torch.zeros_like(b["meta"]) if cfg.no_metadata else b["meta"]
-        b = {k: v.to(device) for k, v in b.items()}
-        with torch.autocast(device.type, dtype=torch.bfloat16, enabled=use_bf16):
-            mono, pair = ddp_net(
-                crops.to(device),
-                meta.to(device),
-                b["pairs"],
-                b["stereo"],
-                with_decoder=cfg.decoder,
-                decoder_rows=cfg.decoder_rows,
-            )
-        target = {
-            k: b[k] for k in ("keypoints", "vertices", "keypoints_2d", "visibility", "meta_raw")
-        }
-        terms = direg3d_losses(mono, target, cfg.weights, pose_mean, labels_3d)
-        loss = terms["total"]
-        # loss terms stay tensors until a logged step: .item() waits for the device
-        logs = {f"mono/{k}": v.detach() for k, v in terms.items()}
-        if pair is not None:
-            a, bb = b["pairs"][:, 0], b["pairs"][:, 1]
-            pt = {k: v[a] for k, v in target.items()}
-            sterms = direg3d_losses(pair, pt, cfg.weights, pose_mean, labels_3d)
-            xv = cross_view_loss(
-                pair["keypoints"],
-                b["stereo_raw"],
-                b["meta_raw"][a],
-                b["meta_raw"][bb],
-                b["keypoints_2d"][a],
-                b["keypoints_2d"][bb],
-                b["visibility"][a],
-                b["visibility"][bb],
-            )
-            loss = loss + sterms["total"] + cfg.weights.cross_view * xv
-            logs.update({f"stereo/{k}": v.detach() for k, v in sterms.items()})
-            logs["stereo/cross_view"] = xv.detach()
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        torch.nn.utils.clip_grad_norm_(net.parameters(), 5.0)
-        opt.step()
-        if rank == 0 and (step % cfg.log_every == 0 or step == cfg.steps - 1):
-            logs = {k: v.item() for k, v in logs.items()}
-            logs.update(
-                step=step,
-                lr=lr,
-                loss=loss.item(),
-                wall_s=round(wall_before + time.perf_counter() - t0, 1),
-            )
-            if fields is None:
-                fields = sorted(set(logs) | {f"stereo/{k}" for k in terms} | {"stereo/cross_view"})
-                new = not (cfg.resume and log_path.is_file())
-                fh = log_path.open("a" if not new else "w", newline="")
-                wr = csv.DictWriter(
-                    fh,
-                    fieldnames=fields + list(_VAL_COLUMNS),
-                    extrasaction="ignore",
-                )
-                if new:
-                    wr.writeheader()
-            wr.writerow(logs)
-            fh.flush()
-            if writer:
-                for k, v in logs.items():
-                    if isinstance(v, float):
-                        writer.add_scalar(k, v, step)
-            shown = {"loss": f"{loss.item():.4f}"}
-            if "mono/keypoints" in logs:  # 3D labels: mean L1 per axis, mm
-                shown["kp_mm"] = f"{1000 * logs['mono/keypoints'] / 3:.1f}"
-            if "mono/keypoints_2d_head" in logs:  # the 2D head: mean L1 per axis, crop pixels
-                shown["px"] = f"{128 * logs['mono/keypoints_2d_head'] / 2:.2f}"
-            else:  # 2D labels: reprojection error, fraction of the crop
-                shown["px2d"] = f"{logs['mono/projection_2d']:.4f}"
-            bar.set_postfix(**shown)
-        # "steps": max_minutes bounds this run alone; "time": the schedule's budget, all runs
-        budget_used = (wall_before if cfg.schedule == "time" else 0.0) + time.perf_counter() - t0
-        timed_out = (cfg.max_minutes > 0 and budget_used > 60 * cfg.max_minutes) or (
-            cfg.stop_at > 0 and step + 1 >= cfg.stop_at
+    target = {k: b[k] for k in ("keypoints", "vertices", "keypoints_2d", "visibility", "meta_raw")}
+    terms = direg3d_losses(mono, target, cfg.weights, pose_mean, labels_3d)
+    loss = terms["total"]
+    logs = {f"mono/{k}": v.detach() for k, v in terms.items()}
+    if pair is not None:
+        a, bb = b["pairs"][:, 0], b["pairs"][:, 1]
+        pt = {k: v[a] for k, v in target.items()}
+        sterms = direg3d_losses(pair, pt, cfg.weights, pose_mean, labels_3d)
+        xv = cross_view_loss(
+            pair["keypoints"],
+            b["stereo_raw"],
+            b["meta_raw"][a],
+            b["meta_raw"][bb],
+            b["keypoints_2d"][a],
+            b["keypoints_2d"][bb],
+            b["visibility"][a],
+            b["visibility"][bb],
         )
-        last = step == cfg.steps - 1 or timed_out
-        if rank == 0 and ((step + 1) % cfg.val_every == 0 or last):
-            net.eval()
-            rep = evaluate(TorchPredictor(net, norm, cfg.no_metadata), data, val_idx)
-            net.train()
-            _freeze_modes(net, cfg)
-            v_mono = rep["mono"]["mkpe_mm"]
-            val = {
-                col: rep.get(head, {}).get(key, float("nan"))
-                for col, (head, key) in _VAL_COLUMNS.items()
-            }
-            v_st = val["val_stereo_mkpe_mm"]
-            history.append({"step": step + 1, **val})
-            wr.writerow({"step": step, **val})
-            fh.flush()
-            extra = {
-                "step": step + 1,
-                "optimizer": opt.state_dict(),
-                "config": _jsonable(cfg),
-                "val": rep["mono"]["mkpe_mm"],
-                "wall_s": wall_before + time.perf_counter() - t0,
-            }
-            save_checkpoint(cfg.out / "last.pt", net, norm, extra)
-            save_checkpoint(cfg.out / f"step_{step + 1:06d}.pt", net, norm, extra)
-            if v_mono < best:
-                best = v_mono
-                save_checkpoint(cfg.out / "best.pt", net, norm, extra)
-            tqdm.write(
-                f"step {step + 1}: val MKPE mono {v_mono:.2f} / stereo {v_st:.2f} mm, "
-                f"root-relative {val['val_mono_rr_mm']:.2f} / {val['val_stereo_rr_mm']:.2f} mm"
-            )
-        if timed_out:
-            break
-    batches.close()
-    summary = {
-        "steps": step + 1,
-        "wall_s": round(wall_before + time.perf_counter() - t0, 1),  # over all resumes
-        "best_val_mono_mkpe_mm": best,
-        "machine": {**cpu_description(), "device": str(device)},
-        "history": history,
-        "config": _jsonable(cfg),
+        loss = loss + sterms["total"] + cfg.weights.cross_view * xv
+        logs.update({f"stereo/{k}": v.detach() for k, v in sterms.items()})
+        logs["stereo/cross_view"] = xv.detach()
+    return loss, logs
+
+
+def validate_and_save(net, norm, data, val_idx, cfg: TrainConfig, extra: dict, best: float):
+    """Validation MKPE and root-relative MPJPE (the ``_VAL_COLUMNS``); ``last.pt``, a step
+    checkpoint and, when the mono MKPE beats ``best``, ``best.pt``."""
+    net.eval()
+    rep = evaluate(TorchPredictor(net, norm, cfg.no_metadata), data, val_idx)
+    net.train()
+    _freeze_modes(net, cfg)
+    val = {
+        col: rep.get(head, {}).get(key, float("nan")) for col, (head, key) in _VAL_COLUMNS.items()
     }
-    if rank == 0:
-        (cfg.out / "train_summary.json").write_text(json.dumps(summary, indent=1))
-        if fields is not None:
-            fh.close()
-            plot_curves(log_path, cfg.out / "loss_curves.png")
-    return summary
+    extra = {**extra, "val": rep["mono"]["mkpe_mm"]}
+    save_checkpoint(cfg.out / "last.pt", net, norm, extra)
+    save_checkpoint(cfg.out / f"step_{extra['step']:06d}.pt", net, norm, extra)
+    if val["val_mono_mkpe_mm"] < best:
+        save_checkpoint(cfg.out / "best.pt", net, norm, extra)
+    tqdm.write(
+        f"step {extra['step']}: val MKPE mono {val['val_mono_mkpe_mm']:.2f} / stereo "
+        f"{val['val_stereo_mkpe_mm']:.2f} mm, root-relative {val['val_mono_rr_mm']:.2f} / "
+        f"{val['val_stereo_rr_mm']:.2f} mm"
+    )
+    return val
+
+
+class _RunLog:
+    """The run's CSV log (and TensorBoard where installed): loss terms on logged steps,
+    validation rows; appended to on ``resume``."""
+
+    def __init__(self, cfg: TrainConfig, enabled: bool) -> None:
+        self.cfg, self.enabled = cfg, enabled
+        self.path = cfg.out / "log.csv"
+        self.fh = self.wr = None
+        self.writer = None
+        if enabled:
+            try:
+                from torch.utils.tensorboard import SummaryWriter
+
+                self.writer = SummaryWriter(str(cfg.out / "tb"))
+            except ImportError:
+                self.writer = None
+
+    def step(self, step: int, lr: float, loss, logs: dict, wall_s: float) -> dict:
+        """Write one logged step; returns what the progress bar shows."""
+        logs = {k: v.item() for k, v in logs.items()}
+        logs.update(step=step, lr=lr, loss=loss.item(), wall_s=wall_s)
+        if self.wr is None:
+            stereo = {k.replace("mono/", "stereo/") for k in logs if k.startswith("mono/")}
+            fields = sorted(set(logs) | stereo | {"stereo/cross_view"})
+            new = not (self.cfg.resume and self.path.is_file())
+            self.fh = self.path.open("w" if new else "a", newline="")
+            self.wr = csv.DictWriter(
+                self.fh, fieldnames=fields + list(_VAL_COLUMNS), extrasaction="ignore"
+            )
+            if new:
+                self.wr.writeheader()
+        self.wr.writerow(logs)
+        self.fh.flush()
+        if self.writer:
+            for k, v in logs.items():
+                if isinstance(v, float):
+                    self.writer.add_scalar(k, v, step)
+        shown = {"loss": f"{logs['loss']:.4f}"}
+        if "mono/keypoints" in logs:  # 3D labels: mean L1 per axis, mm
+            shown["kp_mm"] = f"{1000 * logs['mono/keypoints'] / 3:.1f}"
+        if "mono/keypoints_2d_head" in logs:  # the 2D head: mean L1 per axis, crop pixels
+            shown["px"] = f"{128 * logs['mono/keypoints_2d_head'] / 2:.2f}"
+        else:  # 2D labels: reprojection error, fraction of the crop
+            shown["px2d"] = f"{logs['mono/projection_2d']:.4f}"
+        return shown
+
+    def validation(self, step: int, val: dict) -> None:
+        if self.wr is not None:
+            self.wr.writerow({"step": step, **val})
+            self.fh.flush()
+
+    def close(self) -> bool:
+        """Close the file; whether anything was logged."""
+        if self.fh is None:
+            return False
+        self.fh.close()
+        return True
 
 
 def _freeze_modes(net: Direg3dNet, cfg: TrainConfig) -> None:
