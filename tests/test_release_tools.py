@@ -1,5 +1,4 @@
-"""The release scripts in benchmarks/: keeping the replaced model's rows, and the model card's
-training section built from the kept stage summaries and data cards."""
+"""The release tools (tools/: the model card, the ship decision) and the benchmarks' helpers."""
 
 from __future__ import annotations
 
@@ -9,10 +8,17 @@ import sys
 from pathlib import Path
 
 import numpy as np
-import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-RESULTS = ROOT / "benchmarks" / "results"
+
+
+def _run_tool(script: str, *args: str) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [sys.executable, str(ROOT / "tools" / script), *args],
+        capture_output=True,
+        text=True,
+        cwd=ROOT,
+    )
 
 
 def _run(script: str, *args: str) -> subprocess.CompletedProcess:
@@ -24,78 +30,63 @@ def _run(script: str, *args: str) -> subprocess.CompletedProcess:
     )
 
 
-def test_keep_previous_release_renames_rows_and_copies_reports(tmp_path):
-    rows = {
-        "full": {"checkpoint": "a", "mono": 70.0},
-        "shipped": {"checkpoint": "direg3d/assets/direg3d_default.pt", "mono": 39.2},
-        "shipped+zero_meta": {"checkpoint": "direg3d/assets/direg3d_default.pt", "mono": 340.0},
+def _fake_eval(mkpe: float) -> dict:
+    rows = [
+        {"low": lo, "high": hi, "count": 10, "mkpe_mm": mkpe}
+        for lo, hi in ((0.2, 0.35), (0.35, 0.5), (0.5, 0.7), (0.7, 1.0))
+    ]
+    head = {
+        "mkpe_mm": mkpe,
+        "auc_0_50": 0.5,
+        "mpjpe_root_relative_mm": 15.0,
+        "pa_mpjpe_mm": 10.0,
+        "count": 40,
+        "by_distance_m": rows,
+        "mkpe_within_0.7m_mm": mkpe,
     }
-    (tmp_path / "ablations.json").write_text(json.dumps(rows))
-    (tmp_path / "eval_test.json").write_text(json.dumps({"mono": {"mkpe_mm": 39.2}}))
-    r = _run(
-        "keep_previous_release.py",
-        "--name",
-        "stage7_s4",
-        "--description",
-        "stage-7 model",
-        "--results",
-        str(tmp_path),
-    )
-    assert r.returncode == 0, r.stderr
-    kept = json.loads((tmp_path / "ablations.json").read_text())
-    assert list(kept) == ["full", "stage7_s4", "stage7_s4+zero_meta"]
-    assert kept["stage7_s4"] == {"checkpoint": "stage-7 model", "mono": 39.2}
-    assert kept["stage7_s4+zero_meta"]["mono"] == 340.0
-    assert (
-        json.loads((tmp_path / "eval_test_stage7_s4.json").read_text())["mono"]["mkpe_mm"] == 39.2
-    )
-    # a second run would lose the figures it kept: refused, naming the row
-    again = _run(
-        "keep_previous_release.py", "--name", "stage7_s4", "--description", "x",
-        "--results", str(tmp_path),
-    )  # fmt: skip
-    assert again.returncode != 0 and "stage7_s4" in again.stderr
+    return {"mono": {**head, "scale_floor_mm": 20.0, "mkpe_known_shape_prior_mm": 25.0},
+            "stereo": head, "network": {"backbone": "resnet10_w24_s4", "keypoints_2d": True,
+                                        "keypoints_param_weight": 0.75}}  # fmt: skip
 
 
-@pytest.mark.parametrize("name", ["shipped", "stage7", "7_s4"])
-def test_keep_previous_release_rejects_names_that_are_not_stage_rows(tmp_path, name):
-    (tmp_path / "ablations.json").write_text(json.dumps({"shipped": {"mono": 1.0}}))
-    r = _run(
-        "keep_previous_release.py", "--name", name, "--description", "x",
-        "--results", str(tmp_path),
-    )  # fmt: skip
-    assert r.returncode != 0 and "stage<N>_<backbone>" in r.stderr
+def test_model_card_is_built_from_the_release_files(tmp_path):
+    """tools/model_card.py: the data and training commands, and every figure, come from the
+    JSON files it is given."""
+    from direg3d.train.loop import TrainConfig, _jsonable
 
-
-def test_model_card_lists_every_kept_stage_and_data_set(tmp_path):
-    stages = sorted((RESULTS / "stages").glob("stage*.json"), key=lambda p: int(p.stem[5:]))
-    cards = sorted((RESULTS / "data_cards").glob("*.json"))
-    assert len(stages) >= 7 and cards
+    cfg = _jsonable(TrainConfig(data=Path("/x/train_w2"), steps=5000, lr=5e-4, seed=23))
+    files = {
+        "summary": {"config": cfg, "steps": 4321, "wall_s": 600.0, "best_val_mono_mkpe_mm": 30.0,
+                    "machine": {"cpu": "Some CPU", "cores": 2, "isa": ["avx2"]}},
+        "data-card": {"frames": 10, "crops": 30, "stereo_pairs": 9, "generator_version": "g2",
+                      "merged_from": [{"path": "/x/a", "frames": 4, "seed": 1},
+                                      {"path": "/x/b", "frames": 6, "seed": 2}]},
+        "test-card": {"frames": 5, "seed": 999, "crops": 15, "stereo_pairs": 4},
+        "eval": _fake_eval(21.5),
+        "eval-int8": _fake_eval(22.25),
+        "roll": {"frames": 60, "seed": 4242, "rigs": {
+            "default_roll0": {"mono": {"mkpe_mm": 30.0, "ratio_to_roll0": 1.0},
+                              "stereo": {"mkpe_mm": 20.0, "ratio_to_roll0": 1.0}},
+            "quest3_like": {"mono": {"mkpe_mm": 33.0, "quest_to_default": 1.1},
+                            "stereo": {"mkpe_mm": 21.0, "quest_to_default": 1.05}}}},
+    }  # fmt: skip
+    args = []
+    for name, data in files.items():
+        (tmp_path / f"{name}.json").write_text(json.dumps(data))
+        args += [f"--{name}", str(tmp_path / f"{name}.json")]
     out = tmp_path / "card.md"
-    args = [a for s in stages for a in ("--train", str(s))]
-    args += [a for c in cards for a in ("--data-card", str(c))]
-    args += ["--eval", str(RESULTS / "eval_test.json")]
-    args += ["--eval-int8", str(RESULTS / "eval_test_int8.json")]
-    r = _run("model_card.py", *args, "--out", str(out))
+    r = _run_tool("model_card.py", *args, "--recipe", "recipes/r.json", "--out", str(out))
     assert r.returncode == 0, r.stderr
     text = out.read_text()
-    numbers = [int(s.stem[5:]) for s in stages]
-    for n in set(range(1, max(numbers) + 1)) - set(numbers):  # a stage that did not ship
-        assert f"- Stage {n}: trained, not shipped" in text
-    for i, s in zip(numbers, stages, strict=True):
-        summary = json.loads(s.read_text())
-        line = next(x for x in text.splitlines() if x.startswith(f"- Stage {i}: "))
-        assert f"{summary['steps']} steps" in line
-        assert f"--data {Path(summary['config']['data']).name} " in line
-        schedule = summary["config"].get("schedule", "steps")
-        assert (f"--schedule {schedule}" in line) == (schedule != "steps")
-        if "machine" in summary:  # recorded since stage 10
-            assert f" on {summary['machine']['cpu']}, " in line
-    for c in cards:
-        assert f"- Data `{c.stem}`: " in text
-    int8 = json.loads((RESULTS / "eval_test_int8.json").read_text())
-    assert f"| stereo, int8 ONNX | {int8['stereo']['mkpe_mm']:.2f} |" in text
-    bad = _run("model_card.py", "--data-card", str(tmp_path / "missing.json"), "--out", str(out))
+    assert "direg3d-synth --out a --frames 4 --seed 1" in text
+    assert "direg3d-synth --out train_w2 --merge a --merge b" in text
+    line = next(x for x in text.splitlines() if x.startswith("direg3d-train "))
+    assert "--recipe recipes/r.json" in line and "--steps 5000" in line and "--seed 23" in line
+    assert "--lr 0.0005" in line
+    assert "| stereo, int8 ONNX | 22.25 |" in text and "| mono | 21.50 |" in text
+    assert "| quest3_like | 33.00 | 21.00 | 1.100 | 1.050 |" in text
+    assert "4321 steps in 10.0 min on Some CPU" in text
+    bad = _run_tool("model_card.py", *args[:-2], "--eval", str(tmp_path / "missing.json"))
     assert bad.returncode != 0 and "missing.json" in bad.stderr
 
 
@@ -139,7 +130,7 @@ def test_val_compare_scores_the_held_out_frames_and_ships_only_a_better_candidat
 ):
     out = tmp_path / "compare.json"
     ck = str(small_export["checkpoint"])
-    r = _run(
+    r = _run_tool(
         "val_compare.py", "--data", str(small_export["data"].root), "--val-fraction", "0.3",
         "--model", f"previous={ck}", "--model", f"candidate={ck}", "--json", str(out),
     )  # fmt: skip
@@ -148,7 +139,7 @@ def test_val_compare_scores_the_held_out_frames_and_ships_only_a_better_candidat
     assert report["val_crops"] > 0 and report["ship"] is False
     assert report["previous"]["mono"] == report["candidate"]["mono"]
     assert report["previous"]["mono"]["mkpe_mm"] > 0
-    bad = _run("val_compare.py", "--data", "x", "--model", "only-a-path.pt")
+    bad = _run_tool("val_compare.py", "--data", "x", "--model", "only-a-path.pt")
     assert bad.returncode == 2 and "NAME=PATH" in bad.stderr
 
 

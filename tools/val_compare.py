@@ -1,6 +1,6 @@
 """Compare checkpoints on the validation frames of a training data set (the release decision).
 
-    python benchmarks/val_compare.py --data TRAIN --seed 7 \
+    python tools/val_compare.py --data TRAIN --seed 7 \
         --model previous=PREV.pt --model candidate=runs/stageN/last.pt --json OUT.json
 
 The frames are the ones ``direg3d-train --data TRAIN --seed SEED --val-fraction F`` held out
