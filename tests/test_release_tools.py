@@ -12,9 +12,9 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def _run_tool(script: str, *args: str) -> subprocess.CompletedProcess:
+def _run_in(folder: str, script: str, *args: str) -> subprocess.CompletedProcess:
     return subprocess.run(
-        [sys.executable, str(ROOT / "tools" / script), *args],
+        [sys.executable, str(ROOT / folder / script), *args],
         capture_output=True,
         text=True,
         cwd=ROOT,
@@ -22,12 +22,11 @@ def _run_tool(script: str, *args: str) -> subprocess.CompletedProcess:
 
 
 def _run(script: str, *args: str) -> subprocess.CompletedProcess:
-    return subprocess.run(
-        [sys.executable, str(ROOT / "benchmarks" / script), *args],
-        capture_output=True,
-        text=True,
-        cwd=ROOT,
-    )
+    return _run_in("benchmarks", script, *args)
+
+
+def _run_tool(script: str, *args: str) -> subprocess.CompletedProcess:
+    return _run_in("tools", script, *args)
 
 
 def _fake_eval(mkpe: float) -> dict:

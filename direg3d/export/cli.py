@@ -14,7 +14,6 @@ int8) come from ``--settings FILE`` (JSON).
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import time
 from dataclasses import dataclass
@@ -25,6 +24,7 @@ from tqdm import tqdm
 
 from direg3d.assets import DEFAULT_CHECKPOINT
 from direg3d.calibration.readers import CalibrationMethod, SynthCalibrationReader
+from direg3d.configfile import load_fields
 from direg3d.contract import OUTPUTS, OUTPUTS_2D
 from direg3d.export.onnx_export import INPUTS, example_inputs, export_onnx, torch_reference
 from direg3d.export.quantize import (
@@ -274,19 +274,11 @@ _PATHS = ("checkpoint", "out", "calibration", "test_data")
 
 
 def load_settings(path: Path) -> dict:
-    """ExportConfig fields from a JSON file (``method`` by name)."""
-    path = Path(path)
-    try:
-        data = json.loads(path.read_text())
-    except (OSError, ValueError) as exc:
-        raise ValueError(f"settings {path}: not readable ({exc})") from None
-    fields = {f.name for f in dataclasses.fields(ExportConfig)}
-    if not isinstance(data, dict) or set(data) - fields:
-        bad = sorted(set(data) - fields) if isinstance(data, dict) else data
-        raise ValueError(f"settings {path}: unknown ExportConfig fields {bad}")
+    """ExportConfig fields from a JSON (or YAML) file (``method`` by name)."""
+    data = load_fields(path, ExportConfig, "settings", _PATHS)
     if "method" in data:
         data["method"] = CalibrationMethod(data["method"])
-    return {k: Path(v) if k in _PATHS and v is not None else v for k, v in data.items()}
+    return data
 
 
 def config_from_args(argv: list[str] | None = None) -> ExportConfig:

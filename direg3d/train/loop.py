@@ -21,6 +21,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from direg3d.configfile import load_fields
 from direg3d.handmodel import HandModel
 from direg3d.machine import cpu_description
 from direg3d.model import Direg3dNet, NetworkConfig
@@ -558,32 +559,11 @@ _PATHS = ("data", "init", "out", "init_2d_head")
 
 def load_recipe(path: Path) -> dict:
     """A recipe: JSON (or YAML) of TrainConfig fields, the loss weights under ``weights``."""
-    path = Path(path)
-    if not path.is_file():
-        raise ValueError(f"recipe: no such file {path}")
-    try:
-        text = path.read_text()
-        if path.suffix in (".yaml", ".yml"):
-            import yaml
-
-            data = yaml.safe_load(text)
-        else:
-            data = json.loads(text)
-    except (OSError, ValueError) as exc:
-        raise ValueError(f"recipe {path}: not readable ({exc})") from None
-    if not isinstance(data, dict):
-        raise ValueError(f"recipe {path}: expected a mapping of TrainConfig fields")
-    fields = {f.name for f in dataclasses.fields(TrainConfig)}
-    unknown = set(data) - fields
-    if unknown:
-        raise ValueError(
-            f"recipe {path}: unknown fields {sorted(unknown)} (TrainConfig's: {sorted(fields)})"
-        )
+    data = load_fields(path, TrainConfig, "recipe", _PATHS)
     weights = data.pop("weights", {}) or {}
     names = {f.name for f in dataclasses.fields(LossWeights)}
     if not isinstance(weights, dict) or set(weights) - names:
         raise ValueError(f"recipe {path}: weights: expected LossWeights fields {sorted(names)}")
-    data = {k: Path(v) if k in _PATHS and v is not None else v for k, v in data.items()}
     return {**data, "weights": LossWeights(**weights)}
 
 
