@@ -18,6 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
+from direg3d.configfile import from_namespace
 from direg3d.geometry import default_rig
 from direg3d.machine import cpu_description
 from direg3d.runtime.budget import BudgetSettings
@@ -289,16 +290,8 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--no-torch", action="store_true")
     a = p.parse_args(argv)
     try:
-        cfg = BenchConfig(
-            crops=a.crops,
-            models=tuple(a.model or d.models),
-            threads=a.threads,
-            frames=a.frames,
-            json=a.json,
-            png=a.png,
-            budget_ms=a.budget_ms,
-            soak=a.soak,
-            torch_eager=not a.no_torch,
+        cfg = from_namespace(
+            BenchConfig, a, models=tuple(a.model or d.models), torch_eager=not a.no_torch
         )
         out = run(cfg)
     except ValueError as exc:

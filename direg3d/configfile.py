@@ -31,3 +31,11 @@ def load_fields(path: Path, config: type, kind: str, paths: tuple[str, ...] = ()
             f"{kind} {path}: unknown fields {sorted(unknown)} ({config.__name__}'s: {sorted(fields)})"
         )
     return {k: Path(v) if k in paths and v is not None else v for k, v in data.items()}
+
+
+def from_namespace(config: type, args, **overrides):
+    """``config`` from an argparse namespace: every field the namespace has by the same name,
+    then ``overrides`` (fields whose flag is spelt otherwise, e.g. ``--no-torch``)."""
+    names = {f.name for f in dataclasses.fields(config)}
+    given = {k: v for k, v in vars(args).items() if k in names}
+    return config(**{**given, **overrides})

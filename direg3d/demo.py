@@ -27,6 +27,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from direg3d.configfile import from_namespace
 from direg3d.geometry import default_rig
 
 
@@ -268,15 +269,7 @@ def main(argv: list[str] | None = None) -> None:
     )
     a = p.parse_args(argv)
     try:
-        cfg = DemoConfig(
-            out=a.out,
-            frames=a.frames,
-            seed=a.seed,
-            model=a.model,
-            sequences=a.sequences,
-            mono_from=a.mono_from,
-            mono_scale=not a.no_mono_scale,
-        )
+        cfg = from_namespace(DemoConfig, a, mono_scale=not a.no_mono_scale)
     except ValueError as exc:  # the config names the option; the CLI adds the dashes
         name, _, why = str(exc).partition(":")
         p.error(f"--{name.replace('_', '-')}:{why}")

@@ -259,16 +259,8 @@ def evaluate_builds(cfg: ExportConfig, report: dict) -> None:
 #: the flags ``direg3d-export`` keeps; the quantization experiments' knobs (which layers go
 #: int8, calibration method and count, reduce_range, float weights) are ExportConfig fields set
 #: in a settings file (``--settings FILE``, JSON)
-CLI_FIELDS = (
-    "checkpoint",
-    "out",
-    "int8",
-    "vnni_variant",
-    "fixed",
-    "calibration",
-    "test_data",
-    "threads",
-    "name",
+CLI_FIELDS = tuple(
+    "checkpoint out int8 vnni_variant fixed calibration test_data threads name".split()
 )
 _PATHS = ("checkpoint", "out", "calibration", "test_data")
 

@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
+from direg3d.configfile import from_namespace
 from direg3d.geometry import Rig
 from direg3d.synth.dataset import GENERATOR_VERSION, SynthConfig, generate_shard
 
@@ -196,17 +197,7 @@ def main(argv: list[str] | None = None) -> None:
         print(json.dumps({k: card[k] for k in ("frames", "hands", "crops", "stereo_pairs")}))
         return
     try:
-        cmd = SynthCommand(
-            out=a.out,
-            frames=a.frames,
-            seed=a.seed,
-            workers=a.workers,
-            frames_per_shard=a.frames_per_shard,
-            rigs=tuple(a.rig),
-            store_frames=a.store_frames,
-            preview=a.preview,
-        )
-        card = run(cmd)
+        card = run(from_namespace(SynthCommand, a, rigs=tuple(a.rig)))
     except ValueError as exc:
         raise SystemExit(f"direg3d-synth: {exc}") from None
     print(

@@ -530,29 +530,10 @@ def plot_curves(log_path: Path, out: Path) -> None:
 
 #: the flags ``direg3d-train`` keeps; every other TrainConfig field (and the loss weights) is
 #: set in a recipe file (``--recipe``), where a run's experiment-specific settings belong
-CLI_FIELDS = (
-    "data",
-    "out",
-    "init",
-    "resume",
-    "synth_frames",
-    "backbone",
-    "keypoints_2d",
-    "labels",
-    "steps",
-    "batch",
-    "pairs",
-    "lr",
-    "weight_decay",
-    "warmup",
-    "seed",
-    "schedule",
-    "max_minutes",
-    "val_fraction",
-    "val_every",
-    "log_every",
-    "threads",
-    "bf16",
+CLI_FIELDS = tuple(
+    "data out init resume synth_frames backbone keypoints_2d labels steps batch pairs "
+    "lr weight_decay warmup seed schedule max_minutes val_fraction val_every "
+    "log_every threads bf16".split()
 )
 _PATHS = ("data", "init", "out", "init_2d_head")
 
