@@ -23,8 +23,9 @@ from direg3d.export.onnx_export import (  # noqa: E402
     read_metadata,
     torch_reference,
 )
-from direg3d.runtime.predictor import make_session  # noqa: E402
+from direg3d.runtime.predictor import OnnxPredictor, make_session  # noqa: E402
 from direg3d.train.checkpoint import load_checkpoint  # noqa: E402
+from direg3d.train.evaluate import evaluate  # noqa: E402
 
 
 @pytest.fixture(scope="module")
@@ -56,13 +57,18 @@ def test_shipped_onnx_files_are_the_default_checkpoint(default_model, small_expo
     ref = torch_reference(net, norm, feed)
     fp32 = make_session(DEFAULT_FP32).run(None, feed)
     assert float(np.abs(fp32[0] - ref[0]).max()) <= 1e-4  # the shipped fp32 is this checkpoint
-    # the VNNI build is checked for agreement here too: on a host without VNNI its 8-bit u8s8
-    # products may saturate, which this bound would catch as well as a broken file
+    # the int8 builds against fp32 on a metric: MKPE on the small rendered set (~90 crops). Per
+    # crop they differ by a few millimetres where the network is unsure (a far mono hand); the
+    # VNNI build is checked here too: on a host without VNNI its 8-bit u8s8 products may
+    # saturate, which this bound would catch as well as a broken file
+    data = small_export["data"]
+    ref_rep = evaluate(OnnxPredictor(DEFAULT_FP32), data)
     for path, reduce_range in ((DEFAULT_INT8, True), (DEFAULT_INT8_VNNI, False)):
-        int8 = make_session(path).run(None, feed)
-        diff_mm = 1000 * np.linalg.norm(int8[0] - fp32[0], axis=-1).mean()
-        print(f"shipped {path.name} vs fp32 on 4 rendered crops: {diff_mm:.2f} mm mean difference")
-        assert diff_mm < 5.0, path.name
+        rep = evaluate(OnnxPredictor(path), data)
+        for head in ("mono", "stereo"):
+            delta = rep[head]["mkpe_mm"] - ref_rep[head]["mkpe_mm"]
+            print(f"shipped {path.name} - fp32, {head} MKPE: {delta:+.2f} mm")
+            assert abs(delta) < 2.0, (path.name, head, delta)
         assert path.stat().st_size <= DEFAULT_FP32.stat().st_size / 3
         q = json.loads(read_metadata(path)["quantization"])
         assert q["reduce_range"] is reduce_range and q["format"] == "QDQ"
