@@ -29,7 +29,9 @@ from direg3d.runtime.tracker import HandTracker, HandTrackerOptions
 @dataclass(frozen=True)
 class BenchConfig:
     crops: int = 4
-    models: tuple[str, ...] = ("int8", "fp32")
+    # () = the shipped int8 build and fp32 beside it where fp32 is installed (the runtime-only
+    # wheel carries the int8 builds alone)
+    models: tuple[str, ...] = ()
     threads: int = 2
     frames: int = 500
     warmup: int = 30
@@ -50,6 +52,14 @@ class BenchConfig:
             raise ValueError(f"threads: expected >= 1, got {self.threads}")
         if not self.budget_ms > 0:
             raise ValueError(f"budget_ms: expected > 0, got {self.budget_ms}")
+
+
+def _models(cfg: BenchConfig) -> tuple[str, ...]:
+    from direg3d.assets import DEFAULT_FP32
+
+    if cfg.models:
+        return cfg.models
+    return ("int8", "fp32") if DEFAULT_FP32.is_file() else ("int8",)
 
 
 def _resolve(model: str) -> Path:
@@ -235,9 +245,9 @@ def _histogram(results: list[dict], path: Path, budget: float) -> None:
 
 def run(cfg: BenchConfig) -> dict:
     if cfg.soak:
-        out = soak(cfg, cfg.models[0])
+        out = soak(cfg, _models(cfg)[0])
     else:
-        results = [bench_model(m, cfg) for m in cfg.models]
+        results = [bench_model(m, cfg) for m in _models(cfg)]
         torch_res = bench_torch(cfg) if cfg.torch_eager else None
         if cfg.png:
             _histogram(results, cfg.png, cfg.budget_ms)
@@ -291,7 +301,7 @@ def main(argv: list[str] | None = None) -> None:
     a = p.parse_args(argv)
     try:
         cfg = from_namespace(
-            BenchConfig, a, models=tuple(a.model or d.models), torch_eager=not a.no_torch
+            BenchConfig, a, models=tuple(a.model or ()), torch_eager=not a.no_torch
         )
         out = run(cfg)
     except ValueError as exc:
