@@ -11,7 +11,7 @@ of the keypoint head and the hand layer (``NetworkConfig.keypoints_param_weight`
 (w, scale) then blends and fuses the same outputs. The report lists mono and stereo MKPE,
 root-relative MPJPE and PA-MPJPE per pair, and the pair with the lowest sum of the mono and
 stereo MKPE: ``RayFusionSettings.spread_scale``'s default records the scale, the shipped
-checkpoint's network config the weight (``scripts/release_default_model.sh``).
+checkpoint's network config the weight (``KEYPOINTS_PARAM_WEIGHT=w tools/release.sh``).
 
 ``--oracle-sigmas 1 2 3`` also fuses the 3D heads with the true 2D keypoints plus Gaussian
 noise of that many pixels per axis (any model, with or without a 2D head): how precise a 2D
