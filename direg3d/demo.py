@@ -91,7 +91,7 @@ def _track_sequence(config: DemoConfig, tracker, model, seed: int, picture: bool
     from direg3d.synth.background import sample_background
     from direg3d.synth.dataset import render_scene
     from direg3d.synth.props import PropOptions
-    from direg3d.synth.render import Lighting, Skin
+    from direg3d.synth.render import Lighting, Skin, hand_texture
     from direg3d.synth.scene import RIG_MIRROR, DetectorSimulation, Scene, SceneHand, hand_props
 
     rng = np.random.default_rng(seed)
@@ -104,6 +104,7 @@ def _track_sequence(config: DemoConfig, tracker, model, seed: int, picture: bool
     keep = set(np.linspace(0, config.frames - 1, config.strip).round().astype(int))
     # one scene: lights, skins and background stay fixed while the hands move
     lighting = Lighting.sample(rng)
+    texture = hand_texture(model)  # the hand's crease and nail coordinates, once
     skins = [Skin.sample(rng) for _ in range(2)]
     noise = [s.variation * rng.standard_normal(model.num_vertices) for s in skins]
     cam0 = rig.cameras[0].camera
@@ -124,7 +125,7 @@ def _track_sequence(config: DemoConfig, tracker, model, seed: int, picture: bool
             for p in hand_props(np.random.default_rng([seed, h]), model, hand, h, PropOptions())
         ]
         scene = Scene(rig, hands, props)
-        views = render_scene(scene, model, rng, lighting, skins, background, noise)
+        views = render_scene(scene, model, rng, lighting, skins, background, noise, texture)
         frames = {rc.name: v.image for rc, v in zip(rig, views, strict=True)}
         dets = []
         for rc, view in zip(rig, views, strict=True):

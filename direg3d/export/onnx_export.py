@@ -97,7 +97,6 @@ def model_metadata(net: Direg3dNet, norm: Normalizers, fixed: bool, with_decoder
     return {
         "format_version": FORMAT_VERSION,
         "contract": contract.to_json(),
-        "hand_template_id": contract.hand_template_id,
         "normalization": json.dumps(norm.to_dict()),
         "variant": "fixed" if fixed else "dynamic",
         "with_decoder": json.dumps(contract.with_decoder),

@@ -7,9 +7,6 @@ from enum import Enum
 
 import numpy as np
 
-#: the hand sides, as ``Detection.side`` and ``HandResult.side`` name them
-SIDES = ("right", "left")
-
 
 class Handedness(str, Enum):
     """A hand's side; its values are the strings ``Detection.side`` and ``HandResult.side``
@@ -17,6 +14,10 @@ class Handedness(str, Enum):
 
     RIGHT = "right"
     LEFT = "left"
+
+
+#: the hand sides, as ``Detection.side`` and ``HandResult.side`` name them
+SIDES = tuple(h.value for h in Handedness)
 
 
 class SkipReason(str, Enum):

@@ -74,10 +74,8 @@ class ModelSession:
         c = self.contract
         self._crop_valid = np.zeros(c.max_crops, np.float32)
         self._pair_valid = np.zeros(c.max_pairs, np.float32)
-        self._pairs_fixed = (
-            np.stack([np.arange(0, 2 * c.max_pairs, 2), np.arange(1, 2 * c.max_pairs, 2)], 1)
-            % c.max_crops
-        )
+        # the fixed variant's pair slots: crops (0, 1), (2, 3), ...
+        self._pairs_fixed = np.arange(2 * c.max_pairs, dtype=np.int64).reshape(-1, 2) % c.max_crops
         self._stereo_fixed = np.zeros((c.max_pairs, c.stereo_dim), np.float32)
         self._pad = np.zeros((c.max_crops, 1, c.crop_size, c.crop_size), np.uint8)
 

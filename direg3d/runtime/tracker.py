@@ -133,6 +133,12 @@ class _Crop:
     detection: int | None = None  # index in the frame's detections (None: predicted)
 
 
+def _skip(detection: int | None, camera: str, side: str, reason: SkipReason, why: str) -> Skip:
+    """A skipped box: ``detections[i] (camera, side): why``, or ``predicted box (...)``."""
+    what = "predicted box" if detection is None else f"detections[{detection}]"
+    return Skip(f"{what} ({camera}, {side}): {why}", reason, detection, camera, side)
+
+
 class HandTracker:
     """Create with :meth:`create` (or the constructor); use as a context manager."""
 
@@ -268,27 +274,12 @@ class HandTracker:
             elif images[k] is None:
                 why = (SkipReason.NO_FRAME, f"no frame for camera {d.camera!r}")
             if why:
-                skipped.append(
-                    Skip(
-                        f"detections[{i}] ({d.camera}, {d.side}): {why[1]}",
-                        why[0],
-                        i,
-                        d.camera,
-                        d.side,
-                    )
-                )
+                skipped.append(_skip(i, d.camera, d.side, *why))
                 continue
             key = (k, d.side)
             if key in best:
-                skipped.append(
-                    Skip(
-                        f"detections[{i}] ({d.camera}, {d.side}): duplicate hand, kept the higher score",
-                        SkipReason.DUPLICATE,
-                        i,
-                        d.camera,
-                        d.side,
-                    )
-                )
+                why = "duplicate hand, kept the higher score"
+                skipped.append(_skip(i, d.camera, d.side, SkipReason.DUPLICATE, why))
                 if best[key].score >= d.score:
                     continue
             best[key] = _Crop(k, d.side, box, float(d.score), True, i)
@@ -437,16 +428,7 @@ class HandTracker:
                 kept.append(c)
             except ValueError as exc:
                 name = self.rig.names[c.camera]
-                what = f"detections[{c.detection}]" if c.from_detection else "predicted box"
-                skipped.append(
-                    Skip(
-                        f"{what} ({name}, {c.side}): {exc}",
-                        SkipReason.OUTSIDE_LENS,
-                        c.detection,
-                        name,
-                        c.side,
-                    )
-                )
+                skipped.append(_skip(c.detection, name, c.side, SkipReason.OUTSIDE_LENS, str(exc)))
         return (kept, views_of(kept)) if kept else (kept, None)
 
     def _shed(self, crops: list[_Crop], level: int) -> list[_Crop]:
@@ -527,16 +509,18 @@ class HandTracker:
             kps = self._filters[side](kps, timestamp)
             # the mesh and the hand's rotation follow the filtered skeleton: the rigid motion
             # that takes the raw keypoints onto the filtered ones (identity when unfiltered)
-            mr, mk = raw.mean(0), kps.mean(0)
-            turn = kabsch_rotations((raw - mr)[None], (kps - mk)[None])[0]
-            verts = (verts - mr) @ turn.T + mk
+            turn = np.eye(3)
+            if kps is not raw:
+                mr, mk = raw.mean(0), kps.mean(0)
+                turn = kabsch_rotations((raw - mr)[None], (kps - mk)[None])[0]
+                verts = (verts - mr) @ turn.T + mk
             hand = HandResult(
                 side=side,
                 keypoints=kps,
                 vertices=verts,
                 confidence=conf,
-                pose=out[pre + "pose"][row].copy(),
-                shape=out[pre + "shape"][row].copy(),
+                pose=out[pre + "pose"][row],  # HandResult keeps read-only copies
+                shape=out[pre + "shape"][row],
                 global_rotation=turn @ r @ out[pre + "rotation"][row],
                 views=views,
                 stereo=pre == "pair_",

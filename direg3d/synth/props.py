@@ -65,6 +65,13 @@ def _tube(
     )
 
 
+def _arm_radii(t: np.ndarray, size: float) -> tuple[np.ndarray, np.ndarray]:
+    """Half width and half thickness (metres) of a forearm at distances ``t`` from the wrist:
+    widening over its first 20 cm (x hand size) from the wrist's 25 x 16 mm."""
+    grow = np.clip(t / (0.2 * size), 0.0, 1.0)
+    return (0.025 + 0.009 * grow) * size, (0.016 + 0.011 * grow) * size
+
+
 def forearm(
     rng: np.random.Generator,
     wrist: np.ndarray,
@@ -90,14 +97,10 @@ def forearm(
     u /= np.linalg.norm(u)
     v = np.cross(d, u)
     length = rng.uniform(0.22, 0.32) * size
-    t = np.array([-0.012, 0.0, 0.02, 0.05, 0.09, 0.14, 0.2, 0.26, 1.0]) * np.array(
-        [size, size, size, size, size, size, size, size, length]
-    )
-    t[-1] = max(length, t[-2] + 0.01)
+    t = np.array([-0.012, 0.0, 0.02, 0.05, 0.09, 0.14, 0.2, 0.26]) * size
+    t = np.append(t, max(length, t[-1] + 0.01))
     centres = wrist + t[:, None] * d
-    grow = np.clip(t / (0.2 * size), 0.0, 1.0)
-    ru = (0.025 + 0.009 * grow) * size
-    rv = (0.016 + 0.011 * grow) * size
+    ru, rv = _arm_radii(t, size)
     ru[0] *= 0.9
     rv[0] *= 0.9
     verts, faces = _tube(centres, u, v, ru, rv)
@@ -107,11 +110,9 @@ def forearm(
         start = rng.uniform(0.02, 0.16) * size
         ts = np.linspace(start, t[-1], 6)
         cs = wrist + ts[:, None] * d
-        g = np.clip(ts / (0.2 * size), 0.0, 1.0)
         extra = rng.uniform(0.006, 0.022)
-        su = (0.025 + 0.009 * g) * size + extra
-        sv = (0.016 + 0.011 * g) * size + extra
-        sverts, sfaces = _tube(cs, u, v, su, sv)
+        su, sv = _arm_radii(ts, size)
+        sverts, sfaces = _tube(cs, u, v, su + extra, sv + extra)
         base = rng.uniform(0.05, 0.9)
         stripes = rng.random() < 0.3
         k = np.arange(sverts.shape[0])

@@ -66,6 +66,10 @@ def read_checkpoint(path: Path) -> dict:
     return ck
 
 
+#: state-dict keys that belong to the hand (its template and pose prior), not the learnt network
+_HAND_CONSTANTS = ("pose_mean", "layer.")
+
+
 def load_checkpoint(
     path: Path, hand_model: HandModel | None = None, weights_only_init: bool = False
 ) -> tuple[Direg3dNet, Normalizers, dict]:
@@ -87,11 +91,10 @@ def load_checkpoint(
                 f"{model.template_id!r} ({RETIRED_TEMPLATES.get(made_on, 'another hand')}); its "
                 "outputs would be wrong: retrain, or fine-tune from it (direg3d-train --init)"
             )
-        hand_constants = ("pose_mean", "layer.")
-        state = {k: v for k, v in state.items() if not k.startswith(hand_constants)}
+        state = {k: v for k, v in state.items() if not k.startswith(_HAND_CONSTANTS)}
     net = Direg3dNet(model, NetworkConfig(**ck["network"]))
     missing, unexpected = net.load_state_dict(state, strict=made_on == model.template_id)
-    if unexpected or any(not k.startswith(("pose_mean", "layer.")) for k in missing):
+    if unexpected or any(not k.startswith(_HAND_CONSTANTS) for k in missing):
         raise ValueError(f"checkpoint {path}: weights do not fit the network ({unexpected[:3]})")
     net.eval()
     return net, Normalizers.from_dict(ck["normalizers"]), ck
