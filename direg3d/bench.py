@@ -1,10 +1,13 @@
-"""``direg3d-bench --crops 4 [--model int8|fp32|PATH ...] [--threads N] [--frames N] [--json F]``.
+"""``direg3d-bench --crops 4 [--detector [PATH]] [--model int8|fp32|PATH ...] [--threads N]
+[--frames N] [--json F]``.
 
 End-to-end ``HandTracker.track`` latency on synthetic frames with ``--crops`` detections (two
 hands x two cameras for 4), per stage p50/p90/p99/max, the share of frames within the budget,
 fp32 and int8 (and torch eager where torch is installed) side by side in one run, RSS and model
 size, and a latency histogram PNG. ``--soak N`` instead runs N frames and reports memory and p99
-over time.
+over time. ``--detector`` times the worst case of detection: the built-in detector on both
+frames of every frame plus the crops (its own stage, ``stages_ms.detector``); without it the
+detector is off.
 """
 
 from __future__ import annotations
@@ -22,6 +25,7 @@ from direg3d.configfile import from_namespace
 from direg3d.geometry import default_rig
 from direg3d.machine import cpu_description
 from direg3d.runtime.budget import BudgetSettings
+from direg3d.runtime.detector import DetectorOptions
 from direg3d.runtime.results import Detection
 from direg3d.runtime.tracker import HandTracker, HandTrackerOptions
 
@@ -40,6 +44,8 @@ class BenchConfig:
     budget_ms: float = 9.0
     soak: int = 0
     torch_eager: bool = True
+    detector: bool = False
+    detector_model: Path | None = None  # default: the shipped int8 detector
 
     def __post_init__(self) -> None:
         if self.frames < 1:
@@ -117,10 +123,20 @@ def _stats(ms: np.ndarray) -> dict:
     }
 
 
+def _detector_options(cfg: BenchConfig) -> DetectorOptions:
+    """Off, or (``--detector``) on every frame beside the passed detections."""
+    if not cfg.detector:
+        return DetectorOptions(mode="off")
+    if cfg.detector_model is not None:
+        return DetectorOptions(mode="always", interval=1, model_path=cfg.detector_model)
+    return DetectorOptions(mode="always", interval=1)
+
+
 def bench_model(model: str, cfg: BenchConfig) -> dict:
     rig, frames, dets = _inputs(cfg.crops)
     path = _resolve(model)
     opts = HandTrackerOptions(
+        detector=_detector_options(cfg),
         model_path=path,
         rig=rig,
         threads=cfg.threads,
@@ -135,19 +151,33 @@ def bench_model(model: str, cfg: BenchConfig) -> dict:
         rows = []
         for i in range(cfg.frames):
             r = tracker.track(frames, dets, (cfg.warmup + i) / 30).timings
-            rows.append((r.total_ms, r.preprocess_ms, r.inference_ms, r.postprocess_ms))
+            rows.append(
+                (r.total_ms, r.preprocess_ms, r.inference_ms, r.postprocess_ms, r.detector_ms)
+            )
         rss = _rss_mb()
+        detector = tracker.detector
     t = np.array(rows)
+    stages = {
+        "preprocess": _stats(t[:, 1]),
+        "inference": _stats(t[:, 2]),
+        "postprocess": _stats(t[:, 3]),
+        "pre_plus_post": _stats(t[:, 1] + t[:, 3]),
+    }
+    if detector is not None:
+        stages["detector"] = _stats(t[:, 4])
     return {
         "model": model,
         "path": str(path),
         "size_bytes": path.stat().st_size,
         "end_to_end_ms": _stats(t[:, 0]),
-        "stages_ms": {
-            "preprocess": _stats(t[:, 1]),
-            "inference": _stats(t[:, 2]),
-            "postprocess": _stats(t[:, 3]),
-            "pre_plus_post": _stats(t[:, 1] + t[:, 3]),
+        "stages_ms": stages,
+        "detector": None
+        if detector is None
+        else {
+            "path": str(detector.path),
+            "size_bytes": detector.path.stat().st_size,
+            "every_frame": True,
+            "cameras": len(rig),
         },
         "within_budget": float((t[:, 0] <= cfg.budget_ms).mean()),
         "rss_mb": rss,
@@ -188,6 +218,7 @@ def soak(cfg: BenchConfig, model: str) -> dict:
     rig, frames, dets = _inputs(cfg.crops)
     opts = HandTrackerOptions(
         model_path=_resolve(model),
+        detector=_detector_options(cfg),
         rig=rig,
         threads=cfg.threads,
         detection_free=False,
@@ -254,6 +285,7 @@ def run(cfg: BenchConfig) -> dict:
         first = results[0]
         out = {
             "crops": cfg.crops,
+            "detector": first["detector"],
             "model": first["model"],
             "end_to_end_ms": first["end_to_end_ms"],
             "stages_ms": first["stages_ms"],
@@ -298,10 +330,22 @@ def main(argv: list[str] | None = None) -> None:
         "--soak", type=int, default=0, help="frames of a soak run (memory and p99 over time)"
     )
     p.add_argument("--no-torch", action="store_true")
+    p.add_argument(
+        "--detector",
+        nargs="?",
+        const="shipped",
+        default=None,
+        help="also run the built-in detector on every frame (optionally: its ONNX file)",
+    )
     a = p.parse_args(argv)
     try:
         cfg = from_namespace(
-            BenchConfig, a, models=tuple(a.model or ()), torch_eager=not a.no_torch
+            BenchConfig,
+            a,
+            models=tuple(a.model or ()),
+            torch_eager=not a.no_torch,
+            detector=a.detector is not None,
+            detector_model=None if a.detector in (None, "shipped") else Path(a.detector),
         )
         out = run(cfg)
     except ValueError as exc:

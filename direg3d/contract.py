@@ -134,3 +134,63 @@ class ModelContract:
             raise ValueError(
                 f"{source}: outputs {got_out} differ from the contract's {self.outputs()}"
             )
+
+
+# --------------------------------------------------------------------------- the hand detector
+DETECTOR_FORMAT_VERSION = "direg3d-detector-1"
+
+
+@dataclass(frozen=True)
+class DetectorContract:
+    """What an exported hand detector takes and gives (``detector/``).
+
+    Input ``frames`` (N, 1, canvas, canvas) uint8: upright detector canvases
+    (``detector/frames.py``), one per camera. Output ``maps`` (N, 5, canvas / stride, canvas /
+    stride) float32: right and left centre logits, centre offset x, y in cells, log(box side /
+    size_unit_px); boxes are squares of ``box_padding`` x the hand's visible extent.
+    """
+
+    format_version: str = DETECTOR_FORMAT_VERSION
+    canvas_size: int = 160
+    stride: int = 8
+    map_channels: int = 5
+    size_unit_px: float = 16.0
+    box_padding: float = 1.2
+    sides: tuple[str, ...] = ("right", "left")
+    max_batch: int = 2  # one canvas per camera (the graph itself takes any N)
+
+    @property
+    def grid(self) -> int:
+        return self.canvas_size // self.stride
+
+    def to_json(self) -> str:
+        return json.dumps(asdict(self))
+
+    @classmethod
+    def from_json(cls, text: str, source: str = "detector") -> DetectorContract:
+        try:
+            data = json.loads(text)
+            data["sides"] = tuple(data["sides"])
+            return cls(**data)
+        except (TypeError, ValueError, KeyError) as exc:
+            raise ValueError(f"{source}: its detector contract is unreadable ({exc})") from None
+
+    def check_session(self, session, source: str) -> None:
+        """Refuse a graph whose input or output differs from the contract (named)."""
+        if self != DetectorContract(**{**asdict(self), "format_version": DETECTOR_FORMAT_VERSION}):
+            raise ValueError(f"{source}: detector contract {self} is not this direg3d's")
+        ins, outs = session.get_inputs(), session.get_outputs()
+        if [i.name for i in ins] != ["frames"] or ins[0].type != "tensor(uint8)":
+            raise ValueError(
+                f"{source}: inputs {[(i.name, i.type) for i in ins]}, the detector contract says "
+                "[('frames', 'tensor(uint8)')]"
+            )
+        if list(ins[0].shape[1:]) != [1, self.canvas_size, self.canvas_size]:
+            raise ValueError(
+                f"{source}: input 'frames' has shape {ins[0].shape}, the contract says "
+                f"[N, 1, {self.canvas_size}, {self.canvas_size}]"
+            )
+        if [o.name for o in outs] != ["maps"]:
+            raise ValueError(
+                f"{source}: outputs {[o.name for o in outs]}, the contract says ['maps']"
+            )

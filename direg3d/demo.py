@@ -1,9 +1,15 @@
 """``direg3d-demo``: the README's main job.
 
 Renders a synthetic stereo sequence of two moving hands with the default rig, tracks it with
-``HandTracker`` (the shipped int8 model by default; the detector simulation runs only where the
-tracker has no hand: detection-free tracking does the rest), prints MKPE and latency, and
-writes a PNG strip of both views with predicted (red) and true (green) skeletons.
+``HandTracker`` from the frames alone (the shipped int8 model and the built-in hand detector,
+which runs where the tracker has no hand: detection-free tracking does the rest), prints MKPE,
+missed hand-frames, the detector's figures and latency, and writes a PNG strip of both views
+with predicted (red) and true (green) skeletons and the detector's boxes (magenta).
+``--boxes simulated`` passes boxes simulated from the true masks instead (a detector that
+misses 30 % of them), for comparison; ``--json F`` writes the summary to F.
+
+A hand-frame is missed when at least one camera sees the hand (as much as the detector must
+find, ``detector/targets.py``) and the tracker gives no result for its side.
 
 One sequence's MKPE swings by several millimetres with its two hands' sizes and poses; with
 ``--sequences N`` the demo tracks N sequences (seeds ``seed`` .. ``seed + N - 1``, a fresh
@@ -44,6 +50,9 @@ class DemoConfig:
     sequences: int = 1
     mono_from: float = 1.0  # fraction of each sequence after which camera 2 is withheld
     mono_scale: bool = True  # the tracker's online mono scale calibration
+    boxes: str = "detector"  # "detector": the built-in detector; "simulated": from the masks
+    detector: Path | None = None  # detector ONNX (default: the shipped int8 build)
+    json: Path | None = None  # also write the summary here
 
     def __post_init__(self) -> None:
         if not 0 <= self.mono_from <= 1:
@@ -52,6 +61,8 @@ class DemoConfig:
             raise ValueError(f"frames: expected >= 2, got {self.frames}")
         if self.sequences < 1:
             raise ValueError(f"sequences: expected >= 1, got {self.sequences}")
+        if self.boxes not in ("detector", "simulated"):
+            raise ValueError(f"boxes: expected 'detector' or 'simulated', got {self.boxes!r}")
 
 
 def _sequence(rng, model, n: int):
@@ -86,6 +97,8 @@ def _sequence(rng, model, n: int):
 
 def _track_sequence(config: DemoConfig, tracker, model, seed: int, picture: bool) -> dict:
     """Render and track one sequence; per-hand-frame errors (mm), timings and picture rows."""
+    from direg3d.detector.metrics import detections_to_arrays
+    from direg3d.detector.targets import labels_from_views
     from direg3d.handmodel import BONES
     from direg3d.runtime import Detection
     from direg3d.synth.background import sample_background
@@ -100,6 +113,7 @@ def _track_sequence(config: DemoConfig, tracker, model, seed: int, picture: bool
     # a detector that misses 30 % of the time: detection-free tracking fills those frames
     detector = DetectorSimulation(miss_p=0.3, truncate_p=0.0)
     out = {"mono": [], "stereo": [], "latency": [], "pre_post": [], "lost": 0, "tracking": 0}
+    out.update(visible=0, from_detector=0, labels=[], scores=[], boxes=[], detector_ms=[])
     shots = []
     keep = set(np.linspace(0, config.frames - 1, config.strip).round().astype(int))
     # one scene: lights, skins and background stay fixed while the hands move
@@ -136,8 +150,22 @@ def _track_sequence(config: DemoConfig, tracker, model, seed: int, picture: bool
         if f >= mono_start and withheld is not None:
             frames.pop(withheld)
             dets = [d for d in dets if d.camera != withheld]
-        res = tracker.track(frames, dets, f / config.fps)
-        out["lost"] += 2 - len(res.hands)
+        cams = [rc.camera for rc in rig]
+        labels = labels_from_views(views, [h.side for h in hands], cams)
+        given = [k for k, rc in enumerate(rig) if rc.name in frames]
+        res = tracker.track(frames, dets if config.boxes == "simulated" else None, f / config.fps)
+        seen = {h.side for h in hands if labels.required[given, int(h.side == "left")].any()}
+        tracked = {h.side for h in res.hands}
+        out["visible"] += len(seen)
+        out["lost"] += len(seen - tracked)
+        out["from_detector"] += sum(h.from_detector for h in res.hands)
+        if res.detector_ran:
+            scores, boxes = detections_to_arrays(res.detections, list(rig.names))
+            ran = [rig.index(name) for name in res.detector_cameras]
+            out["labels"].append(_rows(labels, ran, f))
+            out["scores"].append(scores[ran])
+            out["boxes"].append(boxes[ran])
+            out["detector_ms"].append(res.timings.detector_ms)
         out["latency"].append(res.timings.total_ms)
         out["pre_post"].append(res.timings.preprocess_ms + res.timings.postprocess_ms)
         out["tracking"] += sum(not h.from_detection for h in res.hands)
@@ -153,10 +181,52 @@ def _track_sequence(config: DemoConfig, tracker, model, seed: int, picture: bool
                     _draw(img, rc, hand.keypoints, (60, 220, 60), BONES)
                 for hr in res.hands:
                     _draw(img, rc, hr.keypoints, (40, 40, 255), BONES)
+                for d in res.detections:
+                    if d.camera == rc.name:
+                        x0, y0, x1, y1 = np.round(d.box).astype(int)
+                        cv2.rectangle(img, (x0, y0), (x1, y1), (255, 0, 255), 1)
+                        label = f"{d.side[0].upper()} {d.score:.2f}"
+                        cv2.putText(img, label, (x0, y0 - 3), 0, 0.45, (255, 0, 255), 1)
                 cv2.putText(img, f"frame {f} {rc.name}", (8, 22), 0, 0.6, (255, 255, 255), 1)
                 panels.append(img)
             shots.append(np.concatenate(panels, axis=1))
     out["shots"] = shots
+    return out
+
+
+def _rows(labels, rows: list[int], frame: int):
+    """The label rows of the cameras the detector looked at, as frame ``frame``."""
+    from direg3d.detector.targets import ImageLabels
+
+    r = np.asarray(rows)
+    return ImageLabels(
+        labels.boxes_raw[r],
+        labels.boxes_canvas[r],
+        labels.side[r],
+        labels.required[r],
+        np.full(len(r), frame, np.int32),
+        labels.camera[r],
+        labels.empty_frame[r],
+    )
+
+
+def _detector_figures(runs: list[dict]) -> dict | None:
+    """The detector's figures over every frame it ran on (``detector/metrics.py``)."""
+    from direg3d.detector.metrics import detection_report
+    from direg3d.detector.targets import concat_labels
+
+    parts = [lab for r in runs for lab in r["labels"]]
+    if not parts:
+        return None
+    labels = concat_labels(parts)
+    scores = np.concatenate([s for r in runs for s in r["scores"]])
+    boxes = np.concatenate([b for r in runs for b in r["boxes"]])
+    rep = detection_report(scores, boxes, labels, 0.0)
+    ms = [m for r in runs for m in r["detector_ms"]]
+    keep = ("recall_iou50", "precision_iou50", "side_accuracy", "required_hands", "false_hands")
+    out = {k: rep[k] for k in keep}
+    out["frames_run"] = len(parts)
+    out["detector_ms_p50"] = round(float(np.median(ms)), 3)
     return out
 
 
@@ -180,7 +250,14 @@ def run(config: DemoConfig) -> dict:
 
     rig = default_rig()
     model = HandModel.default()
-    opts = HandTrackerOptions(rig=rig, mono_scale=MonoScaleSettings(enabled=config.mono_scale))
+    from direg3d.runtime.detector import DetectorOptions
+
+    detector = DetectorOptions(mode="auto" if config.boxes == "detector" else "off")
+    if config.detector is not None:
+        detector = replace(detector, model_path=config.detector)
+    opts = HandTrackerOptions(
+        rig=rig, mono_scale=MonoScaleSettings(enabled=config.mono_scale), detector=detector
+    )
     if config.model is not None:
         opts = replace(opts, model_path=config.model)
     runs = []
@@ -207,7 +284,13 @@ def run(config: DemoConfig) -> dict:
         "mono_scale": config.mono_scale,
         "hands_tracked": len(mono) + len(stereo),
         "hands_tracked_mono": len(mono),
+        "boxes": config.boxes,
+        "hand_frames_visible": sum(r["visible"] for r in runs),
         "hand_frames_missed": sum(r["lost"] for r in runs),
+        "hand_frames_missed_share": round(
+            sum(r["lost"] for r in runs) / max(1, sum(r["visible"] for r in runs)), 4
+        ),
+        "hand_frames_from_detector": sum(r["from_detector"] for r in runs),
         "hand_frames_from_tracking_only": sum(r["tracking"] for r in runs),
         "mkpe_mm": _mean(mono + stereo),
         "mkpe_mono_mm": _mean(mono),
@@ -220,6 +303,7 @@ def run(config: DemoConfig) -> dict:
             float(np.median([p for r in runs for p in r["pre_post"]])), 3
         ),
         "picture": str(path),
+        "detector": _detector_figures(runs) if config.boxes == "detector" else None,
     }
     if config.sequences > 1:
         summary["per_sequence"] = [
@@ -230,6 +314,9 @@ def run(config: DemoConfig) -> dict:
             }
             for s, r in enumerate(runs)
         ]
+    if config.json is not None:
+        config.json.parent.mkdir(parents=True, exist_ok=True)
+        config.json.write_text(json.dumps(summary, indent=1))
     return summary
 
 
@@ -268,6 +355,16 @@ def main(argv: list[str] | None = None) -> None:
         action="store_true",
         help="turn off the tracker's mono scale learnt from stereo frames",
     )
+    p.add_argument(
+        "--boxes",
+        choices=("detector", "simulated"),
+        default=d.boxes,
+        help="hand boxes from the built-in detector (default) or simulated from the true masks",
+    )
+    p.add_argument(
+        "--detector", type=Path, default=None, help="detector ONNX (default: the shipped int8)"
+    )
+    p.add_argument("--json", type=Path, default=None, help="also write the summary to this file")
     a = p.parse_args(argv)
     try:
         cfg = from_namespace(DemoConfig, a, mono_scale=not a.no_mono_scale)

@@ -68,3 +68,41 @@ def small_export(tmp_path_factory):
         "fixed": fixed,
         "checkpoint": root / "small.pt",
     }
+
+
+@pytest.fixture(scope="session")
+def small_detector(tmp_path_factory):
+    """A hand detector trained for a few steps on a tiny set with detector frames, exported
+    fp32 + int8 (torch needed only to build it)."""
+    pytest.importorskip("torch")
+    from direg3d.detector.export import export_detector
+    from direg3d.detector.train import DetectorTrainConfig, train
+    from direg3d.synth.cli import SynthCommand, run
+    from direg3d.synth.dataset import SynthDataset
+
+    root = tmp_path_factory.mktemp("detector")
+    run(SynthCommand(root / "data", 16, 31, 1, 8, detector_frames=True))
+    run(SynthCommand(root / "empty", 4, 32, 1, 4, detector_frames=True, hands_p=(1.0, 0, 0)))
+    cfg = DetectorTrainConfig(
+        data=(root / "data", root / "empty"),
+        out=root / "run",
+        steps=12,
+        batch_size=8,
+        val_every=6,
+        warmup_steps=2,
+        val_share=0.2,
+        widths=(4, 8, 8, 8),
+    )
+    summary = train(cfg)
+    report = export_detector(
+        root / "run" / "detector.pt", root / "onnx", True, root / "data", root / "data"
+    )
+    return {
+        "root": root,
+        "data": SynthDataset(root / "data"),
+        "summary": summary,
+        "report": report,
+        "checkpoint": root / "run" / "detector.pt",
+        "fp32": root / "onnx" / "detector_fp32.onnx",
+        "int8": root / "onnx" / "detector_int8.onnx",
+    }

@@ -24,3 +24,16 @@ def shipped_int8_model(cpu: dict | None = None) -> Path:
     if has_vnni(cpu) and DEFAULT_INT8_VNNI.exists():
         return DEFAULT_INT8_VNNI
     return DEFAULT_INT8
+
+
+#: the built-in hand detector (``direg3d-train-detector``, exported by ``direg3d-export
+#: --detector``): fp32, and int8 with 7-bit weights (safe on every x86 CPU)
+DETECTOR_CHECKPOINT = ASSETS / "detector_default.pt"
+DETECTOR_FP32 = ASSETS / "detector_fp32.onnx"
+DETECTOR_INT8 = ASSETS / "detector_int8.onnx"
+
+
+def shipped_detector() -> Path:
+    """The shipped detector the tracker loads by default (``docs/ARCHITECTURE.md``, "The hand
+    detector", says why this build)."""
+    return DETECTOR_INT8

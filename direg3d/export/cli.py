@@ -1,5 +1,6 @@
 """``direg3d-export [--int8] [--vnni-variant] [--fixed] [--checkpoint PATH] [--calibration DATA]
-[--test-data DATA] [--settings FILE] [--out DIR]``.
+[--test-data DATA] [--settings FILE] [--out DIR]``; ``direg3d-export --detector CKPT [--int8]
+...`` exports the hand detector instead (``detector/export.py``).
 
 Exports the fp32 inference graph (and with ``--fixed`` the static 4-crop/2-pair variant),
 verifies it (``onnx.checker`` full check; onnxruntime vs torch on the same inputs), quantizes it
@@ -296,7 +297,14 @@ def config_from_args(argv: list[str] | None = None) -> ExportConfig:
     p.add_argument("--test-data", type=Path, default=None, help="data set for MKPE fp32 vs int8")
     p.add_argument("--threads", type=int, default=None)
     p.add_argument("--name", default=None)
+    p.add_argument(
+        "--detector",
+        type=Path,
+        default=None,
+        help="export this hand-detector checkpoint (direg3d-train-detector) instead",
+    )
     a = vars(p.parse_args(argv))
+    a.pop("detector")
     settings = a.pop("settings")
     try:
         base = load_settings(settings) if settings is not None else {}
@@ -305,10 +313,27 @@ def config_from_args(argv: list[str] | None = None) -> ExportConfig:
         raise SystemExit(f"direg3d-export: {exc}") from None
 
 
+def _detector_flag(argv: list[str] | None) -> Path | None:
+    p = argparse.ArgumentParser(add_help=False)
+    p.add_argument("--detector", type=Path, default=None)
+    return p.parse_known_args(argv)[0].detector
+
+
 def main(argv: list[str] | None = None) -> None:
     cfg = config_from_args(argv)
+    detector = _detector_flag(argv)
     try:
-        report = run(cfg)
+        if detector is not None:
+            from direg3d.detector.export import export_detector
+
+            if not detector.is_file():
+                raise ValueError(f"detector: no such file {detector}")
+            report = export_detector(
+                detector, cfg.out, cfg.int8, cfg.calibration, cfg.test_data, cfg.threads
+            )
+            (cfg.out / "detector_export_report.json").write_text(json.dumps(report, indent=1))
+        else:
+            report = run(cfg)
     except ValueError as exc:
         raise SystemExit(f"direg3d-export: {exc}") from None
     print(json.dumps(report, indent=1))

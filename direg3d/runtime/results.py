@@ -94,6 +94,7 @@ class FrameTimings:
     rolling_p99_ms: float = 0.0
     budget_ms: float = 0.0
     shed_level: int = 0
+    detector_ms: float = 0.0  # the built-in detector (0 on frames it did not run)
 
 
 @dataclass(frozen=True, eq=False)
@@ -104,7 +105,9 @@ class HandResult:
     the predicted variance; pose (45,) and shape (10,) of the hand model (a left hand's are
     those of the right hand it mirrors); global_rotation (3, 3) the hand frame in the rig frame
     (for a left hand, of the mirrored right hand, with the mirror applied: det = -1);
-    views: camera names whose crops were used (two: fused by the stereo head); mono_scale: the
+    views: camera names whose crops were used (two: fused by the stereo head); from_detection:
+    a crop came from a box (passed or the built-in detector's) rather than from the last frame's
+    hand; from_detector: from the built-in detector's box; mono_scale: the
     factor a mono result was scaled by about its camera centre (``HandTracker.mono_scale``; 1
     for stereo results and uncalibrated mono ones).
     """
@@ -120,6 +123,7 @@ class HandResult:
     stereo: bool
     from_detection: bool = True
     mono_scale: float = 1.0
+    from_detector: bool = False
 
     def __post_init__(self) -> None:
         # read-only copies: the tracker keeps the result to predict the next frame's boxes, so
@@ -133,12 +137,20 @@ class HandResult:
 @dataclass(frozen=True, eq=False)
 class HandTrackerResult:
     """All hands of one frame, the frame's timings, and what was skipped and why
-    (:class:`Skip`: a message with a typed reason)."""
+    (:class:`Skip`: a message with a typed reason); ``detections``: the built-in detector's
+    boxes of this frame, ``detector_cameras``: the cameras it looked at (none: it did not run,
+    ``HandTrackerOptions.detector``)."""
 
     timestamp: float
     hands: tuple[HandResult, ...]
     timings: FrameTimings
     skipped: tuple[str, ...] = field(default_factory=tuple)
+    detections: tuple[Detection, ...] = field(default_factory=tuple)
+    detector_cameras: tuple[str, ...] = field(default_factory=tuple)
+
+    @property
+    def detector_ran(self) -> bool:
+        return bool(self.detector_cameras)
 
     def hand(self, side: str) -> HandResult | None:
         for h in self.hands:

@@ -1,7 +1,7 @@
-"""``HandTracker``: frames + detections in, 3D hands in the rig frame out, one forward pass.
+"""``HandTracker``: frames (+ detections) in, 3D hands in the rig frame out, one forward pass.
 
-Data flow of one frame: validate -> (detection-free) predicted boxes for hands without a
-detection -> choose <= 4 crops by score, drop what the latency budget sheds -> square, mirror
+Data flow of one frame: validate -> the built-in detector where its policy says (below) ->
+(detection-free) predicted boxes for hands without a detection -> choose <= 4 crops by score, drop what the latency budget sheds -> square, mirror
 left hands, R_vc, metadata, crop affines for all boxes in one vectorised pass -> crops into the
 preallocated batch -> one ``session.run`` -> (a model with the 2D head) 3D keypoints fused with
 the 2D keypoints' rays, ``geometry/ray_fusion.py`` -> virtual camera -> camera -> rig,
@@ -13,6 +13,16 @@ box, a box entirely off the image or one centred past the lens' valid angle is s
 in ``result.skipped``; the frame's other detections are still tracked); of duplicate
 detections of one hand in one camera the higher score is kept. The tracker stays usable after
 any of these.
+
+The built-in detector (``runtime/detector.py``, ``DetectorOptions``) runs when ``track`` gets no
+detections (mode "auto"; "always": beside them too; "off": never): every frame while a side is
+not tracked, every ``interval`` frames while both are. Precedence per camera and side: a passed
+detection, then the tracked hand's predicted box (unless the detector's box of that side has
+left it, IoU < ``REANCHOR_IOU``: the track drifted, and the detector's box re-anchors it), then
+the detector's box. A detector box that overlaps another side's tracked hand (IoU >=
+``IDENTITY_IOU``) is dropped: a track keeps its side. Latency budget: above shed level 0 the
+detector looks at one camera a frame (alternating) and skips the while-tracked refresh; then
+crops are shed as ``runtime/budget.py`` says.
 """
 
 from __future__ import annotations
@@ -26,6 +36,7 @@ from pathlib import Path
 
 import numpy as np
 
+from direg3d.detector.decode import box_iou
 from direg3d.geometry import Rig, default_rig
 from direg3d.geometry.mirror import MIRROR_CAMERA, mirror_transform
 from direg3d.geometry.ray_fusion import RayFusionSettings, fuse_frame
@@ -33,6 +44,7 @@ from direg3d.geometry.stereo import stereo_extrinsics
 from direg3d.geometry.transforms import kabsch_rotations
 from direg3d.geometry.views import camera_params, prepare_views, warp_crops
 from direg3d.runtime.budget import BudgetSettings, LatencyBudget
+from direg3d.runtime.detector import DetectorOptions, HandDetector
 from direg3d.runtime.filters import OneEuroFilter, OneEuroSettings
 from direg3d.runtime.results import (
     SIDES,
@@ -48,6 +60,10 @@ from direg3d.runtime.session import ModelSession
 
 #: keypoint confidence = exp(-sigma / CONFIDENCE_SCALE_M), sigma the predicted error scale
 CONFIDENCE_SCALE_M = 0.05
+#: a detector box of a tracked side replaces the predicted box below this IoU with it
+REANCHOR_IOU = 0.3
+#: a detector box overlapping another side's predicted box this much is that hand, not a new one
+IDENTITY_IOU = 0.5
 
 
 def _default_model() -> Path:
@@ -78,7 +94,8 @@ class HandTrackerOptions:
     ``MonoScaleSettings(enabled=False)``: no correction. ray_fusion: how a model with the 2D
     head refines its 3D keypoints with the 2D keypoints' rays (one view: across the ray; two
     views: triangulated against the prediction); ``RayFusionSettings(enabled=False)``: the 3D
-    heads alone. Models without the 2D head ignore it.
+    heads alone. Models without the 2D head ignore it. detector: the built-in hand detector
+    (``DetectorOptions``: mode, interval, threshold, model file).
     """
 
     model_path: Path = field(default_factory=_default_model)
@@ -95,6 +112,7 @@ class HandTrackerOptions:
     hand_size_m: float | None = None
     mono_scale: MonoScaleSettings = field(default_factory=MonoScaleSettings)
     ray_fusion: RayFusionSettings = field(default_factory=RayFusionSettings)
+    detector: DetectorOptions = field(default_factory=DetectorOptions)
 
     def __post_init__(self) -> None:
         if self.hand_size_m is not None and not 0.5 <= self.hand_size_m <= 1.2:
@@ -131,21 +149,33 @@ class _Crop:
     score: float
     from_detection: bool
     detection: int | None = None  # index in the frame's detections (None: predicted)
+    from_detector: bool = False  # the built-in detector's box
 
 
-def _skip(detection: int | None, camera: str, side: str, reason: SkipReason, why: str) -> Skip:
+def _skip(
+    detection: int | None, camera: str, side: str, reason: SkipReason, why: str, what: str = ""
+) -> Skip:
     """A skipped box: ``detections[i] (camera, side): why``, or ``predicted box (...)``."""
-    what = "predicted box" if detection is None else f"detections[{detection}]"
+    what = what or ("predicted box" if detection is None else f"detections[{detection}]")
     return Skip(f"{what} ({camera}, {side}): {why}", reason, detection, camera, side)
 
 
 class HandTracker:
     """Create with :meth:`create` (or the constructor); use as a context manager."""
 
-    def __init__(self, options: HandTrackerOptions | None = None, session=None) -> None:
+    def __init__(
+        self, options: HandTrackerOptions | None = None, session=None, detector_session=None
+    ) -> None:
         self.options = options or HandTrackerOptions()
         o = self.options
         self.model = ModelSession(o.model_path, o.threads, session)
+        self.detector: HandDetector | None = None
+        if o.detector.mode != "off":
+            self.detector = HandDetector(
+                o.detector.model_path, o.rig, o.threads, o.detector.threshold, detector_session
+            )
+        self._since_detector = 0  # frames since the detector last ran
+        self._detector_camera = 0  # the camera it looks at next when shedding
         self.rig = o.rig
         self.cameras = [rc.camera for rc in self.rig]
         self._t_rig_cam = np.stack([rc.T_rig_cam for rc in self.rig])
@@ -177,6 +207,8 @@ class HandTracker:
             self._mono_scale = o.hand_size_m / c.mean_hand_size_m
         if o.warmup_runs:
             self.model.warm_up(o.warmup_runs)
+            if self.detector is not None:
+                self.detector.warm_up(o.warmup_runs)
 
     @classmethod
     def create(cls, options: HandTrackerOptions | None = None, **kwargs) -> HandTracker:
@@ -212,6 +244,7 @@ class HandTracker:
     def reset(self) -> None:
         self._last.clear()
         self._timestamp = None
+        self._since_detector = 0
         for f in self._filters.values():
             f.reset()
 
@@ -243,7 +276,15 @@ class HandTracker:
             out.append(img)
         return out
 
-    def _collect(self, images, detections: Sequence[Detection], skipped: list[str]) -> list[_Crop]:
+    def _collect(
+        self,
+        images,
+        detections: Sequence[Detection],
+        skipped: list[str],
+        found: Sequence[Detection] = (),
+    ) -> list[_Crop]:
+        """Crops of the passed detections, the tracked hands' predicted boxes and the
+        detector's boxes (``found``), by the precedence in the module docstring."""
         best: dict[tuple[int, str], _Crop] = {}
         for i, d in enumerate(detections):
             if not isinstance(d, Detection):
@@ -283,17 +324,57 @@ class HandTracker:
                 if best[key].score >= d.score:
                     continue
             best[key] = _Crop(k, d.side, box, float(d.score), True, i)
+        predicted: dict[tuple[int, str], np.ndarray] = {}
         if self.options.detection_free:
             for side, hand in self._last.items():
                 for k in range(len(self.cameras)):
-                    if (k, side) in best or images[k] is None:
+                    if images[k] is None:
                         continue
                     box = self._predict_box(k, hand)
                     if box is not None:
-                        best[(k, side)] = _Crop(
-                            k, side, box, float(hand.confidence.mean()) * 0.5, False
-                        )
+                        predicted[(k, side)] = box
+        for d in found:
+            k = self.rig.index(d.camera)
+            key, box = (k, d.side), np.asarray(d.box, np.float64)
+            if key in best:
+                continue  # a passed detection of this hand
+            others = [b for (kk, s), b in predicted.items() if kk == k and s != d.side]
+            if any(box_iou(box, b) >= IDENTITY_IOU for b in others):
+                continue  # another side's tracked hand: the track keeps its side
+            mine = predicted.get(key)
+            if mine is not None and box_iou(box, mine) >= REANCHOR_IOU:
+                continue  # the tracked hand: its predicted box stays
+            if not self.cameras[k].in_lens(0.5 * (box[:2] + box[2:])):
+                why = "box centre lies outside the lens' valid angle (no virtual camera there)"
+                what = "detector box"
+                skipped.append(_skip(None, d.camera, d.side, SkipReason.OUTSIDE_LENS, why, what))
+                continue
+            predicted.pop(key, None)
+            best[key] = _Crop(k, d.side, box, float(d.score), True, None, True)
+        for (k, side), box in predicted.items():
+            if (k, side) not in best:
+                hand = self._last[side]
+                best[(k, side)] = _Crop(k, side, box, float(hand.confidence.mean()) * 0.5, False)
         return list(best.values())
+
+    def _detect(self, images, detections, level: int) -> tuple[list[Detection], tuple[str, ...]]:
+        """The detector's boxes of this frame when its policy says it runs (module docstring);
+        returns (detections, the cameras it looked at)."""
+        d = self.options.detector
+        if self.detector is None or (d.mode == "auto" and detections is not None):
+            return [], ()
+        self._since_detector += 1
+        untracked = any(s not in self._last for s in SIDES)
+        refresh = d.interval > 0 and self._since_detector >= d.interval and level == 0
+        if not (untracked or refresh):
+            return [], ()
+        cams = [k for k in range(len(images)) if images[k] is not None]
+        if level >= 1 and len(cams) > 1:  # shedding: one camera a frame, alternating
+            self._detector_camera = (self._detector_camera + 1) % len(cams)
+            cams = [cams[self._detector_camera]]
+        self._since_detector = 0
+        found, _ = self.detector.detect(images, cams)
+        return found, tuple(self.rig.names[k] for k in cams)
 
     def _predict_box(self, k: int, hand: HandResult) -> np.ndarray | None:
         """Next frame's box: the previous 3D hand projected into camera k."""
@@ -314,9 +395,15 @@ class HandTracker:
 
     # ------------------------------------------------------------------ one frame
     def track(
-        self, frames: Mapping[str, np.ndarray], detections: Sequence[Detection], timestamp: float
+        self,
+        frames: Mapping[str, np.ndarray],
+        detections: Sequence[Detection] | None = None,
+        timestamp: float | None = None,
     ) -> HandTrackerResult:
-        """Track one frame. See the module docstring for validation and skips.
+        """Track one frame. See the module docstring for validation, skips and the detector.
+
+        ``detections``: your detector's boxes, or None to let the built-in detector find the
+        hands (``HandTrackerOptions.detector``).
 
         ``timestamp``: seconds, finite and not before the previous frame's (``reset()`` starts
         a new sequence). Bad input raises ``ValueError`` before anything changes, so the next
@@ -335,7 +422,10 @@ class HandTracker:
             self._busy.release()
 
     def _track(
-        self, frames: Mapping[str, np.ndarray], detections: Sequence[Detection], timestamp: float
+        self,
+        frames: Mapping[str, np.ndarray],
+        detections: Sequence[Detection] | None,
+        timestamp: float | None,
     ) -> HandTrackerResult:
         if self.model.session is None:
             raise ValueError("tracker: closed; create a new HandTracker")
@@ -349,28 +439,33 @@ class HandTracker:
                 f"timestamp: expected seconds >= the previous frame's {self._timestamp}, got "
                 f"{timestamp!r} (call reset() to start a new sequence)"
             )
-        if isinstance(detections, (str, bytes)) or not isinstance(detections, Sequence):
+        if detections is not None and (
+            isinstance(detections, (str, bytes)) or not isinstance(detections, Sequence)
+        ):
             raise ValueError(
-                f"detections: expected a sequence of Detection, got {type(detections).__name__}"
+                f"detections: expected a sequence of Detection or None, got "
+                f"{type(detections).__name__}"
             )
         images = self._check_frames(frames)
+        for i, d in enumerate(detections or ()):
+            if not isinstance(d, Detection):
+                raise ValueError(f"detections[{i}]: expected a Detection, got {type(d).__name__}")
         skipped: list[str] = []
-        crops = self._collect(images, list(detections), skipped)
-        self._timestamp = float(timestamp)
         level = self.budget.level
+        td = time.perf_counter()
+        found, ran = self._detect(images, detections, level)
+        detector_ms = (time.perf_counter() - td) * 1e3 if ran else 0.0
+        crops = self._collect(images, list(detections or ()), skipped, found)
+        self._timestamp = float(timestamp)
         crops = self._shed(crops, level)
-        if not crops:
+        views = None
+        if crops:
+            crops, views = self._views(crops, skipped)
+        if views is None:
             self._last.clear()
             total = (time.perf_counter() - t0) * 1e3
-            return HandTrackerResult(
-                timestamp, (), self._timings(total, 0, 0, total), tuple(skipped)
-            )
-        crops, views = self._views(crops, skipped)
-        if views is None:
-            total = (time.perf_counter() - t0) * 1e3
-            return HandTrackerResult(
-                timestamp, (), self._timings(total, 0, 0, total), tuple(skipped)
-            )
+            timings = self._timings(total - detector_ms, 0, 0, total, detector_ms)
+            return HandTrackerResult(timestamp, (), timings, tuple(skipped), tuple(found), ran)
         n = len(crops)
         idx = np.array([c.camera for c in crops])
         warp_crops(images, idx, views.affines, self._crops[:n, 0], self.model.contract.crop_size)
@@ -384,8 +479,11 @@ class HandTracker:
         t3 = time.perf_counter()
         total = (t3 - t0) * 1e3
         self.budget.update(total, True)
-        timings = self._timings((t1 - t0) * 1e3, (t2 - t1) * 1e3, (t3 - t2) * 1e3, total)
-        return HandTrackerResult(timestamp, tuple(hands), timings, tuple(skipped))
+        pre = (t1 - t0) * 1e3 - detector_ms
+        timings = self._timings(pre, (t2 - t1) * 1e3, (t3 - t2) * 1e3, total, detector_ms)
+        return HandTrackerResult(
+            timestamp, tuple(hands), timings, tuple(skipped), tuple(found), ran
+        )
 
     def _fuse_rays(
         self, out: dict, meta: np.ndarray, pairs: np.ndarray, stereo: np.ndarray
@@ -525,6 +623,7 @@ class HandTracker:
                 views=views,
                 stereo=pre == "pair_",
                 from_detection=any(crops[j].from_detection for j in mine),
+                from_detector=any(crops[j].from_detector for j in mine),
                 mono_scale=f,
             )
             self._last[side] = hand
@@ -541,8 +640,18 @@ class HandTracker:
         self.scale_calibration.add(side, out["keypoints"][a], pk)
         self.scale_calibration.add(side, out["keypoints"][b], pk @ r_ab.T + t_ab)
 
-    def _timings(self, pre: float, inf: float, post: float, total: float) -> FrameTimings:
+    def _timings(
+        self, pre: float, inf: float, post: float, total: float, detector: float = 0.0
+    ) -> FrameTimings:
         p50, p99 = self.budget.percentiles()
         return FrameTimings(
-            pre, inf, post, total, p50, p99, self.options.budget.budget_ms, self.budget.level
+            pre,
+            inf,
+            post,
+            total,
+            p50,
+            p99,
+            self.options.budget.budget_ms,
+            self.budget.level,
+            detector,
         )

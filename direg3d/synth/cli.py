@@ -20,6 +20,7 @@ from tqdm import tqdm
 from direg3d.configfile import from_namespace
 from direg3d.geometry import Rig
 from direg3d.synth.dataset import GENERATOR_VERSION, SynthConfig, generate_shard
+from direg3d.synth.scene import SceneOptions
 
 
 @dataclass(frozen=True)
@@ -33,6 +34,8 @@ class SynthCommand:
     frames_per_shard: int = 200
     rigs: tuple[Path, ...] = field(default_factory=tuple)
     store_frames: bool = False
+    detector_frames: bool = False
+    hands_p: tuple[float, float, float] = SceneOptions().hand_count_p
     preview: bool = False
 
     def __post_init__(self) -> None:
@@ -44,9 +47,21 @@ class SynthCommand:
             raise ValueError(f"seed: expected a whole number >= 0, got {self.seed!r}")
         if Path(self.out).exists() and not Path(self.out).is_dir():
             raise ValueError(f"out: {self.out} is a file, expected a folder")
+        p = tuple(self.hands_p)
+        if len(p) != 3 or min(p) < 0 or abs(sum(p) - 1) > 1e-6:
+            raise ValueError(
+                f"hands_p: expected P(0, 1, 2 hands), three numbers >= 0 summing to 1, got {p!r}"
+            )
         for rig in self.rigs:
             if not Path(rig).is_file():
                 raise ValueError(f"rig: no such file {rig}")
+
+
+def _probabilities(text: str) -> tuple[float, ...]:
+    try:
+        return tuple(float(x) for x in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected three numbers P0,P1,P2, got {text!r}") from None
 
 
 def _load_rig(path: Path) -> Rig:
@@ -69,6 +84,8 @@ def run(cmd: SynthCommand) -> dict:
         frames_per_shard=cmd.frames_per_shard,
         seed=cmd.seed,
         store_frames=cmd.store_frames,
+        store_detector_frames=cmd.detector_frames,
+        scene=replace(SceneOptions(), hand_count_p=tuple(cmd.hands_p)),
         rigs=rigs,
     )
     n_shards = math.ceil(cmd.frames / cmd.frames_per_shard)
@@ -180,6 +197,17 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--frames-per-shard", type=int, default=200)
     parser.add_argument("--rig", type=Path, action="append", default=[], help="rig file(s) to use")
     parser.add_argument("--store-frames", action="store_true", help="also store the raw frames")
+    parser.add_argument(
+        "--detector-frames",
+        action="store_true",
+        help="also store each frame as the hand detector sees it (direg3d-train-detector's data)",
+    )
+    parser.add_argument(
+        "--hands-p",
+        type=_probabilities,
+        default=SceneOptions().hand_count_p,
+        help="P(0, 1, 2 hands in a frame), e.g. 1,0,0 for empty frames",
+    )
     parser.add_argument("--preview", action="store_true", help="write preview.png")
     parser.add_argument(
         "--merge",

@@ -10,6 +10,9 @@ Arrays of a shard (F frames, H hands, C crops, P stereo pairs, K cameras, V vert
 frame_cameras               (F, K, 10) f64    fx, fy, cx, cy, k1..k4, width, height
 frame_T_rig_cam             (F, K, 4, 4) f64  camera -> rig
 frame_images (optional)     (F, K, Hm, Wm) u8 raw frames (``store_frames``), zero-padded
+frame_detector (optional)   (F, K, 160, 160)  the detector's upright canvas of each frame
+                            u8                (``store_detector_frames``, ``detector/frames.py``)
+frame_detector_affine (opt) (F, K, 2, 3) f64  raw pixels -> canvas pixels
 hand_frame                  (H,) i32
 hand_side                   (H,) i8           0 right, 1 left
 hand_global_orient          (H, 3) f32        right-hand model parameters, rig frame (for a
@@ -19,6 +22,8 @@ hand_keypoints_rig          (H, 21, 3) f32    metres
 hand_vertices_rig           (H, V, 3) f32     metres (camera frame: ``vertices_camera``)
 hand_keypoints_cam          (H, K, 21, 3) f32 metres, each camera's frame
 hand_visible_px             (H, K) i32        visible pixels of the hand in each view
+hand_box_visible            (H, K, 4) f64     tight box of those pixels, x0, y0, x1, y1 raw px
+                                              (pixel centres at integers; NaN: none visible)
 crop_frame, crop_hand       (C,) i32
 crop_camera, crop_side      (C,) i8
 crop_box                    (C, 4) f64        square detector box, raw (unmirrored) image px
@@ -43,6 +48,7 @@ from pathlib import Path
 
 import numpy as np
 
+from direg3d.detector.frames import DETECTOR_SIZE, detector_view, quarter_turns
 from direg3d.geometry import Rig, mirror_points
 from direg3d.geometry.mirror import mirror_transform
 from direg3d.geometry.stereo import stereo_extrinsics, stereo_vectors
@@ -79,6 +85,7 @@ class SynthConfig:
     frames_per_shard: int = 200
     seed: int = 0
     store_frames: bool = False
+    store_detector_frames: bool = False
     rig_distribution: RigDistribution = field(default_factory=RigDistribution)
     detector: DetectorSimulation = field(default_factory=DetectorSimulation)
     scene: SceneOptions = field(default_factory=SceneOptions)
@@ -272,11 +279,18 @@ def _to_arrays(frames: list[FrameRecord], config: SynthConfig, model: HandModel)
             out["hand_vertices_rig"].append(hand.vertices)
             kc = np.zeros((n_k, 21, 3))
             px = np.zeros(n_k, np.int32)
+            box = np.full((n_k, 4), np.nan)
             for k, rc in enumerate(fr.scene.rig):
                 kc[k] = rc.rig_to_camera(hand.keypoints)
-                px[k] = int((fr.views[k].hand_id == h).sum())
+                mask = fr.views[k].hand_id == h
+                px[k] = int(mask.sum())
+                if px[k]:
+                    cols = np.flatnonzero(mask.any(axis=0))
+                    rows = np.flatnonzero(mask.any(axis=1))
+                    box[k] = (cols[0] - 0.5, rows[0] - 0.5, cols[-1] + 0.5, rows[-1] + 0.5)
             out["hand_keypoints_cam"].append(kc)
             out["hand_visible_px"].append(px)
+            out["hand_box_visible"].append(box)
         for c in fr.crops:
             out["crop_frame"].append(fi)
             out["crop_hand"].append(hand_offset + c["hand"])
@@ -302,6 +316,7 @@ def _to_arrays(frames: list[FrameRecord], config: SynthConfig, model: HandModel)
     arrays["frame_T_rig_cam"] = arrays["frame_T_rig_cam"].reshape(len(frames), n_k, 4, 4)
     arrays["hand_keypoints_cam"] = arrays["hand_keypoints_cam"].reshape(-1, n_k, 21, 3)
     arrays["hand_visible_px"] = arrays["hand_visible_px"].reshape(-1, n_k)
+    arrays["hand_box_visible"] = arrays["hand_box_visible"].reshape(-1, n_k, 4)
     if config.store_frames:
         hm = max(int(fr.views[k].image.shape[0]) for fr in frames for k in range(len(fr.views)))
         wm = max(int(fr.views[k].image.shape[1]) for fr in frames for k in range(len(fr.views)))
@@ -310,6 +325,15 @@ def _to_arrays(frames: list[FrameRecord], config: SynthConfig, model: HandModel)
             for k, vw in enumerate(fr.views):
                 imgs[fi, k, : vw.image.shape[0], : vw.image.shape[1]] = vw.image
         arrays["frame_images"] = imgs
+    if config.store_detector_frames:
+        canvas = np.zeros((len(frames), n_k, DETECTOR_SIZE, DETECTOR_SIZE), np.uint8)
+        affine = np.zeros((len(frames), n_k, 2, 3))
+        for fi, fr in enumerate(frames):
+            for k, (vw, rc) in enumerate(zip(fr.views, fr.scene.rig, strict=True)):
+                turns = quarter_turns(rc.T_rig_cam)
+                _, affine[fi, k] = detector_view(vw.image, turns, out=canvas[fi, k])
+        arrays["frame_detector"] = canvas
+        arrays["frame_detector_affine"] = affine
     return arrays
 
 
@@ -326,6 +350,7 @@ _ARRAY_NAMES: dict[str, tuple[type, tuple[int, ...]]] = {
     "hand_vertices_rig": (np.float32, (-1, 3)),
     "hand_keypoints_cam": (np.float32, (-1,)),
     "hand_visible_px": (np.int32, (-1,)),
+    "hand_box_visible": (np.float64, (-1,)),
     "crop_frame": (np.int32, ()),
     "crop_hand": (np.int32, ()),
     "crop_camera": (np.int8, ()),
@@ -369,7 +394,7 @@ class SynthDataset:
     """
 
     #: arrays read on demand (row-indexable, not NumPy arrays)
-    LAZY_ARRAYS = ("crop_image", "hand_vertices_rig", "frame_images")
+    LAZY_ARRAYS = ("crop_image", "hand_vertices_rig", "frame_images", "frame_detector")
 
     def __init__(self, root: str | Path) -> None:
         self.root = Path(root)

@@ -357,11 +357,26 @@ def main(argv: list[str] | None = None) -> None:
         default=True,
         help="with a 2D head: report the 3D keypoints fused with its rays (the runtime's output)",
     )
+    p.add_argument(
+        "--detector",
+        nargs="?",
+        const="shipped",
+        default=None,
+        help="also evaluate the hand detector (default: the shipped int8 build; or its ONNX "
+        "file) on the data set's detector frames: the JSON's 'detector' section",
+    )
     a = p.parse_args(argv)
     try:
         cfg = EvalConfig(
             a.model, a.data, a.out, a.batch, a.zero_metadata, a.first_frames, a.ray_fusion
         )
+        detector = None
+        if a.detector is not None:
+            from direg3d.assets import shipped_detector
+
+            detector = shipped_detector() if a.detector == "shipped" else Path(a.detector)
+            if not detector.is_file():
+                raise ValueError(f"detector: no such file {detector}")
         data = SynthDataset(cfg.data)
         crops = first_frames_crops(data, cfg.first_frames)
         predict = load_predictor(cfg.model, cfg.zero_metadata)
@@ -374,6 +389,13 @@ def main(argv: list[str] | None = None) -> None:
     report["machine"] = cpu_description()  # int8 results depend on the CPU's instruction set
     if cfg.first_frames:
         report["first_frames"] = cfg.first_frames
+    if detector is not None:
+        from direg3d.detector.evaluate import evaluate_detector
+
+        try:
+            report["detector"] = evaluate_detector(detector, data)
+        except ValueError as exc:
+            raise SystemExit(f"direg3d-eval: {exc}") from None
     cfg.out.mkdir(parents=True, exist_ok=True)
     (cfg.out / "eval.json").write_text(json.dumps(report, indent=1))
     plot_pck(report, cfg.out / "pck.png", str(cfg.model.name))
@@ -382,6 +404,8 @@ def main(argv: list[str] | None = None) -> None:
         for k in ("mono", "stereo")
         if k in report
     }
+    if detector is not None:
+        short["detector"] = report["detector"]
     print(json.dumps(short, indent=1))
 
 

@@ -1,0 +1,57 @@
+"""The detector's figures on a data set made with ``direg3d-synth --detector-frames``: the
+stored canvases through the runtime's own session (``runtime/detector.py``), decoded as the
+runtime decodes them; ``direg3d-eval --detector [PATH]`` writes them as the ``"detector"``
+section. Besides the pooled figures, recall by wrist distance, so that a miss can be traced to
+far hands."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from direg3d.detector.metrics import decode_raw, detection_report, match
+from direg3d.detector.targets import image_labels
+
+#: wrist distance bins (m) of the recall table, as the hand model's eval
+DISTANCE_BINS_M = (0.0, 0.2, 0.35, 0.5, 0.7, 1.0, 10.0)
+
+
+def evaluate_detector(path: Path, data, threads: int = 2, threshold: float = 0.5) -> dict:
+    """The detection figures (``detector/metrics.py``) of the detector file ``path`` on the
+    ``SynthDataset`` ``data``, at ``threshold``."""
+    from direg3d.runtime.detector import detector_session
+
+    session, contract = detector_session(Path(path), threads)
+    labels = image_labels(data)
+    canvas = data["frame_detector"]
+    size = contract.canvas_size
+    maps = [
+        session.run(None, {"frames": np.asarray(canvas[s : s + 32]).reshape(-1, 1, size, size)})[0]
+        for s in range(0, canvas.shape[0], 32)
+    ]
+    affine = np.asarray(data["frame_detector_affine"]).reshape(-1, 2, 3)
+    scores, boxes = decode_raw(np.concatenate(maps), affine)
+    rep = {"model": str(path), **detection_report(scores, boxes, labels, threshold)}
+    meta = session.get_modelmeta().custom_metadata_map
+    rep["build"] = "fp32" if meta.get("quantization", "null") == "null" else "int8"
+    # recall by wrist distance: a labelled hand is found when a detection above the threshold
+    # matched it (either side)
+    outcome, matched = match(scores, boxes, labels)
+    found = np.zeros(labels.side.shape, bool)
+    rows, slots = np.nonzero((outcome >= 1) & (scores >= threshold))
+    found[rows, matched[rows, slots]] = True
+    k_n = canvas.shape[1]
+    hf, hs = np.asarray(data["hand_frame"]), np.asarray(data["hand_side"])
+    wrist = np.linalg.norm(np.asarray(data["hand_keypoints_rig"])[:, 0], axis=1)
+    dist = np.full(labels.side.shape, np.nan)
+    for k in range(k_n):
+        dist[hf * k_n + k, hs] = wrist
+    table = []
+    for lo, hi in zip(DISTANCE_BINS_M[:-1], DISTANCE_BINS_M[1:], strict=True):
+        req = labels.required & (dist >= lo) & (dist < hi)
+        n = int(req.sum())
+        hit = int((req & found).sum())
+        table.append({"low": lo, "high": hi, "count": n, "recall": hit / n if n else None})
+    rep["recall_by_distance_m"] = table
+    return rep

@@ -1,0 +1,187 @@
+"""``direg3d-export --detector CKPT [--int8] [--calibration DATA] [--out DIR]``: the detector's
+ONNX builds.
+
+fp32: the graph with a dynamic batch (one canvas per camera), checked against torch on real
+canvases; int8: static QDQ quantization (uint8 activations, 7-bit per-channel int8 weights so
+that AVX2 CPUs without VNNI cannot saturate, the 1x1 output head left fp32), calibrated on the
+detector canvases of ``DATA`` or, without it, of a seeded synthetic set rendered for it. The
+report: sizes, MACs, latency of a frame pair for each build, int8 vs fp32 map differences and,
+with ``--test-data``, each build's detection figures.
+"""
+
+from __future__ import annotations
+
+import time
+import warnings
+from pathlib import Path
+
+import numpy as np
+import onnx
+import torch
+
+from direg3d.contract import DETECTOR_FORMAT_VERSION, DetectorContract
+from direg3d.export.onnx_export import OPSET, set_metadata
+from direg3d.export.quantize import QuantizationSettings, quantize_int8
+from direg3d.synth.dataset import SynthDataset
+
+#: without ``--calibration`` the detector calibrates on this many frames of this seed
+CALIBRATION_FRAMES = 150
+CALIBRATION_SEED = 9091
+DETECTOR_QUANTIZATION = QuantizationSettings(
+    prefixes=("/",), fp32_prefixes=("/head/",), calibration_count=128
+)
+
+
+def conv_macs(net: torch.nn.Module, size: int) -> int:
+    """Multiply-adds of one canvas through the convolutions."""
+    total = 0
+
+    def hook(m, _i, o):
+        nonlocal total
+        total += o[0].numel() * (m.in_channels // m.groups) * m.kernel_size[0] * m.kernel_size[1]
+
+    hooks = [m.register_forward_hook(hook) for m in net.modules() if isinstance(m, torch.nn.Conv2d)]
+    with torch.no_grad():
+        net(torch.zeros(1, 1, size, size, dtype=torch.uint8))
+    for h in hooks:
+        h.remove()
+    return int(total)
+
+
+class CanvasReader:
+    """onnxruntime calibration reader over a data set's detector canvases (pairs of cameras)."""
+
+    def __init__(self, data: SynthDataset, count: int, seed: int = 0) -> None:
+        c = data["frame_detector"]
+        rng = np.random.default_rng(seed)
+        frames = np.sort(rng.permutation(c.shape[0])[: max(1, count // c.shape[1])])
+        self.batches = [np.asarray(c[int(f)])[:, None] for f in frames]
+        self.i = 0
+
+    def get_next(self):
+        if self.i >= len(self.batches):
+            return None
+        self.i += 1
+        return {"frames": self.batches[self.i - 1]}
+
+    def rewind(self) -> None:
+        self.i = 0
+
+
+def export_fp32(net: torch.nn.Module, path: Path, extra: dict) -> Path:
+    c = DetectorContract()
+    net = net.eval()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        torch.onnx.export(
+            net,
+            (torch.zeros(2, 1, c.canvas_size, c.canvas_size, dtype=torch.uint8),),
+            str(path),
+            input_names=["frames"],
+            output_names=["maps"],
+            dynamic_axes={"frames": {0: "N"}, "maps": {0: "N"}},
+            opset_version=OPSET,
+            dynamo=False,
+        )
+    model = onnx.load(str(path))
+    set_metadata(
+        model,
+        {
+            "format_version": DETECTOR_FORMAT_VERSION,
+            "contract": c.to_json(),
+            "network": f"HandDetectorNet widths {list(net.widths)}",
+            "quantization": "null",
+            **extra,
+        },
+    )
+    onnx.save(model, str(path))
+    onnx.checker.check_model(str(path), full_check=True)
+    return path
+
+
+def pair_latency_ms(path: Path, threads: int, canvases: np.ndarray, repeats: int = 300) -> dict:
+    from direg3d.runtime.detector import detector_session
+
+    sess = detector_session(path, threads)[0]
+    feed = {"frames": canvases[:2]}
+    for _ in range(30):
+        sess.run(None, feed)
+    t = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        sess.run(None, feed)
+        t.append((time.perf_counter() - t0) * 1e3)
+    return {"p50": float(np.median(t)), "p99": float(np.percentile(t, 99))}
+
+
+def _render_calibration_set(out: Path) -> Path:
+    from direg3d.synth.cli import SynthCommand
+    from direg3d.synth.cli import run as synth
+
+    if not (out / "card.json").is_file():
+        print(
+            f"direg3d-export: no --calibration given: rendering {CALIBRATION_FRAMES} synthetic "
+            f"frames (seed {CALIBRATION_SEED}) with detector canvases into {out}"
+        )
+        synth(SynthCommand(out, CALIBRATION_FRAMES, CALIBRATION_SEED, 2, 75, detector_frames=True))
+    return out
+
+
+def export_detector(
+    checkpoint: Path,
+    out: Path,
+    int8: bool,
+    calibration: Path | None = None,
+    test_data: Path | None = None,
+    threads: int = 2,
+) -> dict:
+    """Export the detector (fp32, and int8 with ``int8``) into ``out``; returns the report."""
+    from direg3d.detector.train import load_detector, predict, report_on
+    from direg3d.runtime.detector import detector_session
+
+    def make_session(path, threads):
+        return detector_session(path, threads)[0]
+
+    net, extra = load_detector(checkpoint)
+    out.mkdir(parents=True, exist_ok=True)
+    size = DetectorContract().canvas_size
+    fp32 = export_fp32(net, out / "detector_fp32.onnx", {"trained": str(extra.get("val", ""))})
+    if calibration is None and (int8 or test_data is None):
+        calibration = _render_calibration_set(out / "calibration_detector")
+    calib = SynthDataset(calibration) if calibration is not None else SynthDataset(test_data)
+    canvases = np.asarray(calib["frame_detector"][:16]).reshape(-1, 1, size, size)
+    ref = predict(net, canvases[:, 0])
+    got = make_session(fp32, threads).run(None, {"frames": canvases})[0]
+    report: dict = {
+        "checkpoint": str(checkpoint),
+        "macs_per_canvas": conv_macs(net, size),
+        "parameters": int(sum(p.numel() for p in net.parameters())),
+        "fp32_vs_torch_max_abs": float(np.abs(got - ref).max()),
+        "files": {"fp32": fp32.name},
+        "size_bytes": {"fp32": fp32.stat().st_size},
+        "latency_pair_ms": {"fp32": pair_latency_ms(fp32, threads, canvases)},
+    }
+    if int8:
+        reader = CanvasReader(calib, DETECTOR_QUANTIZATION.calibration_count)
+        q = quantize_int8(fp32, out / "detector_int8.onnx", reader, DETECTOR_QUANTIZATION)
+        got8 = make_session(q, threads).run(None, {"frames": canvases})[0]
+        report["files"]["int8"] = q.name
+        report["size_bytes"]["int8"] = q.stat().st_size
+        report["latency_pair_ms"]["int8"] = pair_latency_ms(q, threads, canvases)
+        report["int8_vs_fp32_heat_max_abs_logit"] = float(np.abs(got8[:, :2] - got[:, :2]).max())
+        report["calibration"] = str(calibration)
+    if test_data is not None:
+        from direg3d.detector.targets import image_labels
+
+        test = SynthDataset(test_data)
+        labels = image_labels(test)
+        c = np.asarray(test["frame_detector"])
+        c = c.reshape(-1, 1, *c.shape[2:])
+        aff = np.asarray(test["frame_detector_affine"]).reshape(-1, 2, 3)
+        report["test"] = {}
+        for key, name in report["files"].items():
+            sess = make_session(out / name, threads)
+            maps = np.concatenate([sess.run(None, {"frames": c[s : s + 64]})[0]
+                                   for s in range(0, len(c), 64)])  # fmt: skip
+            report["test"][key] = report_on(maps, aff, labels, 0.5)
+    return report

@@ -1,0 +1,99 @@
+"""The detector's view of a frame: the raw fisheye image shrunk and turned upright.
+
+A frame of any size is scaled by ``s = min(S / w, S / h)`` (area resampling) onto a square
+canvas of side ``S`` (top-left corner; the rest is black), then turned by the quarter turns that
+bring the headset's "down" nearest to the canvas' "down" (:func:`quarter_turns`). A radial lens
+turned about its axis makes the same image turned, so a camera mounted on its side (a Quest-3
+class headset) gives the detector the same upright hands, left hands on the left, forearms from
+below, as an upright one: within 45 degrees of upright whatever the roll (the synthetic rigs
+cover every roll, so the network has seen the rest).
+
+Each canvas comes with its affine ``A`` (2, 3): raw pixel ``(u, v)`` -> canvas pixel
+``A @ (u, v, 1)``, pixel centres at integers in both. The same function makes the stored
+training frames (``direg3d-synth --detector-frames``) and the runtime's input, so the network
+sees the same pixels in both.
+"""
+
+from __future__ import annotations
+
+import math
+
+import cv2
+import numpy as np
+
+from direg3d.contract import DetectorContract
+
+#: the square canvas' side in pixels: a 640x480 frame shrinks 4x, a 1280x1024 one 8x
+DETECTOR_SIZE = DetectorContract().canvas_size
+
+_ROTATE = {1: cv2.ROTATE_90_CLOCKWISE, 2: cv2.ROTATE_180, 3: cv2.ROTATE_90_COUNTERCLOCKWISE}
+
+
+def quarter_turns(t_rig_cam: np.ndarray) -> int:
+    """Clockwise quarter turns (0-3) that bring the rig's down (+y) nearest to image down.
+
+    ``t_rig_cam``: (4, 4) or (3, 3) camera -> rig. The rig's down seen in the camera's image
+    plane makes the angle psi with image +y (toward +x positive); turning the image clockwise by
+    round(psi / 90 deg) quarters leaves at most 45 degrees.
+    """
+    r = np.asarray(t_rig_cam, np.float64)[:3, :3]
+    down = r.T @ np.array([0.0, 1.0, 0.0])  # the rig's down in camera coordinates
+    psi = math.atan2(down[0], down[1])
+    return int(round(psi / (0.5 * math.pi))) % 4
+
+
+def canvas_affine(width: int, height: int, turns: int, size: int = DETECTOR_SIZE) -> np.ndarray:
+    """(2, 3) raw pixels -> canvas pixels for a ``width`` x ``height`` frame turned ``turns``
+    quarters clockwise (pixel centres at integers)."""
+    s = min(size / width, size / height)
+    nw, nh = min(size, round(width * s)), min(size, round(height * s))
+    sx, sy = nw / width, nh / height  # the resize's exact factors
+    a = np.array([[sx, 0.0, 0.5 * sx - 0.5], [0.0, sy, 0.5 * sy - 0.5], [0.0, 0.0, 1.0]])
+    w, h = nw, nh
+    for _ in range(turns % 4):  # clockwise: (x, y) -> (h - 1 - y, x)
+        a = np.array([[0.0, -1.0, h - 1.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]]) @ a
+        w, h = h, w
+    return a[:2]
+
+
+def detector_view(
+    image: np.ndarray, turns: int = 0, size: int = DETECTOR_SIZE, out: np.ndarray | None = None
+) -> tuple[np.ndarray, np.ndarray]:
+    """``image`` (h, w) uint8 -> (canvas (size, size) uint8, affine (2, 3) raw -> canvas).
+
+    ``out``: a preallocated (size, size) uint8 canvas to fill (the runtime reuses its batch).
+    """
+    if not isinstance(image, np.ndarray) or image.ndim != 2 or image.dtype != np.uint8:
+        raise ValueError(
+            f"image: expected a (h, w) uint8 array, got {getattr(image, 'dtype', type(image))} "
+            f"of shape {getattr(image, 'shape', None)}"
+        )
+    h, w = image.shape
+    s = min(size / w, size / h)
+    nw, nh = min(size, round(w * s)), min(size, round(h * s))
+    small = cv2.resize(image, (nw, nh), interpolation=cv2.INTER_AREA)
+    if turns % 4:
+        small = cv2.rotate(small, _ROTATE[turns % 4])
+    if out is None:
+        out = np.zeros((size, size), np.uint8)
+    else:
+        out[...] = 0
+    out[: small.shape[0], : small.shape[1]] = small
+    return out, canvas_affine(w, h, turns, size)
+
+
+def transform_boxes(boxes: np.ndarray, affine: np.ndarray) -> np.ndarray:
+    """Axis-aligned boxes (..., 4) x0, y0, x1, y1 through ``affine`` (2, 3): the box of the
+    four mapped corners (exact for the quarter turns and scales used here)."""
+    b = np.asarray(boxes, np.float64)
+    xs = b[..., [0, 2, 2, 0]]
+    ys = b[..., [1, 1, 3, 3]]
+    u = affine[0, 0] * xs + affine[0, 1] * ys + affine[0, 2]
+    v = affine[1, 0] * xs + affine[1, 1] * ys + affine[1, 2]
+    return np.stack([u.min(-1), v.min(-1), u.max(-1), v.max(-1)], -1)
+
+
+def invert_affine(affine: np.ndarray) -> np.ndarray:
+    """The (2, 3) inverse of a (2, 3) affine."""
+    full = np.vstack([affine, [0.0, 0.0, 1.0]])
+    return np.linalg.inv(full)[:2]

@@ -1,0 +1,302 @@
+"""``direg3d-train-detector --data DIR [--data DIR ...] --out DIR [--steps N]``.
+
+Trains the hand detector (``detector/network.py``) on the detector canvases of ``direg3d-synth
+--detector-frames`` data sets: penalty-reduced focal loss on the two side heatmaps (CenterNet's),
+L1 on the centre offset and log size at the centre cells. Augmentation: a horizontal flip of the
+canvas that swaps the sides (a mirrored right hand is a left hand), gain, gamma and sensor
+noise. bf16 autocast where the CPU has it (``machine.has_bf16``). A share of the images is held
+out; every ``val_every`` steps the detection figures on it (``detector/metrics.py``) are logged
+and the checkpoint with the best AP50 + side accuracy is kept as ``detector.pt``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from direg3d.configfile import from_namespace
+from direg3d.detector.frames import DETECTOR_SIZE, transform_boxes
+from direg3d.detector.metrics import report_on
+from direg3d.detector.network import HandDetectorNet
+from direg3d.detector.targets import ImageLabels, concat_labels, image_labels, target_maps
+from direg3d.machine import has_bf16
+
+CHECKPOINT_KIND = "direg3d-detector"
+VAL_THRESHOLDS = (0.2, 0.3, 0.4, 0.5, 0.6)
+
+
+@dataclass(frozen=True)
+class DetectorTrainConfig:
+    """Options of ``direg3d-train-detector``."""
+
+    data: tuple[Path, ...] = ()
+    out: Path = Path("runs/detector")
+    steps: int = 4000
+    batch_size: int = 64
+    lr: float = 3e-3
+    weight_decay: float = 1e-4
+    warmup_steps: int = 200
+    widths: tuple[int, int, int, int] = (8, 16, 32, 64)
+    val_share: float = 0.03
+    val_every: int = 500
+    threshold: float = 0.5
+    seed: int = 0
+    bf16: str = "auto"  # auto | on | off
+    threads: int = 0  # torch threads (0: torch's default)
+    init: Path | None = None  # start from this detector checkpoint
+
+    def __post_init__(self) -> None:
+        if not self.data:
+            raise ValueError("data: expected at least one direg3d-synth data set, got none")
+        for d in self.data:
+            if not Path(d).is_dir():
+                raise ValueError(f"data: no such folder {d}")
+        for name in ("steps", "batch_size", "val_every"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+                raise ValueError(f"{name}: expected a whole number >= 1, got {v!r}")
+        if not 0 < self.val_share < 0.5:
+            raise ValueError(f"val_share: expected in (0, 0.5), got {self.val_share!r}")
+        if self.bf16 not in ("auto", "on", "off"):
+            raise ValueError(f"bf16: expected auto, on or off, got {self.bf16!r}")
+        if self.init is not None and not Path(self.init).is_file():
+            raise ValueError(f"init: no such file {self.init}")
+
+
+@dataclass
+class DetectorData:
+    """Canvases (N, S, S) uint8 in RAM, their labels, and each canvas' content width (the
+    frame's part of the canvas, which a flip mirrors)."""
+
+    canvas: np.ndarray
+    labels: ImageLabels
+    content_width: np.ndarray
+    affine: np.ndarray  # (N, 2, 3) raw -> canvas
+    sources: list[str] = field(default_factory=list)
+
+
+def load_images(paths: tuple[Path, ...]) -> DetectorData:
+    """All detector canvases of the data sets, read into RAM (a 160x160 canvas is 25 kB)."""
+    from direg3d.synth.dataset import SynthDataset
+
+    canvases, labels, widths, affines = [], [], [], []
+    for p in paths:
+        d = SynthDataset(p)
+        lab = image_labels(d)
+        c = np.asarray(d["frame_detector"])
+        canvases.append(c.reshape(-1, *c.shape[2:]))
+        aff = np.asarray(d["frame_detector_affine"]).reshape(-1, 2, 3)
+        cams = np.asarray(d["frame_cameras"]).reshape(-1, 10)
+        corners = np.stack([-0.5 * np.ones(len(cams)), -0.5 * np.ones(len(cams)),
+                            cams[:, 8] - 0.5, cams[:, 9] - 0.5], -1)  # fmt: skip
+        edge = np.stack([transform_boxes(corners[i], aff[i]) for i in range(len(cams))])
+        widths.append(np.round(edge[:, 2] + 0.5).astype(np.int32).clip(1, DETECTOR_SIZE))
+        labels.append(lab)
+        affines.append(aff)
+    merged = concat_labels(labels)
+    return DetectorData(
+        np.concatenate(canvases),
+        merged,
+        np.concatenate(widths),
+        np.concatenate(affines),
+        [str(p) for p in paths],
+    )
+
+
+def subset(labels: ImageLabels, idx: np.ndarray) -> ImageLabels:
+    return ImageLabels(*(getattr(labels, f)[idx] for f in labels.__dataclass_fields__))
+
+
+def augment(
+    rng: np.random.Generator, images: np.ndarray, boxes: np.ndarray, side: np.ndarray,
+    required: np.ndarray, width: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:  # fmt: skip
+    """Flip (sides swapped), gain, gamma, noise: (B, S, S) uint8 -> float32 0-255, and the
+    labels (boxes, side, required: slot = side, so a flip swaps the slots)."""
+    images = images.astype(np.float32)
+    boxes = boxes.copy()
+    side = side.copy()
+    required = required.copy()
+    flip = rng.random(len(images)) < 0.5
+    for i in np.flatnonzero(flip):
+        w = int(width[i])
+        images[i, :, :w] = images[i, :, w - 1 :: -1] if w < images.shape[2] else images[i, :, ::-1]
+        x0, x1 = boxes[i, :, 0].copy(), boxes[i, :, 2].copy()
+        boxes[i, :, 0], boxes[i, :, 2] = w - 1 - x1, w - 1 - x0
+        boxes[i] = boxes[i, ::-1]  # slot = side: right <-> left
+        s = side[i, ::-1].copy()
+        side[i] = np.where(s >= 0, 1 - s, -1)
+        required[i] = required[i, ::-1].copy()
+    b = len(images)
+    gain = np.exp(rng.normal(0, 0.3, (b, 1, 1)))
+    gamma = np.exp(rng.normal(0, 0.2, (b, 1, 1)))
+    x = 255.0 * (np.clip(images / 255.0 * gain, 0, 1) ** gamma)
+    x += rng.standard_normal(x.shape, dtype=np.float32) * rng.uniform(0, 5, (b, 1, 1)).astype(
+        np.float32
+    )
+    return np.clip(x, 0, 255).astype(np.float32), boxes, side, required
+
+
+def focal_loss(logits: torch.Tensor, heat: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
+    """CenterNet's penalty-reduced focal loss, per positive (alpha 2, beta 4)."""
+    p = torch.sigmoid(logits).clamp(1e-4, 1 - 1e-4)
+    pos = heat.eq(1).float()
+    pos_loss = torch.log(p) * (1 - p) ** 2 * pos
+    neg_loss = torch.log(1 - p) * p**2 * (1 - heat) ** 4 * (1 - pos) * weight
+    return -(pos_loss.sum() + neg_loss.sum()) / pos.sum().clamp(min=1.0)
+
+
+def detector_loss(maps: torch.Tensor, targets) -> tuple[torch.Tensor, dict]:
+    heat, weight, reg, mask = (torch.from_numpy(t) for t in targets)
+    maps = maps.float()
+    hm = focal_loss(maps[:, :2], heat, weight)
+    n = mask.sum().clamp(min=1.0)
+    off = ((maps[:, 2:4] - reg[:, :2]).abs() * mask).sum() / n
+    size = ((maps[:, 4:5] - reg[:, 2:3]).abs() * mask).sum() / n
+    total = hm + off + size
+    return total, {"heat": hm.item(), "offset": off.item(), "size": size.item()}
+
+
+def predict(net: HandDetectorNet, canvas: np.ndarray, batch: int = 256) -> np.ndarray:
+    """Maps (N, 5, G, G) of canvases (N, S, S) uint8 (eval mode, fp32)."""
+    net.eval()
+    out = []
+    with torch.no_grad():
+        for s in range(0, len(canvas), batch):
+            out.append(net(torch.from_numpy(np.ascontiguousarray(canvas[s : s + batch, None]))))
+    net.train()
+    return torch.cat(out).numpy()
+
+
+def save_detector(path: Path, net: HandDetectorNet, extra: dict) -> None:
+    state = {k: v.detach().cpu() for k, v in net.state_dict().items()}
+    torch.save({"kind": CHECKPOINT_KIND, "widths": list(net.widths), "state_dict": state,
+                "extra": json.dumps(extra)}, path)  # fmt: skip
+
+
+def load_detector(path: Path) -> tuple[HandDetectorNet, dict]:
+    """A detector checkpoint (read with ``weights_only=True``: no code runs)."""
+    try:
+        ck = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as exc:  # torch raises several types for a foreign file
+        raise ValueError(f"detector checkpoint {path}: cannot read it ({exc})") from None
+    if not isinstance(ck, dict) or ck.get("kind") != CHECKPOINT_KIND:
+        raise ValueError(f"detector checkpoint {path}: not a direg3d detector checkpoint")
+    net = HandDetectorNet(tuple(ck["widths"]))
+    net.load_state_dict(ck["state_dict"])
+    return net.eval(), json.loads(ck.get("extra", "{}"))
+
+
+def train(cfg: DetectorTrainConfig) -> dict:
+    torch.manual_seed(cfg.seed)
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
+    rng = np.random.default_rng(cfg.seed)
+    data = load_images(cfg.data)
+    n = len(data.labels)
+    # hold out whole frames (both cameras of a frame see the same hands)
+    frames = np.unique(data.labels.frame)
+    val_frames = rng.choice(frames, max(1, int(cfg.val_share * len(frames))), replace=False)
+    is_val = np.isin(data.labels.frame, val_frames)
+    train_idx, val_idx = np.flatnonzero(~is_val), np.flatnonzero(is_val)
+    val_labels = subset(data.labels, val_idx)
+    net = HandDetectorNet(cfg.widths)
+    if cfg.init is not None:
+        net.load_state_dict(load_detector(cfg.init)[0].state_dict())
+    opt = torch.optim.AdamW(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    bf16 = cfg.bf16 == "on" or (cfg.bf16 == "auto" and has_bf16())
+    cfg.out.mkdir(parents=True, exist_ok=True)
+    log = (cfg.out / "log.jsonl").open("w")
+    best, best_val = -1.0, None
+    t0 = time.perf_counter()
+    summary = {"config": _jsonable(cfg), "images": n, "train_images": len(train_idx),
+               "val_images": len(val_idx), "bf16": bf16}  # fmt: skip
+    with tqdm(range(1, cfg.steps + 1), desc="direg3d-train-detector") as bar:
+        for step in bar:
+            lr = cfg.lr * min(1.0, step / cfg.warmup_steps)
+            lr *= 0.5 * (1 + math.cos(math.pi * min(step, cfg.steps) / cfg.steps))
+            for group in opt.param_groups:
+                group["lr"] = lr
+            idx = rng.choice(train_idx, cfg.batch_size)
+            lab = data.labels
+            x, boxes, side, req = augment(
+                rng, data.canvas[idx], lab.boxes_canvas[idx], lab.side[idx], lab.required[idx],
+                data.content_width[idx],
+            )  # fmt: skip
+            targets = target_maps(boxes, side, req)
+            with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+                maps = net(torch.from_numpy(x[:, None]))
+            loss, parts = detector_loss(maps, targets)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            if step % 20 == 0:
+                bar.set_postfix(
+                    loss=f"{float(loss):.3f}", **{k: f"{v:.3f}" for k, v in parts.items()}
+                )
+                log.write(json.dumps({"step": step, "lr": lr, "loss": float(loss), **parts,
+                                      "wall_s": time.perf_counter() - t0}) + "\n")  # fmt: skip
+            if step % cfg.val_every == 0 or step == cfg.steps:
+                maps_v = predict(net, data.canvas[val_idx])
+                val = report_on(maps_v, data.affine[val_idx], val_labels, cfg.threshold)
+                # the operating threshold is chosen on these held-out images, never on a test set
+                val["by_threshold"] = {
+                    str(th): {k: r[k] for k in ("recall_iou50", "precision_iou50", "side_accuracy")}
+                    for th in VAL_THRESHOLDS
+                    for r in [report_on(maps_v, data.affine[val_idx], val_labels, th)]
+                }
+                log.write(json.dumps({"step": step, "val": val}) + "\n")
+                log.flush()
+                tqdm.write(
+                    f"step {step}: recall {val['recall_iou50']:.4f} precision "
+                    f"{val['precision_iou50'] or 0:.4f} ap50 {val['ap50']:.4f} side "
+                    f"{val['side_accuracy'] or 0:.4f}"
+                )
+                score = val["ap50"] + (val["side_accuracy"] or 0)
+                if score > best:
+                    best, best_val = score, {"step": step, **val}
+                    save_detector(cfg.out / "detector.pt", net, {**summary, "val": best_val})
+    log.close()
+    summary.update(wall_s=time.perf_counter() - t0, best=best_val)
+    (cfg.out / "summary.json").write_text(json.dumps(summary, indent=1))
+    return summary
+
+
+def _jsonable(cfg: DetectorTrainConfig) -> dict:
+    return {k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(cfg).items()} | {
+        "data": [str(p) for p in cfg.data]
+    }
+
+
+def main(argv: list[str] | None = None) -> None:
+    d = DetectorTrainConfig.__dataclass_fields__
+    p = argparse.ArgumentParser(prog="direg3d-train-detector", description=__doc__.splitlines()[0])
+    p.add_argument("--data", type=Path, action="append", required=True, help="repeatable")
+    p.add_argument("--out", type=Path, default=d["out"].default)
+    p.add_argument("--steps", type=int, default=d["steps"].default)
+    p.add_argument("--batch-size", type=int, default=d["batch_size"].default)
+    p.add_argument("--lr", type=float, default=d["lr"].default)
+    p.add_argument("--val-every", type=int, default=d["val_every"].default)
+    p.add_argument("--seed", type=int, default=d["seed"].default)
+    p.add_argument("--bf16", default=d["bf16"].default, choices=("auto", "on", "off"))
+    p.add_argument("--threads", type=int, default=d["threads"].default)
+    p.add_argument("--init", type=Path, default=None, help="start from a detector checkpoint")
+    a = p.parse_args(argv)
+    try:
+        cfg = from_namespace(DetectorTrainConfig, a, data=tuple(a.data))
+        summary = train(cfg)
+    except ValueError as exc:
+        raise SystemExit(f"direg3d-train-detector: {exc}") from None
+    print(json.dumps(summary["best"], indent=1))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,158 @@
+"""The built-in hand detector at run time: frames of a rig in, ``Detection`` boxes out.
+
+One ``session.run`` per frame for all cameras: each frame is shrunk onto its upright canvas
+(``detector/frames.py``; the quarter turns come from the rig, fixed per camera), the canvases go
+through the network as one batch, and each canvas' maps are decoded to at most one box per side
+(``detector/decode.py``), mapped back to raw pixels. NumPy, OpenCV and onnxruntime only.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import onnxruntime as ort
+
+from direg3d.contract import DETECTOR_FORMAT_VERSION, DetectorContract
+from direg3d.detector.decode import decode
+from direg3d.detector.frames import canvas_affine, detector_view, invert_affine, quarter_turns
+from direg3d.geometry import Rig
+from direg3d.runtime.results import Detection
+from direg3d.runtime.session import session_options
+
+
+def _default_detector() -> Path:
+    from direg3d.assets import shipped_detector
+
+    return shipped_detector()
+
+
+@dataclass(frozen=True)
+class DetectorOptions:
+    """How ``HandTracker`` uses the built-in detector.
+
+    mode: "auto" runs it on frames that ``track`` gets without detections (``detections=None``),
+    "always" also beside passed detections (which take precedence for their camera and side),
+    "off" never. While a side is not tracked the detector runs every frame; while both are, every
+    ``interval`` frames (0: not then), to pick up a hand the tracker lost without noticing.
+    threshold: the least score (0-1) that makes a detection. model_path: the detector ONNX file
+    (default: the shipped int8 build).
+    """
+
+    mode: str = "auto"
+    interval: int = 10
+    threshold: float = 0.5
+    model_path: Path = field(default_factory=_default_detector)
+
+    def __post_init__(self) -> None:
+        if self.mode not in ("auto", "always", "off"):
+            raise ValueError(
+                f"detector.mode: expected 'auto', 'always' or 'off', got {self.mode!r}"
+            )
+        if (
+            isinstance(self.interval, bool)
+            or not isinstance(self.interval, int)
+            or self.interval < 0
+        ):
+            raise ValueError(
+                f"detector.interval: expected a whole number of frames >= 0, got {self.interval!r}"
+            )
+        if not 0.0 < self.threshold < 1.0:
+            raise ValueError(f"detector.threshold: expected in (0, 1), got {self.threshold!r}")
+
+
+def detector_session(
+    path: Path, threads: int = 2, session: ort.InferenceSession | None = None
+) -> tuple[ort.InferenceSession, DetectorContract]:
+    """The onnxruntime session of a detector file (the runtime's session settings) and its
+    contract, checked against the graph; a foreign or broken file raises ``ValueError``."""
+    source = f"detector model_path {path}"
+    if session is None:
+        if not Path(path).is_file():
+            raise ValueError(f"{source}: no such file")
+        try:
+            session = ort.InferenceSession(
+                str(path), session_options(threads), providers=["CPUExecutionProvider"]
+            )
+        except Exception as exc:  # onnxruntime raises its own exception types
+            raise ValueError(f"{source}: onnxruntime cannot load it ({exc})") from None
+    meta = session.get_modelmeta().custom_metadata_map
+    if meta.get("format_version") != DETECTOR_FORMAT_VERSION:
+        raise ValueError(
+            f"{source}: not a direg3d hand detector of this version (format_version "
+            f"{meta.get('format_version')!r}, expected {DETECTOR_FORMAT_VERSION!r})"
+        )
+    contract = DetectorContract.from_json(meta.get("contract", ""), source)
+    contract.check_session(session, source)
+    return session, contract
+
+
+class HandDetector:
+    """Detects each camera's hands in the rig's frames (``detect``), one batched pass.
+
+    ``session``: an onnxruntime session to use instead of loading ``path`` (tests).
+    """
+
+    def __init__(
+        self,
+        path: str | Path,
+        rig: Rig,
+        threads: int = 2,
+        threshold: float = 0.5,
+        session: ort.InferenceSession | None = None,
+    ) -> None:
+        self.path = Path(path)
+        self.session, self.contract = detector_session(self.path, threads, session)
+        meta = self.session.get_modelmeta().custom_metadata_map
+        self.quantization = json.loads(meta.get("quantization", "null"))
+        self.threshold = threshold
+        self.rig = rig
+        size = self.contract.canvas_size
+        self._turns = [quarter_turns(rc.T_rig_cam) for rc in rig]
+        self._to_raw = [
+            invert_affine(canvas_affine(rc.camera.width, rc.camera.height, t, size))
+            for rc, t in zip(rig, self._turns, strict=True)
+        ]
+        self._batch = np.zeros((len(rig), 1, size, size), np.uint8)
+
+    def detect(self, images: Sequence[np.ndarray | None], cameras: Sequence[int] | None = None):
+        """Detections in the frames of the rig's cameras (``images`` in rig order; None: no
+        frame). ``cameras``: the camera indices to look at (default: every camera with a frame).
+
+        Returns
+        -------
+        (list[Detection], np.ndarray)
+            The detections (score >= threshold, at most one per camera and side, boxes in raw
+            pixels) and the (N, 5, G, G) maps of the canvases run (for inspection).
+        """
+        ks = [
+            k for k in (range(len(images)) if cameras is None else cameras) if images[k] is not None
+        ]
+        if not ks:
+            return [], np.zeros((0, self.contract.map_channels, 0, 0), np.float32)
+        for i, k in enumerate(ks):
+            detector_view(images[k], self._turns[k], self.contract.canvas_size, self._batch[i, 0])
+        maps = self.session.run(None, {"frames": self._batch[: len(ks)]})[0]
+        scores, boxes = decode(maps, self.threshold, self.contract)
+        out = []
+        for i, k in enumerate(ks):
+            for s, side in enumerate(self.contract.sides):
+                if scores[i, s] <= 0:
+                    continue
+                b = boxes[i, s]
+                a = self._to_raw[k]
+                corners = np.array([[b[0], b[1]], [b[2], b[3]]]) @ a[:, :2].T + a[:, 2]
+                c = corners.mean(0)
+                half = 0.5 * np.abs(corners[1] - corners[0]).mean()
+                box = (c[0] - half, c[1] - half, c[0] + half, c[1] + half)
+                out.append(
+                    Detection(self.rig.names[k], side, tuple(map(float, box)), float(scores[i, s]))
+                )
+        return out, maps
+
+    def warm_up(self, runs: int = 10) -> None:
+        for _ in range(runs):
+            self.session.run(None, {"frames": self._batch})

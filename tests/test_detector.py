@@ -1,0 +1,391 @@
+"""The built-in hand detector (issue 25): canvas geometry against OpenCV, targets and decoding
+round trips, the detection figures on hand-made cases, training, export and the runtime session,
+and the tracker's detector policy with a detector session whose maps the test chooses."""
+
+import json
+from dataclasses import replace
+
+import cv2
+import numpy as np
+import pytest
+
+from direg3d.contract import DetectorContract
+from direg3d.detector.decode import box_iou, decode
+from direg3d.detector.frames import (
+    canvas_affine,
+    detector_view,
+    invert_affine,
+    quarter_turns,
+    transform_boxes,
+)
+from direg3d.detector.metrics import average_precision, detection_report
+from direg3d.detector.targets import ImageLabels, square_boxes, target_maps
+from direg3d.geometry import default_rig
+from direg3d.runtime import Detection, HandTracker, HandTrackerOptions, OneEuroSettings
+from direg3d.runtime.detector import DetectorOptions, HandDetector
+
+
+# ----------------------------------------------------------------------------- canvas geometry
+@pytest.mark.parametrize("size", [(640, 480), (1280, 1024), (800, 600), (480, 640)])
+@pytest.mark.parametrize("turns", [0, 1, 2, 3])
+def test_canvas_affine_maps_raw_pixels_onto_the_canvas(size, turns, rng):
+    w, h = size
+    img = np.zeros((h, w), np.uint8)
+    u, v = int(rng.integers(60, w - 60)), int(rng.integers(60, h - 60))
+    img[v - 24 : v + 24, u - 24 : u + 24] = 255  # centre (u - 0.5, v - 0.5)
+    canvas, a = detector_view(img, turns)
+    ys, xs = np.nonzero(canvas > 127)
+    want = a @ np.array([u - 0.5, v - 0.5, 1.0])
+    assert np.allclose([xs.mean(), ys.mean()], want, atol=0.6)
+    # OpenCV's warpAffine with the same matrix makes the same canvas (up to resampling)
+    warped = cv2.warpAffine(img, a, (canvas.shape[1], canvas.shape[0]), flags=cv2.INTER_AREA)
+    yw, xw = np.nonzero(warped > 127)
+    assert np.allclose([xw.mean(), yw.mean()], want, atol=0.6)
+    assert np.allclose(invert_affine(a) @ np.append(want, 1), [u - 0.5, v - 0.5])
+
+
+def test_quarter_turns_bring_the_headset_down_to_canvas_down():
+    rig = default_rig()
+    assert [quarter_turns(rc.T_rig_cam) for rc in rig] == [0, 0]
+    for deg, turns in ((90, 1), (180, 2), (270, 3), (37, 1), (20, 0), (-100, 3)):
+        rolled = rig.rolled(deg)
+        got = {quarter_turns(rc.T_rig_cam) for rc in rolled}
+        # the image of a camera rolled by +deg shows the world turned by -deg: turning it back
+        # takes round(deg / 90) clockwise quarters, or the opposite: either is consistent for
+        # every camera of the rig and undoes the roll to within 45 degrees
+        assert len(got) == 1
+        (k,) = got
+        residual = (deg - 90 * k + 180) % 360 - 180
+        residual_other = (deg + 90 * k + 180) % 360 - 180
+        assert min(abs(residual), abs(residual_other)) <= 45 + 1e-9, (deg, k)
+        if deg in (90, 180, 270):
+            assert k == turns or (4 - k) % 4 == turns
+
+
+def test_quarter_turns_make_a_rolled_camera_see_an_upright_canvas(rng):
+    """The same scene through a camera and through that camera rolled 90 degrees: the two
+    canvases agree (a radial lens rolled about its axis makes the same image turned)."""
+    from direg3d.handmodel import HandModel
+    from direg3d.synth.dataset import SynthConfig, make_frame
+
+    rig = default_rig()
+    model = HandModel.default()
+    cam = rig.cameras[0].camera
+    # a centred principal point makes the turned image exactly the rolled camera's
+    cam = replace(cam, cx=(cam.width - 1) / 2, cy=(cam.height - 1) / 2, width=480, height=480)
+    base = type(rig)([replace(rc, camera=cam) for rc in rig])
+    canvases = []
+    for r in (base, base.rolled(90)):
+        fr = make_frame(
+            np.random.default_rng(3), model, SynthConfig(rigs=(r,)), None, np.random.default_rng(4)
+        )
+        turns = quarter_turns(r.cameras[0].T_rig_cam)
+        canvases.append(detector_view(fr.views[0].hand_id.astype(np.uint8) + 1, turns)[0])
+    a, b = canvases
+    assert (a != b).mean() < 0.02
+
+
+def test_transform_boxes_is_the_box_of_the_mapped_corners():
+    a = canvas_affine(640, 480, 1)
+    box = np.array([100.0, 50.0, 180.0, 170.0])
+    got = transform_boxes(box, a)
+    corners = np.array([[100, 50], [180, 50], [180, 170], [100, 170]], float)
+    mapped = corners @ a[:, :2].T + a[:, 2]
+    assert np.allclose(got, [*mapped.min(0), *mapped.max(0)])
+
+
+# ------------------------------------------------------------------------ targets and decoding
+def _maps_for(boxes, sides):
+    """Maps whose decoding is exactly these canvas boxes: +8 logits at the centre cells."""
+    b = np.asarray(boxes, float)[None]
+    s = np.asarray(sides, np.int8)[None]
+    heat, _, reg, mask = target_maps(b, s, np.ones_like(s, bool))
+    logits = np.where(heat == 1, 8.0, -8.0).astype(np.float32)
+    return np.concatenate([logits, reg], 1)
+
+
+def test_decode_inverts_the_targets():
+    boxes = [[40.0, 30.0, 70.0, 60.0], [100.0, 90.0, 140.0, 130.0]]
+    scores, got = decode(_maps_for(boxes, [0, 1]), 0.5)
+    assert np.allclose(scores, 1 / (1 + np.exp(-8)))
+    assert np.allclose(got[0], boxes, atol=1e-4)
+
+
+def test_decode_keeps_one_side_of_one_hand_and_drops_low_scores():
+    maps = _maps_for([[40.0, 30.0, 70.0, 60.0], [41.0, 31.0, 71.0, 61.0]], [0, 1])
+    maps[0, 1][maps[0, 1] > 0] = 2.0  # the left heatmap fires weaker on the same hand
+    scores, boxes = decode(maps, 0.5)
+    assert scores[0, 0] > 0.99 and scores[0, 1] == 0 and np.isnan(boxes[0, 1]).all()
+    maps[0, 0][maps[0, 0] > 0] = -3.0
+    scores, _ = decode(maps, 0.5)
+    assert scores[0, 0] == 0
+
+
+def test_targets_ignore_small_hands_and_square_boxes():
+    sq = square_boxes(np.array([10.0, 20.0, 30.0, 60.0]))
+    assert np.allclose(sq, [-4.0, 16.0, 44.0, 64.0])  # 1.2 x 40, centred on (20, 40)
+    heat, weight, _, mask = target_maps(
+        np.array([[[40.0, 30.0, 70.0, 60.0], [100.0, 100.0, 120.0, 120.0]]]),
+        np.array([[0, 1]], np.int8),
+        np.array([[True, False]]),
+    )
+    assert heat[0, 0].max() == 1 and heat[0, 1].max() == 0 and mask.sum() == 1
+    assert weight[0, :, 100 // 8, 110 // 8].sum() == 0 and weight[0, 0, 0, 0] == 1
+
+
+# --------------------------------------------------------------------------------- the figures
+def _labels(boxes, sides, required, empty=None, frames=None):
+    boxes = np.asarray(boxes, float)
+    n = len(boxes)
+    return ImageLabels(
+        boxes,
+        np.full_like(boxes, np.nan),
+        np.asarray(sides, np.int8),
+        np.asarray(required, bool),
+        np.arange(n, dtype=np.int32) if frames is None else np.asarray(frames, np.int32),
+        np.zeros(n, np.int32),
+        np.zeros(n, bool) if empty is None else np.asarray(empty, bool),
+    )
+
+
+def test_detection_report_counts_hits_misses_sides_and_empty_frames():
+    nan = [np.nan] * 4
+    a, b = [0.0, 0, 100, 100], [200.0, 200, 260, 260]
+    labels = _labels(
+        [[a, b], [a, nan], [nan, nan], [[300.0, 300, 310, 310], nan]],
+        [[0, 1], [-1, -1], [-1, -1], [0, -1]],
+        [[True, True], [False, False], [False, False], [False, False]],
+        empty=[False, False, True, False],
+    )
+    labels = replace(labels, side=np.array([[0, 1], [0, -1], [-1, -1], [0, -1]], np.int8))
+    labels = replace(labels, required=np.array([[1, 1], [1, 0], [0, 0], [0, 0]], bool))
+    scores = np.array([[0.9, 0.8], [0.0, 0.7], [0.6, 0.0], [0.9, 0.0]])
+    boxes = np.full((4, 2, 4), np.nan)
+    boxes[0, 0], boxes[0, 1] = [2, 2, 100, 100], [200, 200, 262, 262]  # two hits
+    boxes[1, 1] = [0, 0, 100, 100]  # a hit, of the wrong side
+    boxes[2, 0] = [10, 10, 50, 50]  # a false hand in an empty frame
+    boxes[3, 0] = [298, 298, 312, 312]  # on an ignored hand: neither way
+    rep = detection_report(scores, boxes, labels, 0.5)
+    assert rep["required_hands"] == 3 and rep["true_positives"] == 3
+    assert rep["false_hands"] == 1
+    assert rep["recall_iou50"] == 1.0 and rep["precision_iou50"] == 0.75
+    assert rep["side_accuracy"] == pytest.approx(2 / 3)
+    assert rep["false_hands_per_1000_empty_frames"] == 1000.0
+    assert 0 < rep["ap50"] <= 1
+
+
+def test_average_precision_of_perfect_and_of_worthless_detections():
+    assert average_precision(np.array([0.9, 0.8]), np.array([1, 1]), 2) == 1.0
+    assert average_precision(np.array([0.9, 0.8]), np.array([0, 0]), 2) == 0.0
+    # a false hand ranked above one of two hits: AP = 1/2 * 1 + 1/2 * 2/3
+    ap = average_precision(np.array([0.9, 0.8, 0.7]), np.array([1, 0, 1]), 2)
+    assert ap == pytest.approx(0.5 + 0.5 * 2 / 3)
+
+
+def test_box_iou():
+    assert box_iou([0, 0, 10, 10], [0, 0, 10, 10]) == 1
+    assert box_iou([0, 0, 10, 10], [5, 0, 15, 10]) == pytest.approx(50 / 150)
+    assert box_iou([0, 0, 10, 10], [20, 20, 30, 30]) == 0
+
+
+# ------------------------------------------------------------------ training, export, session
+def test_training_writes_a_loadable_checkpoint_and_its_log(small_detector):
+    from direg3d.detector.train import load_detector
+
+    s = small_detector["summary"]
+    assert s["best"] is not None and {"recall_iou50", "ap50"} <= set(s["best"])
+    net, extra = load_detector(small_detector["checkpoint"])
+    assert net.widths == (4, 8, 8, 8) and extra["val"]["step"] in (6, 12)
+    log = (small_detector["root"] / "run" / "log.jsonl").read_text().splitlines()
+    assert any("val" in json.loads(line) for line in log)
+
+
+def test_export_matches_torch_and_int8_stays_close(small_detector):
+    rep = small_detector["report"]
+    assert rep["fp32_vs_torch_max_abs"] < 1e-3
+    assert rep["int8_vs_fp32_heat_max_abs_logit"] < 1.0
+    from direg3d.export.quantize import node_counts
+
+    counts = node_counts(small_detector["int8"])
+    assert counts["quantized_compute"] >= 10 and counts["quantize_linear"] > 0
+    assert rep["macs_per_canvas"] > 0 and set(rep["test"]) == {"fp32", "int8"}
+
+
+def test_runtime_detector_equals_torch_on_the_same_frames(small_detector):
+    import torch
+
+    from direg3d.detector.train import load_detector
+    from direg3d.synth.dataset import SynthDataset
+
+    data = SynthDataset(small_detector["root"] / "data")
+    rig = default_rig()
+    net, _ = load_detector(small_detector["checkpoint"])
+    canvas = np.asarray(data["frame_detector"][0])  # (K, S, S): what the runtime must build
+    det = HandDetector(small_detector["fp32"], rig, threshold=0.05)
+    images = [np.asarray(data["frame_detector"][0][k]) for k in range(2)]  # any uint8 frames
+    frames = [cv2.resize(im, (640, 480), interpolation=cv2.INTER_NEAREST) for im in images]
+    _, maps = det.detect(frames)
+    ref = net(torch.from_numpy(det._batch[:2].copy())).detach().numpy()
+    assert np.abs(maps - ref).max() < 1e-3
+    assert canvas.shape[1:] == det._batch.shape[2:]
+
+
+def test_detector_session_refuses_a_hand_model_and_a_missing_file(small_detector, small_export):
+    rig = default_rig()
+    with pytest.raises(ValueError, match="not a direg3d hand detector"):
+        HandDetector(small_export["fp32"], rig)
+    with pytest.raises(ValueError, match="no such file"):
+        HandDetector(small_detector["root"] / "nothing.onnx", rig)
+    with pytest.raises(ValueError, match="detector.mode"):
+        DetectorOptions(mode="sometimes")
+    with pytest.raises(ValueError, match="detector.interval"):
+        DetectorOptions(interval=-1)
+
+
+# ------------------------------------------------------------------- the tracker's policy
+class _ScriptedSession:
+    """An onnxruntime-like detector session whose maps come from a script: per call, canvas
+    boxes per (camera index, side index); it records which batch sizes it ran."""
+
+    def __init__(self, rig, script):
+        self.contract = DetectorContract()
+        self.script = script  # a function: call number -> {(k, side): raw box}
+        self.calls = []
+        self.rig = rig
+        c = self.contract
+
+        class _Meta:
+            custom_metadata_map = {"format_version": c.format_version, "contract": c.to_json()}
+
+        class _Io:
+            def __init__(self, name, type_, shape):
+                self.name, self.type, self.shape = name, type_, shape
+
+        self._meta = _Meta()
+        self._in = [_Io("frames", "tensor(uint8)", ["N", 1, c.canvas_size, c.canvas_size])]
+        self._out = [_Io("maps", "tensor(float)", ["N", 5, c.grid, c.grid])]
+        self.cameras = None  # the camera indices of the next call, set by the test's wrapper
+
+    def get_modelmeta(self):
+        return self._meta
+
+    def get_inputs(self):
+        return self._in
+
+    def get_outputs(self):
+        return self._out
+
+    def run(self, _names, feed):
+        n = feed["frames"].shape[0]
+        boxes = self.script(len(self.calls))
+        self.calls.append(n)
+        g = self.contract.grid
+        maps = np.full((n, 5, g, g), -8.0, np.float32)
+        cams = self.cameras or list(range(n))
+        for i, k in enumerate(cams[:n]):
+            rc = self.rig.cameras[k]
+            a = canvas_affine(rc.camera.width, rc.camera.height, quarter_turns(rc.T_rig_cam))
+            for s in range(2):
+                if (k, s) in boxes:
+                    cb = transform_boxes(np.asarray(boxes[(k, s)], float), a)
+                    m = _maps_for([cb, [np.nan] * 4], [s, -1])
+                    maps[i, s] = np.maximum(maps[i, s], m[0, s])
+                    hit = m[0, s] > 0
+                    maps[i, 2:][:, hit] = m[0, 2:][:, hit]
+        return [maps]
+
+
+@pytest.fixture(scope="module")
+def scene(small_export):
+    from direg3d.handmodel import HandModel
+    from direg3d.synth.dataset import SynthConfig, make_frame
+
+    rig = default_rig()
+    rng = np.random.default_rng(7)
+    for _ in range(50):
+        fr = make_frame(rng, HandModel.default(), SynthConfig(rigs=(rig,)))
+        if len({(c["camera"], c["side"]) for c in fr.crops}) == 4:
+            break
+    boxes = {(c["camera"], c["side"]): tuple(c["box"]) for c in fr.crops}
+    frames = {rc.name: v.image for rc, v in zip(rig, fr.views, strict=True)}
+    return {"rig": rig, "frames": frames, "boxes": boxes, **small_export}
+
+
+def _tracker(scene, script, **detector):
+    session = _ScriptedSession(scene["rig"], script)
+    opts = HandTrackerOptions(
+        model_path=scene["fp32"],
+        rig=scene["rig"],
+        min_confidence=0.0,
+        warmup_runs=0,
+        filter=OneEuroSettings(enabled=False),
+        detector=DetectorOptions(**{"model_path": scene["fp32"], **detector}),
+    )
+    return HandTracker(opts, detector_session=session), session
+
+
+def test_frames_alone_are_tracked_from_the_detectors_boxes(scene):
+    tracker, session = _tracker(scene, lambda i: scene["boxes"], interval=3)
+    first = tracker.track(scene["frames"], timestamp=0.0)
+    assert first.detector_cameras == ("left", "right") and session.calls == [2]
+    assert {h.side for h in first.hands} == {"right", "left"}
+    assert all(h.from_detector and h.stereo for h in first.hands)
+    assert len(first.detections) == 4 and first.timings.detector_ms > 0
+    # both hands tracked: the detector waits ``interval`` frames, then looks again
+    ran = [tracker.track(scene["frames"], timestamp=0.1 * t).detector_ran for t in (1, 2, 3, 4)]
+    assert ran == [False, False, True, False]
+
+
+def test_passed_detections_take_precedence_and_auto_mode_leaves_the_detector_off(scene):
+    dets = [
+        Detection(scene["rig"].names[k], ("right", "left")[s], b, 0.9)
+        for (k, s), b in scene["boxes"].items()
+    ]
+    tracker, session = _tracker(scene, lambda i: {})
+    res = tracker.track(scene["frames"], dets, 0.0)
+    assert not res.detector_ran and session.calls == [] and len(res.hands) == 2
+    assert not any(h.from_detector for h in res.hands)
+    # "always": it runs beside them, and the passed boxes win for their camera and side
+    far = {key: (0.0, 0.0, 60.0, 60.0) for key in scene["boxes"]}
+    tracker, session = _tracker(scene, lambda i: far, mode="always")
+    res = tracker.track(scene["frames"], dets, 0.0)
+    assert res.detector_ran and not any(h.from_detector for h in res.hands)
+
+
+def test_a_detector_box_on_a_tracked_hand_keeps_that_hands_side(scene):
+    right_only = {k: b for k, b in scene["boxes"].items() if k[1] == 0}
+
+    def script(i):  # then the detector calls the right hand "left" too
+        return (
+            right_only
+            if i == 0
+            else {**right_only, **{(k, 1): b for (k, _), b in right_only.items()}}
+        )
+
+    tracker, _ = _tracker(scene, script, interval=1)
+    first = tracker.track(scene["frames"], timestamp=0.0)
+    assert [h.side for h in first.hands] == ["right"]
+    second = tracker.track(scene["frames"], timestamp=0.1)
+    assert [h.side for h in second.hands] == ["right"]
+
+
+def test_bad_frames_never_kill_the_tracker(scene):
+    tracker, _ = _tracker(scene, lambda i: {} if i < 2 else scene["boxes"])
+    rig = scene["rig"]
+    noise = {n: np.random.default_rng(1).integers(0, 256, (480, 640), np.uint8) for n in rig.names}
+    black = {n: np.zeros((480, 640), np.uint8) for n in rig.names}
+    assert tracker.track(noise, timestamp=0.0).hands == ()
+    assert tracker.track(black, timestamp=0.1).hands == ()
+    with pytest.raises(ValueError, match="frames"):
+        tracker.track({"left": np.zeros((10, 10), np.uint8)}, timestamp=0.2)
+    assert tracker.track({}, timestamp=0.25).hands == ()  # no frame at all: nothing to do
+    res = tracker.track(scene["frames"], timestamp=0.3)
+    assert len(res.hands) == 2
+
+
+def test_shedding_looks_at_one_camera_a_frame(scene):
+    tracker, session = _tracker(scene, lambda i: {})
+    tracker.budget.level = 1
+    names = [tracker.track(scene["frames"], timestamp=0.1 * t).detector_cameras for t in range(4)]
+    assert all(len(n) == 1 for n in names) and {n[0] for n in names} == {"left", "right"}
+    assert session.calls == [1, 1, 1, 1]
