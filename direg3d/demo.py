@@ -162,7 +162,7 @@ def _track_sequence(config: DemoConfig, tracker, model, seed: int, picture: bool
         if res.detector_ran:
             scores, boxes = detections_to_arrays(res.detections, list(rig.names))
             ran = [rig.index(name) for name in res.detector_cameras]
-            out["labels"].append(_rows(labels, ran, f))
+            out["labels"].append(labels.take(ran))
             out["scores"].append(scores[ran])
             out["boxes"].append(boxes[ran])
             out["detector_ms"].append(res.timings.detector_ms)
@@ -192,22 +192,6 @@ def _track_sequence(config: DemoConfig, tracker, model, seed: int, picture: bool
             shots.append(np.concatenate(panels, axis=1))
     out["shots"] = shots
     return out
-
-
-def _rows(labels, rows: list[int], frame: int):
-    """The label rows of the cameras the detector looked at, as frame ``frame``."""
-    from direg3d.detector.targets import ImageLabels
-
-    r = np.asarray(rows)
-    return ImageLabels(
-        labels.boxes_raw[r],
-        labels.boxes_canvas[r],
-        labels.side[r],
-        labels.required[r],
-        np.full(len(r), frame, np.int32),
-        labels.camera[r],
-        labels.empty_frame[r],
-    )
 
 
 def _detector_figures(runs: list[dict]) -> dict | None:

@@ -17,6 +17,7 @@ MODULES = {
     "export": "direg3d.export.cli",
     "bench": "direg3d.bench",
     "demo": "direg3d.demo",
+    "train-detector": "direg3d.detector.train",
 }
 
 
@@ -47,6 +48,18 @@ def _cases(tmp):
         ("bench", ["--soak", "-5"], "soak"),
         ("demo", ["--model", str(tmp / "missing.onnx"), "--out", out], "missing.onnx"),
         ("demo", ["--model", str(corrupt), "--out", out], "corrupt.onnx"),
+        ("demo", ["--detector", str(corrupt), "--out", out], "corrupt.onnx"),
+        ("synth", ["--out", out, "--hands-p", "0.5,0.6,0"], "hands_p"),
+        ("train-detector", ["--data", str(tmp / "missing")], "no such folder"),
+        ("train-detector", ["--data", str(not_a_set), "--steps", "0"], "steps"),
+        ("train-detector", ["--data", str(not_a_set), "--init", str(a_file)], "a_file"),
+        (
+            "eval",
+            ["--model", str(corrupt), "--data", str(not_a_set), "--detector", str(tmp / "x")],
+            "detector",
+        ),
+        ("export", ["--detector", str(tmp / "missing.pt")], "missing.pt"),
+        ("bench", ["--detector", str(corrupt), "--frames", "2", "--no-torch"], "corrupt.onnx"),
     ]
 
 

@@ -20,9 +20,12 @@ def test_summary_counts_and_picture(two_sequences):
     out, s = two_sequences
     assert s["sequences"] == 2 and len(s["per_sequence"]) == 2
     assert [p["seed"] for p in s["per_sequence"]] == [5, 6]
-    # every hand-frame is either tracked or missed
-    assert s["hands_tracked"] + s["hand_frames_missed"] == 2 * 2 * 6
-    assert s["hands_tracked"] > 0
+    # a hand-frame is missed where a camera sees the hand and the tracker gives none of it
+    assert s["boxes"] == "detector" and s["hands_tracked"] <= 2 * 2 * 6
+    assert 0 <= s["hand_frames_missed"] <= s["hand_frames_visible"] <= 2 * 2 * 6
+    assert s["hands_tracked"] > 0 and s["hand_frames_from_detector"] > 0
+    det = s["detector"]
+    assert det["frames_run"] >= 2 and 0 <= det["recall_iou50"] <= 1
     img = cv2.imread(s["picture"])
     assert img is not None and s["picture"] == str(out / "demo.png")
     # 2 strip rows of the first sequence, both views side by side, halved
@@ -54,21 +57,30 @@ def test_rejects_bad_sequence_count(tmp_path, capsys):
 
 def test_cli_prints_the_summary_as_json(tmp_path, capsys):
     pytest.importorskip("numba")
-    main(["--out", str(tmp_path), "--frames", "3", "--seed", "2"])
+    main(
+        ["--out", str(tmp_path), "--frames", "3", "--seed", "2", "--json", str(tmp_path / "s.json")]
+    )
     s = json.loads(capsys.readouterr().out)
     assert s["frames"] == 3 and s["sequences"] == 1 and (tmp_path / "demo.png").exists()
+    assert json.loads((tmp_path / "s.json").read_text()) == s
+    for key in ("mkpe_mm", "mkpe_mono_mm", "mkpe_stereo_mm", "hand_frames_missed", "detector"):
+        assert key in s
+
+
+def test_simulated_boxes_leave_the_detector_off(tmp_path):
+    pytest.importorskip("numba")
+    s = run(DemoConfig(out=tmp_path, frames=4, seed=5, strip=2, boxes="simulated"))
+    assert s["boxes"] == "simulated" and s["detector"] is None
+    assert s["hand_frames_from_detector"] == 0 and s["hands_tracked"] > 0
 
 
 def test_mono_from_withholds_the_second_camera_and_mono_scale_only_moves_mono(tmp_path):
     """--mono-from 0.5: the second half of the sequence is tracked mono; the online mono scale
     learnt in the first half changes only the mono hand-frames."""
     pytest.importorskip("numba")
-    on = run(DemoConfig(out=tmp_path / "on", frames=12, seed=5, strip=2, mono_from=0.5))
-    off = run(
-        DemoConfig(
-            out=tmp_path / "off", frames=12, seed=5, strip=2, mono_from=0.5, mono_scale=False
-        )
-    )
+    kw = {"frames": 12, "seed": 5, "strip": 2, "mono_from": 0.5, "boxes": "simulated"}
+    on = run(DemoConfig(out=tmp_path / "on", **kw))
+    off = run(DemoConfig(out=tmp_path / "off", mono_scale=False, **kw))
     assert on["hands_tracked"] == off["hands_tracked"] > 0
     # at most the 2 x 6 hand-frames of the first half can be stereo
     assert on["hands_tracked_mono"] >= on["hands_tracked"] - 12

@@ -129,7 +129,7 @@ def test_targets_ignore_small_hands_and_square_boxes():
         np.array([[0, 1]], np.int8),
         np.array([[True, False]]),
     )
-    assert heat[0, 0].max() == 1 and heat[0, 1].max() == 0 and mask.sum() == 1
+    assert heat[0, 0].max() == 1 and heat[0, 1].max() == 0 and mask.sum() == 9  # 3x3 cells
     assert weight[0, :, 100 // 8, 110 // 8].sum() == 0 and weight[0, 0, 0, 0] == 1
 
 
@@ -228,6 +228,18 @@ def test_runtime_detector_equals_torch_on_the_same_frames(small_detector):
     ref = net(torch.from_numpy(det._batch[:2].copy())).detach().numpy()
     assert np.abs(maps - ref).max() < 1e-3
     assert canvas.shape[1:] == det._batch.shape[2:]
+
+
+def test_the_threshold_is_chosen_on_held_out_frames_and_travels_with_the_model(small_detector):
+    from direg3d.detector.metrics import choose_threshold
+
+    by = {"0.3": {"recall_iou50": 0.9, "precision_iou50": 0.6},
+          "0.5": {"recall_iou50": 0.8, "precision_iou50": 0.8},
+          "0.6": {"recall_iou50": 0.5, "precision_iou50": 0.9}}  # fmt: skip
+    assert choose_threshold(by) == 0.5
+    det = HandDetector(small_detector["int8"], default_rig())
+    assert det.threshold == small_detector["report"]["threshold"]
+    assert HandDetector(small_detector["int8"], default_rig(), threshold=0.7).threshold == 0.7
 
 
 def test_detector_session_refuses_a_hand_model_and_a_missing_file(small_detector, small_export):
@@ -389,3 +401,21 @@ def test_shedding_looks_at_one_camera_a_frame(scene):
     names = [tracker.track(scene["frames"], timestamp=0.1 * t).detector_cameras for t in range(4)]
     assert all(len(n) == 1 for n in names) and {n[0] for n in names} == {"left", "right"}
     assert session.calls == [1, 1, 1, 1]
+
+
+def test_a_right_and_a_left_hand_at_one_wrist_are_one_hand(scene):
+    from direg3d.runtime.results import HandResult
+
+    tracker, _ = _tracker(scene, lambda i: {})
+
+    def hand(side, wrist, conf, from_detector=True):
+        kps = np.zeros((21, 3)) + wrist
+        return HandResult(side, kps, kps, np.full(21, conf), np.zeros(45), np.zeros(10),
+                          np.eye(3), ("left",), False, True, 1.0, from_detector)  # fmt: skip
+
+    right, left = hand("right", [0, 0, 0.4], 0.8), hand("left", [0.01, 0, 0.4], 0.6)
+    assert [h.side for h in tracker._drop_ghost([right, left])] == ["right"]
+    apart = hand("left", [0.1, 0, 0.4], 0.6)
+    assert len(tracker._drop_ghost([right, apart])) == 2
+    tracked = [hand("right", [0, 0, 0.4], 0.8, False), hand("left", [0.01, 0, 0.4], 0.6, False)]
+    assert len(tracker._drop_ghost(tracked)) == 2  # only the detector's boxes make ghosts

@@ -23,8 +23,14 @@ def test_onnx_matches_torch_dynamic_n(small_export, n, p):
     out = sess.run(None, {k: ex[k] for k in INPUTS})
     ref = torch_reference(small_export["net"], small_export["norm"], ex)
     assert out[0].shape == (n, 21, 3) and out[7].shape == (p, 21, 3)
-    err = max(float(np.abs(a - b).max()) for a, b in zip(out, ref, strict=True) if a.size)
-    assert err <= 1e-4, f"ORT vs torch max abs {err:.3g}"
+    # 1e-4 of each output's scale: metres for the 3D outputs, crop pixels (~64) for the 2D
+    # head's, where fp32 rounding alone differs by 1e-4 between CPUs' kernels
+    err = max(
+        float(np.abs(a - b).max() / max(1.0, np.abs(b).max()))
+        for a, b in zip(out, ref, strict=True)
+        if a.size
+    )
+    assert err <= 1e-4, f"ORT vs torch max abs {err:.3g} of the output's scale"
 
 
 def test_onnx_keypoints_are_the_checkpoints_reported_blend(small_export):

@@ -87,6 +87,51 @@ def test_model_card_is_built_from_the_release_files(tmp_path):
     assert "4321 steps in 10.0 min on Some CPU" in text
     bad = _run_tool("model_card.py", *args[:-2], "--eval", str(tmp_path / "missing.json"))
     assert bad.returncode != 0 and "missing.json" in bad.stderr
+    # the hand detector's section, from its own release files
+    ev = {
+        "images": 100,
+        "required_hands": 80,
+        "empty_frames": 20,
+        "build": "int8",
+        "threshold": 0.4,
+        "recall_iou50": 0.9,
+        "precision_iou50": 0.95,
+        "ap50": 0.91,
+        "side_accuracy": 0.97,
+        "false_hands_per_1000_empty_frames": 2.5,
+        "recall_by_distance_m": [{"low": 0.2, "high": 0.35, "count": 9, "recall": 1.0}],
+    }
+    stats = {"p50": 1.0, "p99": 2.0}
+    det = {
+        "detector-summary": {"config": {"widths": [8, 16, 32, 64], "data": ["/x/da", "/x/de"],
+                                        "steps": 600, "batch_size": 64},
+                             "train_images": 90, "images": 100, "val_images": 10, "wall_s": 120},
+        "detector-export": {"parameters": 123456, "macs_per_canvas": 24e6,
+                            "size_bytes": {"int8": 150e3, "fp32": 450e3},
+                            "latency_pair_ms": {"int8": stats}},
+        "detector-eval": ev,
+        "detector-quest": ev,
+        "detector-bench": {"end_to_end_ms": {"p50": 6.5, "p99": 8.5}, "model": "int8",
+                           "stages_ms": {"detector": stats}, "machine": {"cpu": "Some CPU"}},
+        "detector-bench-without": {"end_to_end_ms": {"p50": 5.5, "p99": 7.5}},
+        "detector-demo": {"detector": {"mkpe_mm": 30.1, "mkpe_mono_mm": 50.0,
+                                       "mkpe_stereo_mm": 29.0, "hand_frames_missed": 3,
+                                       "hand_frames_visible": 600}},
+        "detector-data-cards": [{"frames": 50, "seed": 7, "scene": {"hand_count_p": [0, 0.4, 0.6]}},
+                                {"frames": 5, "seed": 8, "scene": {"hand_count_p": [1, 0, 0]}}],
+    }  # fmt: skip
+    for name, data in det.items():
+        (tmp_path / f"{name}.json").write_text(json.dumps(data))
+        args += [f"--{name}", str(tmp_path / f"{name}.json")]
+    r = _run_tool("model_card.py", *args, "--out", str(out))
+    assert r.returncode == 0, r.stderr
+    text = out.read_text()
+    assert "## The hand detector" in text
+    assert "| 0.9000 | 0.9500 | 0.9100 | 0.9700 | 2.50 |" in text
+    assert "direg3d-synth --out de --frames 5 --seed 8 --detector-frames --hands-p 1,0,0" in text
+    assert "direg3d-train-detector --data da --data de --steps 600" in text
+    assert "end to end p50 6.50 / p99 8.50 ms" in text and "p50 5.50 / p99 7.50 ms" in text
+    assert "| detector | 30.1 | 50.0 | 29.0 | 3 of 600 |" in text
 
 
 def test_error_breakdown_distance_parts_separate_distance_from_rays():

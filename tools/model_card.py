@@ -74,6 +74,105 @@ def _row(name: str, r: dict) -> str:
     )
 
 
+def detector_lines(a: argparse.Namespace) -> list[str]:
+    """The built-in hand detector's section, from its release files (none given: no section)."""
+    summary, export = _load(a.detector_summary), _load(a.detector_export)
+    ev, bench, demo = _load(a.detector_eval), _load(a.detector_bench), _load(a.detector_demo)
+    if summary is None:
+        return []
+    cfg = summary["config"]
+    cards = _load(a.detector_data_cards) or []
+    lines = ["", "## The hand detector", ""]
+    lines += [
+        f"`HandDetectorNet` widths {cfg['widths']} on 160x160 upright canvases: "
+        f"{export['parameters']:,} parameters, {export['macs_per_canvas'] / 1e6:.1f} M "
+        f"multiply-adds a canvas; int8 {export['size_bytes']['int8'] / 1e3:.0f} kB, fp32 "
+        f"{export['size_bytes']['fp32'] / 1e3:.0f} kB.",
+        "",
+        "```",
+    ]
+    for card, path in zip(cards, cfg["data"], strict=False):
+        hp = card.get("scene", {}).get("hand_count_p")
+        extra = f" --hands-p {','.join(f'{x:g}' for x in hp)}" if hp and hp[0] == 1 else ""
+        lines.append(
+            f"direg3d-synth --out {Path(path).name} --frames {card.get('frames')} --seed "
+            f"{card.get('seed')} --detector-frames{extra}"
+        )
+    data = " ".join(f"--data {Path(p).name}" for p in cfg["data"])
+    lines += [
+        f"direg3d-train-detector {data} --steps {cfg['steps']} --batch-size {cfg['batch_size']}",
+        "direg3d-export --detector detector.pt --int8",
+        "```",
+        "",
+        f"- {summary['train_images']} training images ({summary['images']} with the held-out "
+        f"{summary['val_images']}), {cfg['steps']} steps in {summary['wall_s'] / 60:.1f} min.",
+    ]
+    if ev:
+        lines += [
+            "",
+            f"Test set (`direg3d-eval --detector`, {ev['images']} images, {ev['required_hands']} "
+            f"hands to find, {ev['empty_frames']} frames without a hand; {ev['build']} build, "
+            f"threshold {ev['threshold']:g}):",
+            "",
+            "| recall@0.5 | precision@0.5 | AP50 | side accuracy | false hands / 1000 empty frames |",
+            "| --- | --- | --- | --- | --- |",
+            f"| {ev['recall_iou50']:.4f} | {ev['precision_iou50']:.4f} | {ev['ap50']:.4f} | "
+            f"{ev['side_accuracy']:.4f} | {ev['false_hands_per_1000_empty_frames']:.2f} |",
+            "",
+            "Recall by wrist distance: "
+            + ", ".join(
+                f"{r['low']:g}-{r['high']:g} m {r['recall']:.3f} ({r['count']})"
+                for r in ev["recall_by_distance_m"]
+                if r["count"]
+            )
+            + ".",
+        ]
+    quest = _load(a.detector_quest)
+    if quest:
+        lines += [
+            "",
+            f"Through a real Quest-3-like rig (1280x1024, cameras rolled about 90 degrees; "
+            f"{quest['images']} images, {quest['required_hands']} hands): recall "
+            f"{quest['recall_iou50']:.4f}, precision {quest['precision_iou50']:.4f}, AP50 "
+            f"{quest['ap50']:.4f}, side accuracy {quest['side_accuracy']:.4f}.",
+        ]
+    if bench:
+        e2e, det = bench["end_to_end_ms"], bench["stages_ms"]["detector"]
+        lines += [
+            "",
+            f"`direg3d-bench --crops 4 --detector` (detection on both frames of every frame plus "
+            f"four crops, {bench['model']}): end to end p50 {e2e['p50']:.2f} / p99 "
+            f"{e2e['p99']:.2f} ms, detector stage p50 {det['p50']:.2f} / p99 {det['p99']:.2f} "
+            f"ms; on {bench.get('machine', {}).get('cpu', '?')}.",
+        ]
+        without = _load(a.detector_bench_without)
+        if without:
+            w = without["end_to_end_ms"]
+            lines[-1] += (
+                f" Without the detector, the same run on the same machine: p50 {w['p50']:.2f} / "
+                f"p99 {w['p99']:.2f} ms."
+            )
+        lat = export.get("latency_pair_ms", {})
+        if lat:
+            lines[-1] += (
+                " The network alone on a frame pair: "
+                + ", ".join(f"{k} p50 {v['p50']:.2f} ms" for k, v in lat.items())
+                + "."
+            )
+    if demo:
+        lines += ["", "`direg3d-demo --sequences N`:", ""]
+        lines += [
+            "| boxes | MKPE mm | mono | stereo | hand-frames missed |",
+            "| --- | --- | --- | --- | --- |",
+        ]
+        for name, d in demo.items():
+            lines.append(
+                f"| {name} | {d['mkpe_mm']} | {d['mkpe_mono_mm']} | {d['mkpe_stereo_mm']} | "
+                f"{d['hand_frames_missed']} of {d['hand_frames_visible']} |"
+            )
+    return lines
+
+
 def write_card(a: argparse.Namespace) -> str:
     summary, data, test = _load(a.summary), _load(a.data_card), _load(a.test_card)
     ev, roll, bench = _load(a.eval), _load(a.roll), _load(a.bench)
@@ -181,6 +280,7 @@ def write_card(a: argparse.Namespace) -> str:
                 f"{bench['budget_ms']:g} ms."
             )
         lines.append(f"- Measured on {bench.get('machine', {}).get('cpu', '?')}.")
+    lines += detector_lines(a)
     lines += [
         "",
         "## Limits",
@@ -203,6 +303,21 @@ def main(argv: list[str] | None = None) -> None:
         p.add_argument(f"--{name}", type=Path, required=True)
     for name in ("eval-int8", "eval-int8-vnni", "roll", "bench"):
         p.add_argument(f"--{name}", type=Path, default=None)
+    # the hand detector's section: its training summary, export report, eval section, bench
+    # with --detector, and {boxes name: demo summary}
+    for name in (
+        "detector-summary",
+        "detector-export",
+        "detector-eval",
+        "detector-bench",
+        "detector-quest",
+        "detector-bench-without",
+    ):
+        p.add_argument(f"--{name}", type=Path, default=None)
+    p.add_argument("--detector-demo", type=Path, default=None, help="JSON {boxes: demo summary}")
+    p.add_argument(
+        "--detector-data-cards", type=Path, default=None, help="JSON list of its data sets' cards"
+    )
     p.add_argument("--recipe", default=None, help="the recipe file the run used")
     p.add_argument("--init-name", default=None, help="the --init the card shows")
     p.add_argument("--init-note", default="", help="where the initial weights came from")

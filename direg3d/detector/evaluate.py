@@ -17,12 +17,18 @@ from direg3d.detector.targets import image_labels
 DISTANCE_BINS_M = (0.0, 0.2, 0.35, 0.5, 0.7, 1.0, 10.0)
 
 
-def evaluate_detector(path: Path, data, threads: int = 2, threshold: float = 0.5) -> dict:
+def evaluate_detector(
+    path: Path, data, threads: int = 2, threshold: float | None = None, picture: Path | None = None
+) -> dict:
     """The detection figures (``detector/metrics.py``) of the detector file ``path`` on the
-    ``SynthDataset`` ``data``, at ``threshold``."""
+    ``SynthDataset`` ``data``, at ``threshold`` (None: the model's own); ``picture``: also a PNG
+    of the first frames with hands (``detector/picture.py``)."""
     from direg3d.runtime.detector import detector_session
 
     session, contract = detector_session(Path(path), threads)
+    meta = session.get_modelmeta().custom_metadata_map
+    if threshold is None:
+        threshold = float(meta.get("threshold", 0.5))
     labels = image_labels(data)
     canvas = data["frame_detector"]
     size = contract.canvas_size
@@ -33,7 +39,6 @@ def evaluate_detector(path: Path, data, threads: int = 2, threshold: float = 0.5
     affine = np.asarray(data["frame_detector_affine"]).reshape(-1, 2, 3)
     scores, boxes = decode_raw(np.concatenate(maps), affine)
     rep = {"model": str(path), **detection_report(scores, boxes, labels, threshold)}
-    meta = session.get_modelmeta().custom_metadata_map
     rep["build"] = "fp32" if meta.get("quantization", "null") == "null" else "int8"
     # recall by wrist distance: a labelled hand is found when a detection above the threshold
     # matched it (either side)
@@ -54,4 +59,15 @@ def evaluate_detector(path: Path, data, threads: int = 2, threshold: float = 0.5
         hit = int((req & found).sum())
         table.append({"low": lo, "high": hi, "count": n, "recall": hit / n if n else None})
     rep["recall_by_distance_m"] = table
+    if picture is not None:
+        from direg3d.detector.picture import draw_detections
+
+        shown = np.flatnonzero((labels.side >= 0).any(1))[:24]
+        flat = canvas[: int(labels.frame[shown[-1]]) + 1] if len(shown) else canvas[:1]
+        flat = np.asarray(flat).reshape(-1, size, size)
+        keep = scores * (scores >= threshold)
+        draw_detections(
+            flat[shown], affine[shown], labels.take(shown), keep[shown], boxes[shown], picture
+        )
+        rep["picture"] = str(picture)
     return rep

@@ -11,6 +11,7 @@ with ``--test-data``, each build's detection figures.
 
 from __future__ import annotations
 
+import json
 import time
 import warnings
 from pathlib import Path
@@ -20,6 +21,7 @@ import onnx
 import torch
 
 from direg3d.contract import DETECTOR_FORMAT_VERSION, DetectorContract
+from direg3d.detector.metrics import choose_threshold
 from direg3d.export.onnx_export import OPSET, set_metadata
 from direg3d.export.quantize import QuantizationSettings, quantize_int8
 from direg3d.synth.dataset import SynthDataset
@@ -145,7 +147,10 @@ def export_detector(
     net, extra = load_detector(checkpoint)
     out.mkdir(parents=True, exist_ok=True)
     size = DetectorContract().canvas_size
-    fp32 = export_fp32(net, out / "detector_fp32.onnx", {"trained": str(extra.get("val", ""))})
+    val = extra.get("val") or {}
+    threshold = choose_threshold(val["by_threshold"]) if "by_threshold" in val else 0.5
+    meta = {"threshold": str(threshold), "validation": json.dumps(val)}
+    fp32 = export_fp32(net, out / "detector_fp32.onnx", meta)
     if calibration is None and (int8 or test_data is None):
         calibration = _render_calibration_set(out / "calibration_detector")
     calib = SynthDataset(calibration) if calibration is not None else SynthDataset(test_data)
@@ -154,6 +159,7 @@ def export_detector(
     got = make_session(fp32, threads).run(None, {"frames": canvases})[0]
     report: dict = {
         "checkpoint": str(checkpoint),
+        "threshold": threshold,
         "macs_per_canvas": conv_macs(net, size),
         "parameters": int(sum(p.numel() for p in net.parameters())),
         "fp32_vs_torch_max_abs": float(np.abs(got - ref).max()),
@@ -183,5 +189,5 @@ def export_detector(
             sess = make_session(out / name, threads)
             maps = np.concatenate([sess.run(None, {"frames": c[s : s + 64]})[0]
                                    for s in range(0, len(c), 64)])  # fmt: skip
-            report["test"][key] = report_on(maps, aff, labels, 0.5)
+            report["test"][key] = report_on(maps, aff, labels, threshold)
     return report

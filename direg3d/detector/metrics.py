@@ -138,3 +138,13 @@ def report_on(maps: np.ndarray, affine: np.ndarray, labels: ImageLabels, thresho
     """:func:`detection_report` of maps decoded at a low threshold (for AP)."""
     scores, raw = decode_raw(maps, affine)
     return detection_report(scores, raw, labels, threshold)
+
+
+def choose_threshold(by_threshold: dict) -> float:
+    """The operating threshold from held-out figures ``{threshold: {recall_iou50,
+    precision_iou50, ...}}``: the one whose worse of recall and precision is best."""
+
+    def worse(r: dict) -> float:
+        return min(r["recall_iou50"] or 0.0, r["precision_iou50"] or 0.0)
+
+    return float(max(by_threshold, key=lambda k: (worse(by_threshold[k]), float(k))))

@@ -53,6 +53,10 @@ class ImageLabels:
     def __len__(self) -> int:
         return int(self.side.shape[0])
 
+    def take(self, idx) -> ImageLabels:
+        """The labels of images ``idx`` (an index array or a slice)."""
+        return ImageLabels(*(getattr(self, f)[idx] for f in self.__dataclass_fields__))
+
 
 def image_labels(data) -> ImageLabels:
     """Labels of every image of a ``SynthDataset`` made with ``--detector-frames``."""
@@ -151,8 +155,10 @@ def target_maps(
 
     Returns ``heat`` (B, 2, G, G) float32 (a Gaussian per required hand, 1 at its centre cell),
     ``heat_weight`` (B, 2, G, G) float32 (0 over ignored hands: no loss there), ``reg`` (B, 3, G,
-    G) float32 (offset x, y in cells, log size) and ``reg_mask`` (B, 1, G, G) float32 (1 at the
-    centre cells).
+    G) float32 (offset x, y of the centre from the cell's centre in cells, log size) and
+    ``reg_mask`` (B, 1, G, G) float32: 1 on the 3x3 cells around each centre cell (where a
+    heatmap peak may fall while it is not yet sharp: the box is read from the peak's cell), a
+    cell claimed by two hands going to the nearer centre.
     """
     g = size // STRIDE
     b_n = boxes.shape[0]
@@ -160,8 +166,10 @@ def target_maps(
     weight = np.ones((b_n, 2, g, g), np.float32)
     reg = np.zeros((b_n, NUM_MAP_CHANNELS - 2, g, g), np.float32)
     mask = np.zeros((b_n, 1, g, g), np.float32)
+    near = np.full((g, g), np.inf)
     cell = (np.arange(g) + 0.5) * STRIDE - 0.5  # cell centres, canvas pixels
     for i in range(b_n):
+        near[:] = np.inf
         for j in range(2):
             s = int(side[i, j])
             if s < 0:
@@ -181,8 +189,14 @@ def target_maps(
             gy = np.exp(-0.5 * ((np.arange(g) - iy) / sigma) ** 2)
             heat[i, s] = np.maximum(heat[i, s], np.outer(gy, gx))
             heat[i, s, iy, ix] = 1.0
-            reg[i, 0, iy, ix] = (cx - cell[ix]) / STRIDE
-            reg[i, 1, iy, ix] = (cy - cell[iy]) / STRIDE
-            reg[i, 2, iy, ix] = np.log(side_px / SIZE_UNIT_PX)
-            mask[i, 0, iy, ix] = 1.0
+            for yy in range(max(iy - 1, 0), min(iy + 2, g)):
+                for xx in range(max(ix - 1, 0), min(ix + 2, g)):
+                    d = (cx - cell[xx]) ** 2 + (cy - cell[yy]) ** 2
+                    if d >= near[yy, xx]:
+                        continue
+                    near[yy, xx] = d
+                    reg[i, 0, yy, xx] = (cx - cell[xx]) / STRIDE
+                    reg[i, 1, yy, xx] = (cy - cell[yy]) / STRIDE
+                    reg[i, 2, yy, xx] = np.log(side_px / SIZE_UNIT_PX)
+                    mask[i, 0, yy, xx] = 1.0
     return heat, weight, reg, mask

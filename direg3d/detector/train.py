@@ -24,7 +24,7 @@ from tqdm import tqdm
 
 from direg3d.configfile import from_namespace
 from direg3d.detector.frames import DETECTOR_SIZE, transform_boxes
-from direg3d.detector.metrics import report_on
+from direg3d.detector.metrics import choose_threshold, report_on
 from direg3d.detector.network import HandDetectorNet
 from direg3d.detector.targets import ImageLabels, concat_labels, image_labels, target_maps
 from direg3d.machine import has_bf16
@@ -44,6 +44,8 @@ class DetectorTrainConfig:
     lr: float = 3e-3
     weight_decay: float = 1e-4
     warmup_steps: int = 200
+    offset_weight: float = 1.0  # loss weights of the centre offset and the log size
+    size_weight: float = 1.0
     widths: tuple[int, int, int, int] = (8, 16, 32, 64)
     val_share: float = 0.03
     val_every: int = 500
@@ -111,10 +113,6 @@ def load_images(paths: tuple[Path, ...]) -> DetectorData:
     )
 
 
-def subset(labels: ImageLabels, idx: np.ndarray) -> ImageLabels:
-    return ImageLabels(*(getattr(labels, f)[idx] for f in labels.__dataclass_fields__))
-
-
 def augment(
     rng: np.random.Generator, images: np.ndarray, boxes: np.ndarray, side: np.ndarray,
     required: np.ndarray, width: np.ndarray,
@@ -154,14 +152,16 @@ def focal_loss(logits: torch.Tensor, heat: torch.Tensor, weight: torch.Tensor) -
     return -(pos_loss.sum() + neg_loss.sum()) / pos.sum().clamp(min=1.0)
 
 
-def detector_loss(maps: torch.Tensor, targets) -> tuple[torch.Tensor, dict]:
+def detector_loss(
+    maps: torch.Tensor, targets, offset_weight: float = 1.0, size_weight: float = 1.0
+) -> tuple[torch.Tensor, dict]:
     heat, weight, reg, mask = (torch.from_numpy(t) for t in targets)
     maps = maps.float()
     hm = focal_loss(maps[:, :2], heat, weight)
     n = mask.sum().clamp(min=1.0)
     off = ((maps[:, 2:4] - reg[:, :2]).abs() * mask).sum() / n
     size = ((maps[:, 4:5] - reg[:, 2:3]).abs() * mask).sum() / n
-    total = hm + off + size
+    total = hm + offset_weight * off + size_weight * size
     return total, {"heat": hm.item(), "offset": off.item(), "size": size.item()}
 
 
@@ -200,6 +200,7 @@ def train(cfg: DetectorTrainConfig) -> dict:
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
     rng = np.random.default_rng(cfg.seed)
+    init = load_detector(cfg.init)[0] if cfg.init is not None else None
     data = load_images(cfg.data)
     n = len(data.labels)
     # hold out whole frames (both cameras of a frame see the same hands)
@@ -207,10 +208,10 @@ def train(cfg: DetectorTrainConfig) -> dict:
     val_frames = rng.choice(frames, max(1, int(cfg.val_share * len(frames))), replace=False)
     is_val = np.isin(data.labels.frame, val_frames)
     train_idx, val_idx = np.flatnonzero(~is_val), np.flatnonzero(is_val)
-    val_labels = subset(data.labels, val_idx)
+    val_labels = data.labels.take(val_idx)
     net = HandDetectorNet(cfg.widths)
-    if cfg.init is not None:
-        net.load_state_dict(load_detector(cfg.init)[0].state_dict())
+    if init is not None:
+        net.load_state_dict(init.state_dict())
     opt = torch.optim.AdamW(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     bf16 = cfg.bf16 == "on" or (cfg.bf16 == "auto" and has_bf16())
     cfg.out.mkdir(parents=True, exist_ok=True)
@@ -234,7 +235,7 @@ def train(cfg: DetectorTrainConfig) -> dict:
             targets = target_maps(boxes, side, req)
             with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
                 maps = net(torch.from_numpy(x[:, None]))
-            loss, parts = detector_loss(maps, targets)
+            loss, parts = detector_loss(maps, targets, cfg.offset_weight, cfg.size_weight)
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
@@ -253,6 +254,7 @@ def train(cfg: DetectorTrainConfig) -> dict:
                     for th in VAL_THRESHOLDS
                     for r in [report_on(maps_v, data.affine[val_idx], val_labels, th)]
                 }
+                val["threshold_chosen"] = choose_threshold(val["by_threshold"])
                 log.write(json.dumps({"step": step, "val": val}) + "\n")
                 log.flush()
                 tqdm.write(
@@ -284,6 +286,8 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--steps", type=int, default=d["steps"].default)
     p.add_argument("--batch-size", type=int, default=d["batch_size"].default)
     p.add_argument("--lr", type=float, default=d["lr"].default)
+    p.add_argument("--offset-weight", type=float, default=d["offset_weight"].default)
+    p.add_argument("--size-weight", type=float, default=d["size_weight"].default)
     p.add_argument("--val-every", type=int, default=d["val_every"].default)
     p.add_argument("--seed", type=int, default=d["seed"].default)
     p.add_argument("--bf16", default=d["bf16"].default, choices=("auto", "on", "off"))

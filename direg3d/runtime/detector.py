@@ -38,13 +38,14 @@ class DetectorOptions:
     "always" also beside passed detections (which take precedence for their camera and side),
     "off" never. While a side is not tracked the detector runs every frame; while both are, every
     ``interval`` frames (0: not then), to pick up a hand the tracker lost without noticing.
-    threshold: the least score (0-1) that makes a detection. model_path: the detector ONNX file
-    (default: the shipped int8 build).
+    threshold: the least score (0-1) that makes a detection (None: the model's own, chosen on
+    its held-out frames at export). model_path: the detector ONNX file (default: the shipped
+    int8 build).
     """
 
     mode: str = "auto"
     interval: int = 10
-    threshold: float = 0.5
+    threshold: float | None = None
     model_path: Path = field(default_factory=_default_detector)
 
     def __post_init__(self) -> None:
@@ -60,7 +61,7 @@ class DetectorOptions:
             raise ValueError(
                 f"detector.interval: expected a whole number of frames >= 0, got {self.interval!r}"
             )
-        if not 0.0 < self.threshold < 1.0:
+        if self.threshold is not None and not 0.0 < self.threshold < 1.0:
             raise ValueError(f"detector.threshold: expected in (0, 1), got {self.threshold!r}")
 
 
@@ -101,14 +102,15 @@ class HandDetector:
         path: str | Path,
         rig: Rig,
         threads: int = 2,
-        threshold: float = 0.5,
+        threshold: float | None = None,
         session: ort.InferenceSession | None = None,
     ) -> None:
         self.path = Path(path)
         self.session, self.contract = detector_session(self.path, threads, session)
         meta = self.session.get_modelmeta().custom_metadata_map
         self.quantization = json.loads(meta.get("quantization", "null"))
-        self.threshold = threshold
+        # the model's threshold, chosen on its held-out frames (``detector/export.py``)
+        self.threshold = float(meta.get("threshold", 0.5)) if threshold is None else threshold
         self.rig = rig
         size = self.contract.canvas_size
         self._turns = [quarter_turns(rc.T_rig_cam) for rc in rig]

@@ -20,7 +20,9 @@ not tracked, every ``interval`` frames while both are. Precedence per camera and
 detection, then the tracked hand's predicted box (unless the detector's box of that side has
 left it, IoU < ``REANCHOR_IOU``: the track drifted, and the detector's box re-anchors it), then
 the detector's box. A detector box that overlaps another side's tracked hand (IoU >=
-``IDENTITY_IOU``) is dropped: a track keeps its side. Latency budget: above shed level 0 the
+``IDENTITY_IOU``) is dropped: a track keeps its side; and where the detector's boxes made a
+right and a left hand whose wrists are closer than ``GHOST_DISTANCE_M``, they are one hand seen
+as both sides, and the less confident goes. Latency budget: above shed level 0 the
 detector looks at one camera a frame (alternating) and skips the while-tracked refresh; then
 crops are shed as ``runtime/budget.py`` says.
 """
@@ -64,6 +66,8 @@ CONFIDENCE_SCALE_M = 0.05
 REANCHOR_IOU = 0.3
 #: a detector box overlapping another side's predicted box this much is that hand, not a new one
 IDENTITY_IOU = 0.5
+#: two wrists are never this close (m): a right and a left result this close are one hand
+GHOST_DISTANCE_M = 0.04
 
 
 def _default_model() -> Path:
@@ -628,7 +632,21 @@ class HandTracker:
             )
             self._last[side] = hand
             hands.append(hand)
-        return hands
+        return self._drop_ghost(hands)
+
+    def _drop_ghost(self, hands: list[HandResult]) -> list[HandResult]:
+        """A right and a left hand with wrists closer than ``GHOST_DISTANCE_M`` are one hand the
+        detector saw as both sides (in two cameras, or one box each side): the less confident
+        one goes, unless neither came from the detector this frame."""
+        if len(hands) != 2 or not any(h.from_detector for h in hands):
+            return hands
+        a, b = hands
+        if np.linalg.norm(a.keypoints[0] - b.keypoints[0]) >= GHOST_DISTANCE_M:
+            return hands
+        ghost = a if a.confidence.mean() < b.confidence.mean() else b
+        self._last.pop(ghost.side, None)
+        self._filters[ghost.side].reset()
+        return [h for h in hands if h is not ghost]
 
     def _learn_scale(self, side: str, out, pair: np.ndarray, p: int, stereo_ab: np.ndarray) -> None:
         """Pair ``p`` = crops (a, b). Virtual frames a and b have the camera centres as origins,

@@ -367,9 +367,6 @@ def main(argv: list[str] | None = None) -> None:
     )
     a = p.parse_args(argv)
     try:
-        cfg = EvalConfig(
-            a.model, a.data, a.out, a.batch, a.zero_metadata, a.first_frames, a.ray_fusion
-        )
         detector = None
         if a.detector is not None:
             from direg3d.assets import shipped_detector
@@ -377,6 +374,9 @@ def main(argv: list[str] | None = None) -> None:
             detector = shipped_detector() if a.detector == "shipped" else Path(a.detector)
             if not detector.is_file():
                 raise ValueError(f"detector: no such file {detector}")
+        cfg = EvalConfig(
+            a.model, a.data, a.out, a.batch, a.zero_metadata, a.first_frames, a.ray_fusion
+        )
         data = SynthDataset(cfg.data)
         crops = first_frames_crops(data, cfg.first_frames)
         predict = load_predictor(cfg.model, cfg.zero_metadata)
@@ -393,7 +393,9 @@ def main(argv: list[str] | None = None) -> None:
         from direg3d.detector.evaluate import evaluate_detector
 
         try:
-            report["detector"] = evaluate_detector(detector, data)
+            report["detector"] = evaluate_detector(
+                detector, data, picture=cfg.out / "detections.png"
+            )
         except ValueError as exc:
             raise SystemExit(f"direg3d-eval: {exc}") from None
     cfg.out.mkdir(parents=True, exist_ok=True)

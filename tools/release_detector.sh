@@ -1,0 +1,78 @@
+#!/usr/bin/env bash
+# Turn a detector training run into the shipped hand detector and its measured figures, once:
+# the checkpoint, the ONNX fp32/int8 builds with their export report, the test-set figures
+# (direg3d-eval --detector, and its picture), the bench with and without the detector on this
+# machine, the demo with the detector and with simulated boxes, and the model card.
+#
+#   RUN=runs/det2 CALIB=/work/data/det_train_a TEST=/work/data/det_test_all tools/release_detector.sh
+#
+# TEST: a fresh set made with `direg3d-synth --detector-frames` (frames with hands of a seed
+# never trained on, merged with empty frames: `--hands-p 1,0,0`).
+set -euo pipefail
+: "${RUN:?detector training run}" "${CALIB:?calibration data set}" "${TEST:?test data set}"
+BIN=${BIN:-.venv/bin}
+SEQ=${SEQ:-10}
+R=benchmarks/results
+A=direg3d/assets
+mkdir -p out "$R" docs/images
+
+cp "$RUN/detector.pt" "$A/detector_default.pt"
+cp "$RUN/summary.json" "$R/detector_train_summary.json"
+"$BIN/python" - "$RUN/summary.json" "$R/detector_data_cards.json" <<'PY'
+import json, sys
+from pathlib import Path
+cfg = json.loads(Path(sys.argv[1]).read_text())["config"]
+cards = [json.loads((Path(p) / "card.json").read_text()) | {"path": p} for p in cfg["data"]]
+Path(sys.argv[2]).write_text(json.dumps(cards, indent=1))
+PY
+"$BIN/direg3d-export" --detector "$A/detector_default.pt" --int8 --calibration "$CALIB" \
+    --test-data "$TEST" --out out/export_detector > out/export_detector.log
+cp out/export_detector/detector_fp32.onnx out/export_detector/detector_int8.onnx "$A/"
+cp out/export_detector/detector_export_report.json "$R/detector_export_report.json"
+
+"$BIN/direg3d-eval" --model "$A/direg3d_int8.onnx" --data "$TEST" --detector \
+    --out out/eval_detector > out/eval_detector.log
+"$BIN/python" -c "
+import json; r = json.load(open('out/eval_detector/eval.json'))
+json.dump(r['detector'], open('$R/eval_detector.json', 'w'), indent=1)"
+cp out/eval_detector/detections.png docs/images/detections.png
+
+# the same detector through a real Quest-3-like rig (1280x1024, cameras rolled 90 degrees)
+"$BIN/direg3d-synth" --out out/det_quest --frames 400 --seed 2597 --detector-frames \
+    --rig tests/fixtures/quest3-like-rig-1280x1024.json > /dev/null
+"$BIN/python" -c "
+import json
+from direg3d.assets import shipped_detector
+from direg3d.detector.evaluate import evaluate_detector
+from direg3d.synth.dataset import SynthDataset
+r = evaluate_detector(shipped_detector(), SynthDataset('out/det_quest'))
+json.dump(r, open('$R/eval_detector_quest.json', 'w'), indent=1)"
+
+# both benches on this machine, one after the other: the figure without the detector is the
+# comparison for the one with it
+"$BIN/direg3d-bench" --crops 4 --frames 1000 --model int8 --no-torch \
+    --json "$R/bench_4crops_this_machine.json" > /dev/null
+"$BIN/direg3d-bench" --crops 4 --frames 1000 --model int8 --no-torch --detector \
+    --json "$R/bench_4crops_detector.json" > /dev/null
+
+"$BIN/direg3d-demo" --sequences "$SEQ" --out out/demo --json out/demo_detector.json > /dev/null
+cp out/demo/demo.png docs/images/demo.png
+"$BIN/direg3d-demo" --sequences "$SEQ" --boxes simulated --out out/demo_simulated \
+    --json out/demo_simulated.json > /dev/null
+"$BIN/python" -c "
+import json
+out = {k: json.load(open(f'out/demo_{k}.json')) for k in ('detector', 'simulated')}
+json.dump(out, open('$R/demo_detector_vs_simulated.json', 'w'), indent=1)"
+
+"$BIN/python" tools/model_card.py --summary "$R/train_summary.json" \
+    --data-card "$R/data_card_train.json" --test-card "$R/data_card_test.json" \
+    --eval "$R/eval_test.json" --eval-int8 "$R/eval_test_int8.json" \
+    --eval-int8-vnni "$R/eval_test_int8_vnni.json" --roll "$R/roll_invariance.json" \
+    --bench "$R/bench_4crops.json" --recipe recipes/finetune_w2.json \
+    --init-name v1_default.pt --init-note "the previous release's weights (direg3d_default.pt of commit 60c8adf, the v1 hand's stage 14; its learnt weights only: the hand's constants and the metadata normalisers are the new world's)" \
+    --detector-summary "$R/detector_train_summary.json" \
+    --detector-export "$R/detector_export_report.json" --detector-eval "$R/eval_detector.json" \
+    --detector-bench "$R/bench_4crops_detector.json" --detector-quest "$R/eval_detector_quest.json" \
+    --detector-bench-without "$R/bench_4crops_this_machine.json" \
+    --detector-demo "$R/demo_detector_vs_simulated.json" \
+    --detector-data-cards "$R/detector_data_cards.json"
