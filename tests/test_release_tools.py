@@ -105,8 +105,10 @@ def test_model_card_is_built_from_the_release_files(tmp_path):
     det = {
         "detector-summary": {"config": {"widths": [8, 16, 32, 64], "data": ["/x/da", "/x/de"],
                                         "steps": 600, "batch_size": 64},
-                             "train_images": 90, "images": 100, "val_images": 10, "wall_s": 120},
-        "detector-export": {"parameters": 123456, "macs_per_canvas": 24e6,
+                             "train_images": 90, "images": 100, "val_images": 10, "wall_s": 120,
+                             "best": {"step": 500}},
+        "detector-export": {"parameters": 123456, "macs_per_canvas": 24e6, "threshold": 0.5,
+                            "threshold_data": "/x/val",
                             "size_bytes": {"int8": 150e3, "fp32": 450e3},
                             "latency_pair_ms": {"int8": stats}},
         "detector-eval": ev,

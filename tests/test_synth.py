@@ -32,6 +32,7 @@ def dataset(tmp_path_factory):
             frames_per_shard=12,
             rigs=(rig,),
             store_frames=True,
+            detector_frames=True,
             preview=True,
         )
     )
@@ -379,3 +380,25 @@ def test_texture_darkens_creases_and_brightens_nails():
     nails = (tex.nail > 0.4) & (tex.palmar < -0.6)
     assert 10 < nails.sum() < 0.1 * model.num_vertices
     assert tex.palm_length > 0.07
+
+
+def test_detector_frames_are_the_runtimes_canvases_of_the_stored_frames(dataset):
+    """--detector-frames stores each frame as the detector's canvas (the runtime's own
+    function) and each hand's tight visible box per camera."""
+    from direg3d.detector.frames import detector_view, quarter_turns
+
+    d = SynthDataset(dataset / "a")
+    canvas, affine = d["frame_detector"], d["frame_detector_affine"]
+    assert canvas.shape[1:] == (2, 160, 160) and affine.shape[1:] == (2, 2, 3)
+    for f in (0, 13):
+        for k in range(2):
+            c = d.camera(f, k)
+            raw = np.asarray(d["frame_images"][f, k])[: c.height, : c.width]
+            want, a = detector_view(raw, quarter_turns(d["frame_T_rig_cam"][f, k]))
+            np.testing.assert_array_equal(np.asarray(canvas[f, k]), want)
+            np.testing.assert_allclose(affine[f, k], a)
+    box, px = d["hand_box_visible"], d["hand_visible_px"]
+    seen = px > 0
+    assert np.isfinite(box[seen]).all() and np.isnan(box[~seen]).all()
+    w, h = box[seen][:, 2] - box[seen][:, 0], box[seen][:, 3] - box[seen][:, 1]
+    assert (w * h >= px[seen] - 1e-9).all()  # the box holds every visible pixel

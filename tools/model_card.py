@@ -99,14 +99,30 @@ def detector_lines(a: argparse.Namespace) -> list[str]:
             f"{card.get('seed')} --detector-frames{extra}"
         )
     data = " ".join(f"--data {Path(p).name}" for p in cfg["data"])
+    flags = f"--steps {cfg['steps']} --batch-size {cfg['batch_size']}"
+    for key in ("lr", "offset_weight", "size_weight"):
+        if key in cfg and cfg[key] != {"lr": 3e-3}.get(key, 1.0):
+            flags += f" --{key.replace('_', '-')} {cfg[key]:g}"
+    if cfg.get("init"):
+        flags += f" --init {Path(cfg['init']).name}"
     lines += [
-        f"direg3d-train-detector {data} --steps {cfg['steps']} --batch-size {cfg['batch_size']}",
+        f"direg3d-train-detector {data} {flags}",
         "direg3d-export --detector detector.pt --int8",
         "```",
         "",
         f"- {summary['train_images']} training images ({summary['images']} with the held-out "
-        f"{summary['val_images']}), {cfg['steps']} steps in {summary['wall_s'] / 60:.1f} min.",
+        f"{summary['val_images']}), {cfg['steps']} steps in {summary['wall_s'] / 60:.1f} min; "
+        f"kept: step {summary['best']['step']} (best AP50 + side accuracy held out).",
     ]
+    if a.detector_init_note:
+        lines.append(f"- Initial weights: {a.detector_init_note}.")
+    if export.get("threshold_data"):
+        lines.append(
+            f"- Threshold {export['threshold']:g}, chosen on the held-out set "
+            f"`{Path(export['threshold_data']).name}` (`direg3d-export --threshold-data`): of "
+            "the thresholds with at most 50 false hands per 1000 empty frames, the best worse "
+            "of recall and precision."
+        )
     if ev:
         lines += [
             "",
@@ -315,6 +331,7 @@ def main(argv: list[str] | None = None) -> None:
     ):
         p.add_argument(f"--{name}", type=Path, default=None)
     p.add_argument("--detector-demo", type=Path, default=None, help="JSON {boxes: demo summary}")
+    p.add_argument("--detector-init-note", default="", help="where its initial weights came from")
     p.add_argument(
         "--detector-data-cards", type=Path, default=None, help="JSON list of its data sets' cards"
     )

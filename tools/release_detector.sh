@@ -4,12 +4,16 @@
 # (direg3d-eval --detector, and its picture), the bench with and without the detector on this
 # machine, the demo with the detector and with simulated boxes, and the model card.
 #
-#   RUN=runs/det2 CALIB=/work/data/det_train_a TEST=/work/data/det_test_all tools/release_detector.sh
+#   RUN=runs/det4 CALIB=/work/data/det_train_a VAL=/work/data/det_val_all \
+#       TEST=/work/data/det_test_all tools/release_detector.sh
 #
+# VAL: a held-out set (another fresh seed, with empty frames) the threshold is chosen on.
+# DETECTOR_INIT_NOTE: where the run's --init weights came from (the model card says it).
 # TEST: a fresh set made with `direg3d-synth --detector-frames` (frames with hands of a seed
 # never trained on, merged with empty frames: `--hands-p 1,0,0`).
 set -euo pipefail
 : "${RUN:?detector training run}" "${CALIB:?calibration data set}" "${TEST:?test data set}"
+: "${VAL:?held-out data set for the threshold}"
 BIN=${BIN:-.venv/bin}
 SEQ=${SEQ:-10}
 R=benchmarks/results
@@ -26,7 +30,7 @@ cards = [json.loads((Path(p) / "card.json").read_text()) | {"path": p} for p in 
 Path(sys.argv[2]).write_text(json.dumps(cards, indent=1))
 PY
 "$BIN/direg3d-export" --detector "$A/detector_default.pt" --int8 --calibration "$CALIB" \
-    --test-data "$TEST" --out out/export_detector > out/export_detector.log
+    --threshold-data "$VAL" --test-data "$TEST" --out out/export_detector > out/export_detector.log
 cp out/export_detector/detector_fp32.onnx out/export_detector/detector_int8.onnx "$A/"
 cp out/export_detector/detector_export_report.json "$R/detector_export_report.json"
 
@@ -75,4 +79,5 @@ json.dump(out, open('$R/demo_detector_vs_simulated.json', 'w'), indent=1)"
     --detector-bench "$R/bench_4crops_detector.json" --detector-quest "$R/eval_detector_quest.json" \
     --detector-bench-without "$R/bench_4crops_this_machine.json" \
     --detector-demo "$R/demo_detector_vs_simulated.json" \
-    --detector-data-cards "$R/detector_data_cards.json"
+    --detector-data-cards "$R/detector_data_cards.json" \
+    --detector-init-note "${DETECTOR_INIT_NOTE:-}"

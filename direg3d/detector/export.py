@@ -21,7 +21,8 @@ import onnx
 import torch
 
 from direg3d.contract import DETECTOR_FORMAT_VERSION, DetectorContract
-from direg3d.detector.metrics import choose_threshold
+from direg3d.detector.metrics import choose_threshold, decode_raw, scores_by_threshold
+from direg3d.detector.targets import image_labels
 from direg3d.export.onnx_export import OPSET, set_metadata
 from direg3d.export.quantize import QuantizationSettings, quantize_int8
 from direg3d.synth.dataset import SynthDataset
@@ -136,8 +137,13 @@ def export_detector(
     calibration: Path | None = None,
     test_data: Path | None = None,
     threads: int = 2,
+    threshold_data: Path | None = None,
 ) -> dict:
-    """Export the detector (fp32, and int8 with ``int8``) into ``out``; returns the report."""
+    """Export the detector (fp32, and int8 with ``int8``) into ``out``; returns the report.
+
+    The operating threshold written into the model (``choose_threshold``) is chosen on
+    ``threshold_data`` (a held-out set with frames without hands: the false hands they draw
+    limit it), else on the training run's held-out frames."""
     from direg3d.detector.train import load_detector, predict, report_on
     from direg3d.runtime.detector import detector_session
 
@@ -148,8 +154,15 @@ def export_detector(
     out.mkdir(parents=True, exist_ok=True)
     size = DetectorContract().canvas_size
     val = extra.get("val") or {}
-    threshold = choose_threshold(val["by_threshold"]) if "by_threshold" in val else 0.5
-    meta = {"threshold": str(threshold), "validation": json.dumps(val)}
+    by = val.get("by_threshold")
+    if threshold_data is not None:
+        held = SynthDataset(threshold_data)
+        c = np.asarray(held["frame_detector"])
+        maps = predict(net, c.reshape(-1, *c.shape[2:]))
+        aff = np.asarray(held["frame_detector_affine"]).reshape(-1, 2, 3)
+        by = scores_by_threshold(*decode_raw(maps, aff), image_labels(held))
+    threshold = choose_threshold(by) if by else 0.5
+    meta = {"threshold": str(threshold), "threshold_choice": json.dumps(by)}
     fp32 = export_fp32(net, out / "detector_fp32.onnx", meta)
     if calibration is None and (int8 or test_data is None):
         calibration = _render_calibration_set(out / "calibration_detector")
@@ -160,6 +173,8 @@ def export_detector(
     report: dict = {
         "checkpoint": str(checkpoint),
         "threshold": threshold,
+        "threshold_data": str(threshold_data) if threshold_data else "training run's held-out",
+        "threshold_by": by,
         "macs_per_canvas": conv_macs(net, size),
         "parameters": int(sum(p.numel() for p in net.parameters())),
         "fp32_vs_torch_max_abs": float(np.abs(got - ref).max()),
@@ -177,8 +192,6 @@ def export_detector(
         report["int8_vs_fp32_heat_max_abs_logit"] = float(np.abs(got8[:, :2] - got[:, :2]).max())
         report["calibration"] = str(calibration)
     if test_data is not None:
-        from direg3d.detector.targets import image_labels
-
         test = SynthDataset(test_data)
         labels = image_labels(test)
         c = np.asarray(test["frame_detector"])

@@ -140,11 +140,40 @@ def report_on(maps: np.ndarray, affine: np.ndarray, labels: ImageLabels, thresho
     return detection_report(scores, raw, labels, threshold)
 
 
-def choose_threshold(by_threshold: dict) -> float:
+#: the tracker picks hands up from the detector's boxes: its threshold may admit at most this
+#: many false hands per 1000 held-out frames without a hand
+MAX_FALSE_PER_1000_EMPTY = 50.0
+
+
+def choose_threshold(by_threshold: dict, max_false: float = MAX_FALSE_PER_1000_EMPTY) -> float:
     """The operating threshold from held-out figures ``{threshold: {recall_iou50,
-    precision_iou50, ...}}``: the one whose worse of recall and precision is best."""
+    precision_iou50, false_hands_per_1000_empty_frames, ...}}``: of the thresholds that admit
+    at most ``max_false`` false hands per 1000 empty frames (where measured), the one whose
+    worse of recall and precision is best; none admitted: the highest."""
 
     def worse(r: dict) -> float:
         return min(r["recall_iou50"] or 0.0, r["precision_iou50"] or 0.0)
 
-    return float(max(by_threshold, key=lambda k: (worse(by_threshold[k]), float(k))))
+    def admitted(r: dict) -> bool:
+        f = r.get("false_hands_per_1000_empty_frames")
+        return f is None or f <= max_false
+
+    ok = [k for k in by_threshold if admitted(by_threshold[k])]
+    if not ok:
+        return float(max(by_threshold, key=float))
+    return float(max(ok, key=lambda k: (worse(by_threshold[k]), float(k))))
+
+
+#: the thresholds a held-out set is scored at to choose one
+THRESHOLDS = (0.3, 0.35, 0.4, 0.45, 0.5, 0.55, 0.6, 0.65, 0.7)
+
+
+def scores_by_threshold(scores: np.ndarray, boxes_raw: np.ndarray, labels: ImageLabels) -> dict:
+    """:func:`detection_report`'s recall, precision, side accuracy and false hands per 1000
+    empty frames at each of ``THRESHOLDS``."""
+    keep = ("recall_iou50", "precision_iou50", "side_accuracy", "false_hands_per_1000_empty_frames")
+    out = {}
+    for th in THRESHOLDS:
+        r = detection_report(scores, boxes_raw, labels, th)
+        out[str(th)] = {k: r[k] for k in keep}
+    return out

@@ -24,13 +24,12 @@ from tqdm import tqdm
 
 from direg3d.configfile import from_namespace
 from direg3d.detector.frames import DETECTOR_SIZE, transform_boxes
-from direg3d.detector.metrics import choose_threshold, report_on
+from direg3d.detector.metrics import choose_threshold, decode_raw, report_on, scores_by_threshold
 from direg3d.detector.network import HandDetectorNet
 from direg3d.detector.targets import ImageLabels, concat_labels, image_labels, target_maps
 from direg3d.machine import has_bf16
 
 CHECKPOINT_KIND = "direg3d-detector"
-VAL_THRESHOLDS = (0.2, 0.3, 0.4, 0.5, 0.6)
 
 
 @dataclass(frozen=True)
@@ -187,7 +186,10 @@ def load_detector(path: Path) -> tuple[HandDetectorNet, dict]:
     try:
         ck = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as exc:  # torch raises several types for a foreign file
-        raise ValueError(f"detector checkpoint {path}: cannot read it ({exc})") from None
+        first = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
+        raise ValueError(
+            f"detector checkpoint {path}: cannot read it ({type(exc).__name__}: {first})"
+        ) from None
     if not isinstance(ck, dict) or ck.get("kind") != CHECKPOINT_KIND:
         raise ValueError(f"detector checkpoint {path}: not a direg3d detector checkpoint")
     net = HandDetectorNet(tuple(ck["widths"]))
@@ -248,12 +250,10 @@ def train(cfg: DetectorTrainConfig) -> dict:
             if step % cfg.val_every == 0 or step == cfg.steps:
                 maps_v = predict(net, data.canvas[val_idx])
                 val = report_on(maps_v, data.affine[val_idx], val_labels, cfg.threshold)
-                # the operating threshold is chosen on these held-out images, never on a test set
-                val["by_threshold"] = {
-                    str(th): {k: r[k] for k in ("recall_iou50", "precision_iou50", "side_accuracy")}
-                    for th in VAL_THRESHOLDS
-                    for r in [report_on(maps_v, data.affine[val_idx], val_labels, th)]
-                }
+                # the operating threshold is chosen on held-out images, never on a test set
+                val["by_threshold"] = scores_by_threshold(
+                    *decode_raw(maps_v, data.affine[val_idx]), val_labels
+                )
                 val["threshold_chosen"] = choose_threshold(val["by_threshold"])
                 log.write(json.dumps({"step": step, "val": val}) + "\n")
                 log.flush()

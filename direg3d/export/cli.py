@@ -303,8 +303,15 @@ def config_from_args(argv: list[str] | None = None) -> ExportConfig:
         default=None,
         help="export this hand-detector checkpoint (direg3d-train-detector) instead",
     )
+    p.add_argument(
+        "--threshold-data",
+        type=Path,
+        default=None,
+        help="with --detector: held-out set (with empty frames) its threshold is chosen on",
+    )
     a = vars(p.parse_args(argv))
     a.pop("detector")
+    a.pop("threshold_data")
     settings = a.pop("settings")
     try:
         base = load_settings(settings) if settings is not None else {}
@@ -313,10 +320,10 @@ def config_from_args(argv: list[str] | None = None) -> ExportConfig:
         raise SystemExit(f"direg3d-export: {exc}") from None
 
 
-def _detector_flag(argv: list[str] | None) -> Path | None:
+def _detector_flag(argv: list[str] | None, flag: str = "--detector") -> Path | None:
     p = argparse.ArgumentParser(add_help=False)
-    p.add_argument("--detector", type=Path, default=None)
-    return p.parse_known_args(argv)[0].detector
+    p.add_argument(flag, type=Path, default=None, dest="value")
+    return p.parse_known_args(argv)[0].value
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -329,7 +336,13 @@ def main(argv: list[str] | None = None) -> None:
             if not detector.is_file():
                 raise ValueError(f"detector: no such file {detector}")
             report = export_detector(
-                detector, cfg.out, cfg.int8, cfg.calibration, cfg.test_data, cfg.threads
+                detector,
+                cfg.out,
+                cfg.int8,
+                cfg.calibration,
+                cfg.test_data,
+                cfg.threads,
+                _detector_flag(argv, "--threshold-data"),
             )
             (cfg.out / "detector_export_report.json").write_text(json.dumps(report, indent=1))
         else:

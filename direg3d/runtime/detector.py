@@ -37,14 +37,16 @@ class DetectorOptions:
     mode: "auto" runs it on frames that ``track`` gets without detections (``detections=None``),
     "always" also beside passed detections (which take precedence for their camera and side),
     "off" never. While a side is not tracked the detector runs every frame; while both are, every
-    ``interval`` frames (0: not then), to pick up a hand the tracker lost without noticing.
+    ``interval`` frames (0: not then). Its boxes take precedence over the boxes predicted from
+    the last frame's hands, so 1 (every frame) keeps re-anchoring the tracks: with the shipped
+    hand model, tracks left to detection-free tracking drift (``docs/ARCHITECTURE.md``).
     threshold: the least score (0-1) that makes a detection (None: the model's own, chosen on
     its held-out frames at export). model_path: the detector ONNX file (default: the shipped
     int8 build).
     """
 
     mode: str = "auto"
-    interval: int = 10
+    interval: int = 1
     threshold: float | None = None
     model_path: Path = field(default_factory=_default_detector)
 

@@ -16,10 +16,9 @@ any of these.
 
 The built-in detector (``runtime/detector.py``, ``DetectorOptions``) runs when ``track`` gets no
 detections (mode "auto"; "always": beside them too; "off": never): every frame while a side is
-not tracked, every ``interval`` frames while both are. Precedence per camera and side: a passed
-detection, then the tracked hand's predicted box (unless the detector's box of that side has
-left it, IoU < ``REANCHOR_IOU``: the track drifted, and the detector's box re-anchors it), then
-the detector's box. A detector box that overlaps another side's tracked hand (IoU >=
+not tracked, every ``interval`` frames (default 1) while both are. Precedence per camera and
+side: a passed detection, then the detector's box, then the tracked hand's predicted box (the
+frames the detector misses). A detector box that overlaps another side's tracked hand (IoU >=
 ``IDENTITY_IOU``) is dropped: a track keeps its side; and where the detector's boxes made a
 right and a left hand whose wrists are closer than ``GHOST_DISTANCE_M``, they are one hand seen
 as both sides, and the less confident goes. Latency budget: above shed level 0 the
@@ -62,8 +61,6 @@ from direg3d.runtime.session import ModelSession
 
 #: keypoint confidence = exp(-sigma / CONFIDENCE_SCALE_M), sigma the predicted error scale
 CONFIDENCE_SCALE_M = 0.05
-#: a detector box of a tracked side replaces the predicted box below this IoU with it
-REANCHOR_IOU = 0.3
 #: a detector box overlapping another side's predicted box this much is that hand, not a new one
 IDENTITY_IOU = 0.5
 #: two wrists are never this close (m): a right and a left result this close are one hand
@@ -345,9 +342,6 @@ class HandTracker:
             others = [b for (kk, s), b in predicted.items() if kk == k and s != d.side]
             if any(box_iou(box, b) >= IDENTITY_IOU for b in others):
                 continue  # another side's tracked hand: the track keeps its side
-            mine = predicted.get(key)
-            if mine is not None and box_iou(box, mine) >= REANCHOR_IOU:
-                continue  # the tracked hand: its predicted box stays
             if not self.cameras[k].in_lens(0.5 * (box[:2] + box[2:])):
                 why = "box centre lies outside the lens' valid angle (no virtual camera there)"
                 what = "detector box"
