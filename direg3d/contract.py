@@ -29,6 +29,18 @@ OUTPUTS_2D = ("keypoints_2d", "keypoints_2d_spread")
 _ORT_TYPES = {"uint8": "tensor(uint8)", "float32": "tensor(float)", "int64": "tensor(int64)"}
 
 
+def _from_json(cls, text: str, what: str, tuples: tuple[str, ...]):
+    """A contract dataclass from its JSON (lists back to the tuples ``tuples`` name); an
+    unreadable one raises ``ValueError`` naming ``what``."""
+    try:
+        data = json.loads(text)
+        for name in tuples:
+            data[name] = tuple(data[name])
+        return cls(**data)
+    except (TypeError, ValueError, KeyError) as exc:
+        raise ValueError(f"{what} is unreadable ({exc})") from None
+
+
 def output_names(with_decoder: bool = False, keypoints_2d: bool = False) -> list[str]:
     """The graph's outputs in order: crop outputs, pair outputs, the 2D head's, the decoder's."""
     names = list(OUTPUTS) + [f"pair_{k}" for k in OUTPUTS]
@@ -82,12 +94,7 @@ class ModelContract:
 
     @classmethod
     def from_json(cls, text: str, source: str = "model") -> ModelContract:
-        try:
-            data = json.loads(text)
-            data["keypoint_order"] = tuple(data["keypoint_order"])
-            return cls(**data)
-        except (TypeError, ValueError, KeyError) as exc:
-            raise ValueError(f"{source}: its contract is unreadable ({exc})") from None
+        return _from_json(cls, text, f"{source}: its contract", ("keypoint_order",))
 
     def check(self, source: str) -> None:
         """Refuse a contract this build cannot run (another format, layout or keypoint order)."""
@@ -168,12 +175,7 @@ class DetectorContract:
 
     @classmethod
     def from_json(cls, text: str, source: str = "detector") -> DetectorContract:
-        try:
-            data = json.loads(text)
-            data["sides"] = tuple(data["sides"])
-            return cls(**data)
-        except (TypeError, ValueError, KeyError) as exc:
-            raise ValueError(f"{source}: its detector contract is unreadable ({exc})") from None
+        return _from_json(cls, text, f"{source}: its detector contract", ("sides",))
 
     def check_session(self, session, source: str) -> None:
         """Refuse a graph whose input or output differs from the contract (named)."""

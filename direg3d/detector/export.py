@@ -12,7 +12,6 @@ with ``--test-data``, each build's detection figures.
 from __future__ import annotations
 
 import json
-import time
 import warnings
 from pathlib import Path
 
@@ -104,16 +103,9 @@ def export_fp32(net: torch.nn.Module, path: Path, extra: dict) -> Path:
 
 def pair_latency_ms(path: Path, threads: int, canvases: np.ndarray, repeats: int = 300) -> dict:
     from direg3d.runtime.detector import detector_session
+    from direg3d.runtime.session import timed_runs
 
-    sess = detector_session(path, threads)[0]
-    feed = {"frames": canvases[:2]}
-    for _ in range(30):
-        sess.run(None, feed)
-    t = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        sess.run(None, feed)
-        t.append((time.perf_counter() - t0) * 1e3)
+    t = timed_runs(detector_session(path, threads)[0], {"frames": canvases[:2]}, repeats, 30)
     return {"p50": float(np.median(t)), "p99": float(np.percentile(t, 99))}
 
 

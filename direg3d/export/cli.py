@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import time
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -39,6 +38,7 @@ from direg3d.export.quantize import (
 )
 from direg3d.machine import cpu_description
 from direg3d.runtime.predictor import OnnxPredictor, make_session
+from direg3d.runtime.session import timed_runs
 
 
 @dataclass(frozen=True)
@@ -74,13 +74,7 @@ def latency_ms(path: Path, threads: int, repeats: int = 200) -> dict:
     feed = {k: ex[k] for k in INPUTS}
     if "crop_valid" in names:
         feed.update(crop_valid=np.ones(4, np.float32), pair_valid=np.ones(2, np.float32))
-    for _ in range(20):
-        sess.run(None, feed)
-    t = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        sess.run(None, feed)
-        t.append((time.perf_counter() - t0) * 1e3)
+    t = timed_runs(sess, feed, repeats)
     return {"p50": float(np.median(t)), "p90": float(np.percentile(t, 90)), "min": float(np.min(t))}
 
 

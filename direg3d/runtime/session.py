@@ -30,6 +30,21 @@ def session_options(threads: int) -> ort.SessionOptions:
     return opts
 
 
+def timed_runs(session, feed: dict, repeats: int, warmup: int = 20) -> np.ndarray:
+    """Milliseconds of ``repeats`` ``session.run(None, feed)`` calls after ``warmup`` untimed
+    ones (the export reports' latency)."""
+    import time
+
+    for _ in range(warmup):
+        session.run(None, feed)
+    out = np.empty(repeats)
+    for i in range(repeats):
+        t0 = time.perf_counter()
+        session.run(None, feed)
+        out[i] = (time.perf_counter() - t0) * 1e3
+    return out
+
+
 class ModelSession:
     """Runs batches of up to ``contract.max_crops`` crops and ``contract.max_pairs`` stereo
     pairs in one ``session.run``; the evaluation runs through it too, with the same settings."""
