@@ -42,11 +42,16 @@ def quarter_turns(t_rig_cam: np.ndarray) -> int:
     return int(round(psi / (0.5 * math.pi))) % 4
 
 
+def _shrunk_size(width: int, height: int, size: int) -> tuple[int, int]:
+    """The frame's (width, height) on the canvas before turning."""
+    s = min(size / width, size / height)
+    return min(size, round(width * s)), min(size, round(height * s))
+
+
 def canvas_affine(width: int, height: int, turns: int, size: int = DETECTOR_SIZE) -> np.ndarray:
     """(2, 3) raw pixels -> canvas pixels for a ``width`` x ``height`` frame turned ``turns``
     quarters clockwise (pixel centres at integers)."""
-    s = min(size / width, size / height)
-    nw, nh = min(size, round(width * s)), min(size, round(height * s))
+    nw, nh = _shrunk_size(width, height, size)
     sx, sy = nw / width, nh / height  # the resize's exact factors
     a = np.array([[sx, 0.0, 0.5 * sx - 0.5], [0.0, sy, 0.5 * sy - 0.5], [0.0, 0.0, 1.0]])
     w, h = nw, nh
@@ -61,16 +66,23 @@ def detector_view(
 ) -> tuple[np.ndarray, np.ndarray]:
     """``image`` (h, w) uint8 -> (canvas (size, size) uint8, affine (2, 3) raw -> canvas).
 
-    ``out``: a preallocated (size, size) uint8 canvas to fill (the runtime reuses its batch).
+    ``out``: a preallocated (size, size) uint8 canvas to fill.
     """
+    canvas = fill_canvas(image, turns, size, out)
+    return canvas, canvas_affine(image.shape[1], image.shape[0], turns, size)
+
+
+def fill_canvas(
+    image: np.ndarray, turns: int = 0, size: int = DETECTOR_SIZE, out: np.ndarray | None = None
+) -> np.ndarray:
+    """The canvas of :func:`detector_view` alone (the runtime, whose affines are fixed per
+    camera, fills its preallocated batch with it every frame)."""
     if not isinstance(image, np.ndarray) or image.ndim != 2 or image.dtype != np.uint8:
         raise ValueError(
             f"image: expected a (h, w) uint8 array, got {getattr(image, 'dtype', type(image))} "
             f"of shape {getattr(image, 'shape', None)}"
         )
-    h, w = image.shape
-    s = min(size / w, size / h)
-    nw, nh = min(size, round(w * s)), min(size, round(h * s))
+    nw, nh = _shrunk_size(image.shape[1], image.shape[0], size)
     small = cv2.resize(image, (nw, nh), interpolation=cv2.INTER_AREA)
     if turns % 4:
         small = cv2.rotate(small, _ROTATE[turns % 4])
@@ -79,7 +91,7 @@ def detector_view(
     else:
         out[...] = 0
     out[: small.shape[0], : small.shape[1]] = small
-    return out, canvas_affine(w, h, turns, size)
+    return out
 
 
 def transform_boxes(boxes: np.ndarray, affine: np.ndarray) -> np.ndarray:

@@ -18,7 +18,13 @@ import onnxruntime as ort
 
 from direg3d.contract import DETECTOR_FORMAT_VERSION, DetectorContract
 from direg3d.detector.decode import decode
-from direg3d.detector.frames import canvas_affine, detector_view, invert_affine, quarter_turns
+from direg3d.detector.frames import (
+    canvas_affine,
+    fill_canvas,
+    invert_affine,
+    quarter_turns,
+    transform_boxes,
+)
 from direg3d.geometry import Rig
 from direg3d.runtime.results import Detection
 from direg3d.runtime.session import session_options
@@ -138,7 +144,7 @@ class HandDetector:
         if not ks:
             return [], np.zeros((0, self.contract.map_channels, 0, 0), np.float32)
         for i, k in enumerate(ks):
-            detector_view(images[k], self._turns[k], self.contract.canvas_size, self._batch[i, 0])
+            fill_canvas(images[k], self._turns[k], self.contract.canvas_size, self._batch[i, 0])
         maps = self.session.run(None, {"frames": self._batch[: len(ks)]})[0]
         scores, boxes = decode(maps, self.threshold, self.contract)
         out = []
@@ -146,11 +152,9 @@ class HandDetector:
             for s, side in enumerate(self.contract.sides):
                 if scores[i, s] <= 0:
                     continue
-                b = boxes[i, s]
-                a = self._to_raw[k]
-                corners = np.array([[b[0], b[1]], [b[2], b[3]]]) @ a[:, :2].T + a[:, 2]
-                c = corners.mean(0)
-                half = 0.5 * np.abs(corners[1] - corners[0]).mean()
+                b = transform_boxes(boxes[i, s], self._to_raw[k])
+                # square again (the resize's x and y factors differ by its rounding)
+                c, half = 0.5 * (b[:2] + b[2:]), 0.25 * (b[2] - b[0] + b[3] - b[1])
                 box = (c[0] - half, c[1] - half, c[0] + half, c[1] + half)
                 out.append(
                     Detection(self.rig.names[k], side, tuple(map(float, box)), float(scores[i, s]))

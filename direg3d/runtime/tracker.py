@@ -1,9 +1,10 @@
 """``HandTracker``: frames (+ detections) in, 3D hands in the rig frame out, one forward pass.
 
 Data flow of one frame: validate -> the built-in detector where its policy says (below) ->
-(detection-free) predicted boxes for hands without a detection -> choose <= 4 crops by score, drop what the latency budget sheds -> square, mirror
-left hands, R_vc, metadata, crop affines for all boxes in one vectorised pass -> crops into the
-preallocated batch -> one ``session.run`` -> (a model with the 2D head) 3D keypoints fused with
+(detection-free) predicted boxes for hands without a detection -> choose <= 4 crops by score,
+drop what the latency budget sheds -> square, mirror left hands, R_vc, metadata, crop affines
+for all boxes in one vectorised pass -> crops into the preallocated batch -> one
+``session.run`` -> (a model with the 2D head) 3D keypoints fused with
 the 2D keypoints' rays, ``geometry/ray_fusion.py`` -> virtual camera -> camera -> rig,
 un-mirror -> One Euro filter -> confidence gating -> results.
 
@@ -288,33 +289,9 @@ class HandTracker:
         detector's boxes (``found``), by the precedence in the module docstring."""
         best: dict[tuple[int, str], _Crop] = {}
         for i, d in enumerate(detections):
-            if not isinstance(d, Detection):
-                raise ValueError(f"detections[{i}]: expected a Detection, got {type(d).__name__}")
-            if d.camera not in self.rig:
-                raise ValueError(
-                    f"detections[{i}].camera: unknown camera {d.camera!r} (rig cameras: {list(self.rig.names)})"
-                )
-            if d.side not in SIDES:
-                raise ValueError(
-                    f"detections[{i}].side: expected 'left' or 'right', got {d.side!r}"
-                )
             k = self.rig.index(d.camera)
             box = np.asarray(d.box, dtype=np.float64)
-            cam = self.cameras[k]
-            why = None
-            if box.shape != (4,) or not np.isfinite(box).all():
-                why = (SkipReason.BAD_BOX, "box is not 4 finite numbers")
-            elif box[2] <= box[0] or box[3] <= box[1]:
-                why = (SkipReason.DEGENERATE_BOX, "box is degenerate (x1 <= x0 or y1 <= y0)")
-            elif box[2] < 0 or box[3] < 0 or box[0] >= cam.width or box[1] >= cam.height:
-                why = (SkipReason.OFF_IMAGE, "box is entirely off the image")
-            elif not cam.in_lens(0.5 * (box[:2] + box[2:])):
-                why = (
-                    SkipReason.OUTSIDE_LENS,
-                    "box centre lies outside the lens' valid angle (no virtual camera there)",
-                )
-            elif images[k] is None:
-                why = (SkipReason.NO_FRAME, f"no frame for camera {d.camera!r}")
+            why = self._box_problem(box, k, images)
             if why:
                 skipped.append(_skip(i, d.camera, d.side, *why))
                 continue
@@ -342,10 +319,9 @@ class HandTracker:
             others = [b for (kk, s), b in predicted.items() if kk == k and s != d.side]
             if any(box_iou(box, b) >= IDENTITY_IOU for b in others):
                 continue  # another side's tracked hand: the track keeps its side
-            if not self.cameras[k].in_lens(0.5 * (box[:2] + box[2:])):
-                why = "box centre lies outside the lens' valid angle (no virtual camera there)"
-                what = "detector box"
-                skipped.append(_skip(None, d.camera, d.side, SkipReason.OUTSIDE_LENS, why, what))
+            why = self._box_problem(box, k, images)
+            if why:
+                skipped.append(_skip(None, d.camera, d.side, *why, "detector box"))
                 continue
             predicted.pop(key, None)
             best[key] = _Crop(k, d.side, box, float(d.score), True, None, True)
@@ -354,6 +330,47 @@ class HandTracker:
                 hand = self._last[side]
                 best[(k, side)] = _Crop(k, side, box, float(hand.confidence.mean()) * 0.5, False)
         return list(best.values())
+
+    def _check_detections(self, detections) -> None:
+        """Raise ``ValueError`` for detections that are not a sequence of ``Detection`` of this
+        rig's cameras (before anything, the detector's policy included, changes)."""
+        if detections is None:
+            return
+        if isinstance(detections, (str, bytes)) or not isinstance(detections, Sequence):
+            raise ValueError(
+                f"detections: expected a sequence of Detection or None, got "
+                f"{type(detections).__name__}"
+            )
+        for i, d in enumerate(detections):
+            if not isinstance(d, Detection):
+                raise ValueError(f"detections[{i}]: expected a Detection, got {type(d).__name__}")
+            if d.camera not in self.rig:
+                raise ValueError(
+                    f"detections[{i}].camera: unknown camera {d.camera!r} (rig cameras: "
+                    f"{list(self.rig.names)})"
+                )
+            if d.side not in SIDES:
+                raise ValueError(
+                    f"detections[{i}].side: expected 'left' or 'right', got {d.side!r}"
+                )
+
+    def _box_problem(self, box: np.ndarray, k: int, images) -> tuple[SkipReason, str] | None:
+        """Why a box (passed or the detector's) in camera k cannot be tracked, or None."""
+        cam = self.cameras[k]
+        if box.shape != (4,) or not np.isfinite(box).all():
+            return SkipReason.BAD_BOX, "box is not 4 finite numbers"
+        if box[2] <= box[0] or box[3] <= box[1]:
+            return SkipReason.DEGENERATE_BOX, "box is degenerate (x1 <= x0 or y1 <= y0)"
+        if box[2] < 0 or box[3] < 0 or box[0] >= cam.width or box[1] >= cam.height:
+            return SkipReason.OFF_IMAGE, "box is entirely off the image"
+        if not cam.in_lens(0.5 * (box[:2] + box[2:])):
+            return (
+                SkipReason.OUTSIDE_LENS,
+                "box centre lies outside the lens' valid angle (no virtual camera there)",
+            )
+        if images[k] is None:
+            return SkipReason.NO_FRAME, f"no frame for camera {self.rig.names[k]!r}"
+        return None
 
     def _detect(self, images, detections, level: int) -> tuple[list[Detection], tuple[str, ...]]:
         """The detector's boxes of this frame when its policy says it runs (module docstring);
@@ -437,17 +454,8 @@ class HandTracker:
                 f"timestamp: expected seconds >= the previous frame's {self._timestamp}, got "
                 f"{timestamp!r} (call reset() to start a new sequence)"
             )
-        if detections is not None and (
-            isinstance(detections, (str, bytes)) or not isinstance(detections, Sequence)
-        ):
-            raise ValueError(
-                f"detections: expected a sequence of Detection or None, got "
-                f"{type(detections).__name__}"
-            )
+        self._check_detections(detections)
         images = self._check_frames(frames)
-        for i, d in enumerate(detections or ()):
-            if not isinstance(d, Detection):
-                raise ValueError(f"detections[{i}]: expected a Detection, got {type(d).__name__}")
         skipped: list[str] = []
         level = self.budget.level
         td = time.perf_counter()
