@@ -144,7 +144,7 @@ class ModelContract:
 
 
 # --------------------------------------------------------------------------- the hand detector
-DETECTOR_FORMAT_VERSION = "direg3d-detector-1"
+DETECTOR_FORMAT_VERSION = "direg3d-detector-2"
 
 
 @dataclass(frozen=True)
@@ -153,13 +153,17 @@ class DetectorContract:
 
     Input ``frames`` (N, 1, canvas, canvas) uint8: upright detector canvases
     (``detector/frames.py``), one per camera. Output ``maps`` (N, 5, canvas / stride, canvas /
-    stride) float32: right and left centre logits, centre offset x, y in cells, log(box side /
+    stride) float32: the logit of "a hand's centre is in this cell" (either side), the logit of
+    "that hand is a left hand", the centre's offset x, y in cells, log(box side /
     size_unit_px); boxes are squares of ``box_padding`` x the hand's visible extent.
+
+    Format ``direg3d-detector-1`` (one centre heatmap per side at stride 8) is refused: its maps
+    mean something else, and its network cannot be converted (retrain).
     """
 
     format_version: str = DETECTOR_FORMAT_VERSION
     canvas_size: int = 160
-    stride: int = 8
+    stride: int = 4
     map_channels: int = 5
     size_unit_px: float = 16.0
     box_padding: float = 1.2

@@ -52,6 +52,7 @@ class DemoConfig:
     mono_scale: bool = True  # the tracker's online mono scale calibration
     boxes: str = "detector"  # "detector": the built-in detector; "simulated": from the masks
     detector: Path | None = None  # detector ONNX (default: the shipped int8 build)
+    detector_threshold: float | None = None  # None: the detector's own (in its metadata)
     json: Path | None = None  # also write the summary here
 
     def __post_init__(self) -> None:
@@ -61,6 +62,10 @@ class DemoConfig:
             raise ValueError(f"frames: expected >= 2, got {self.frames}")
         if self.sequences < 1:
             raise ValueError(f"sequences: expected >= 1, got {self.sequences}")
+        if self.detector_threshold is not None and not 0 < self.detector_threshold < 1:
+            raise ValueError(
+                f"detector_threshold: expected in (0, 1), got {self.detector_threshold!r}"
+            )
         if self.boxes not in ("detector", "simulated"):
             raise ValueError(f"boxes: expected 'detector' or 'simulated', got {self.boxes!r}")
 
@@ -239,6 +244,8 @@ def run(config: DemoConfig) -> dict:
     detector = DetectorOptions(mode="auto" if config.boxes == "detector" else "off")
     if config.detector is not None:
         detector = replace(detector, model_path=config.detector)
+    if config.detector_threshold is not None:
+        detector = replace(detector, threshold=config.detector_threshold)
     opts = HandTrackerOptions(
         rig=rig, mono_scale=MonoScaleSettings(enabled=config.mono_scale), detector=detector
     )
@@ -347,6 +354,12 @@ def main(argv: list[str] | None = None) -> None:
     )
     p.add_argument(
         "--detector", type=Path, default=None, help="detector ONNX (default: the shipped int8)"
+    )
+    p.add_argument(
+        "--detector-threshold",
+        type=float,
+        default=None,
+        help="the detector's score threshold (default: the one in the detector file)",
     )
     p.add_argument("--json", type=Path, default=None, help="also write the summary to this file")
     a = p.parse_args(argv)

@@ -91,7 +91,7 @@ def small_detector(tmp_path_factory):
         val_every=6,
         warmup_steps=2,
         val_share=0.2,
-        widths=(4, 8, 8, 8),
+        widths=(4, 8, 8, 8, 8),
     )
     summary = train(cfg)
     report = export_detector(

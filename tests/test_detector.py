@@ -95,13 +95,15 @@ def test_transform_boxes_is_the_box_of_the_mapped_corners():
 
 
 # ------------------------------------------------------------------------ targets and decoding
-def _maps_for(boxes, sides):
-    """Maps whose decoding is exactly these canvas boxes: +8 logits at the centre cells."""
+def _maps_for(boxes, sides, side_logit=8.0):
+    """Maps whose decoding is exactly these canvas boxes: +8 heat logits at the centre cells,
+    the side channel +-``side_logit`` around them (+ left)."""
     b = np.asarray(boxes, float)[None]
     s = np.asarray(sides, np.int8)[None]
     heat, _, reg, mask = target_maps(b, s, np.ones_like(s, bool))
     logits = np.where(heat == 1, 8.0, -8.0).astype(np.float32)
-    return np.concatenate([logits, reg], 1)
+    side = np.where(reg[:, :1] > 0.5, side_logit, -side_logit) * mask
+    return np.concatenate([logits, side, reg[:, 1:]], 1).astype(np.float32)
 
 
 def test_decode_inverts_the_targets():
@@ -109,28 +111,49 @@ def test_decode_inverts_the_targets():
     scores, got = decode(_maps_for(boxes, [0, 1]), 0.5)
     assert np.allclose(scores, 1 / (1 + np.exp(-8)))
     assert np.allclose(got[0], boxes, atol=1e-4)
+    # the same hands the other way round: the slots follow the side channel
+    scores, got = decode(_maps_for(boxes, [1, 0]), 0.5)
+    assert np.allclose(got[0], boxes[::-1], atol=1e-4)
 
 
-def test_decode_keeps_one_side_of_one_hand_and_drops_low_scores():
+def test_decode_keeps_one_box_of_one_hand_and_drops_low_scores():
     maps = _maps_for([[40.0, 30.0, 70.0, 60.0], [41.0, 31.0, 71.0, 61.0]], [0, 1])
-    maps[0, 1][maps[0, 1] > 0] = 2.0  # the left heatmap fires weaker on the same hand
     scores, boxes = decode(maps, 0.5)
-    assert scores[0, 0] > 0.99 and scores[0, 1] == 0 and np.isnan(boxes[0, 1]).all()
+    assert (scores[0] > 0).sum() == 1 and np.isnan(boxes[0][scores[0] == 0]).all()
     maps[0, 0][maps[0, 0] > 0] = -3.0
     scores, _ = decode(maps, 0.5)
-    assert scores[0, 0] == 0
+    assert (scores == 0).all()
+
+
+def test_decode_gives_two_hands_one_side_each():
+    boxes = [[40.0, 30.0, 70.0, 60.0], [100.0, 90.0, 140.0, 130.0]]
+    maps = _maps_for(boxes, [0, 1])
+    g = maps.shape[-1]
+    # the side channel calls both hands right, the second only weakly: it is the left one
+    near = maps[0, 1] != 0
+    second = np.zeros_like(near)
+    second[int(110 // 4) :, :] = True
+    maps[0, 1][near & ~second] = -6.0
+    maps[0, 1][near & second] = -0.5
+    scores, got = decode(maps, 0.5)
+    assert (scores > 0.99).all() and np.allclose(got[0], boxes, atol=1e-4)
+    # a lone hand takes its likelier side
+    one = _maps_for([boxes[0], [np.nan] * 4], [1, -1])
+    scores, got = decode(one, 0.5)
+    assert scores[0, 0] == 0 and scores[0, 1] > 0.99 and g == 40
 
 
 def test_targets_ignore_small_hands_and_square_boxes():
     sq = square_boxes(np.array([10.0, 20.0, 30.0, 60.0]))
     assert np.allclose(sq, [-4.0, 16.0, 44.0, 64.0])  # 1.2 x 40, centred on (20, 40)
-    heat, weight, _, mask = target_maps(
+    heat, weight, reg, mask = target_maps(
         np.array([[[40.0, 30.0, 70.0, 60.0], [100.0, 100.0, 120.0, 120.0]]]),
-        np.array([[0, 1]], np.int8),
+        np.array([[1, 0]], np.int8),
         np.array([[True, False]]),
     )
-    assert heat[0, 0].max() == 1 and heat[0, 1].max() == 0 and mask.sum() == 9  # 3x3 cells
-    assert weight[0, :, 100 // 8, 110 // 8].sum() == 0 and weight[0, 0, 0, 0] == 1
+    assert heat[0, 0].max() == 1 and mask.sum() == 9  # 3x3 cells, the small hand ignored
+    assert (reg[0, 0][mask[0, 0] > 0] == 1).all()  # side: left
+    assert weight[0, 0, 110 // 4, 110 // 4] == 0 and weight[0, 0, 0, 0] == 1
 
 
 # --------------------------------------------------------------------------------- the figures
@@ -195,7 +218,7 @@ def test_training_writes_a_loadable_checkpoint_and_its_log(small_detector):
     s = small_detector["summary"]
     assert s["best"] is not None and {"recall_iou50", "ap50"} <= set(s["best"])
     net, extra = load_detector(small_detector["checkpoint"])
-    assert net.widths == (4, 8, 8, 8) and extra["val"]["step"] in (6, 12)
+    assert net.widths == (4, 8, 8, 8, 8) and extra["val"]["step"] in (6, 12)
     log = (small_detector["root"] / "run" / "log.jsonl").read_text().splitlines()
     assert any("val" in json.loads(line) for line in log)
 
@@ -301,9 +324,9 @@ class _ScriptedSession:
                 if (k, s) in boxes:
                     cb = transform_boxes(np.asarray(boxes[(k, s)], float), a)
                     m = _maps_for([cb, [np.nan] * 4], [s, -1])
-                    maps[i, s] = np.maximum(maps[i, s], m[0, s])
-                    hit = m[0, s] > 0
-                    maps[i, 2:][:, hit] = m[0, 2:][:, hit]
+                    maps[i, 0] = np.maximum(maps[i, 0], m[0, 0])
+                    hit = m[0, 0] > 0
+                    maps[i, 1:][:, hit] = m[0, 1:][:, hit]
         return [maps]
 
 

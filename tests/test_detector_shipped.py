@@ -17,7 +17,7 @@ def detector():
     return HandDetector(shipped_detector(), default_rig())
 
 
-def _frames(seed: int, **scene):
+def _frames(seed: int, count: int = 12, **scene):
     from direg3d.handmodel import HandModel
     from direg3d.synth.dataset import SynthConfig, make_frame
     from direg3d.synth.scene import SceneOptions
@@ -25,7 +25,7 @@ def _frames(seed: int, **scene):
     rig = default_rig()
     config = SynthConfig(rigs=(rig,), scene=SceneOptions(**scene))
     rng = np.random.default_rng(seed)
-    return [make_frame(rng, HandModel.default(), config) for _ in range(12)]
+    return [make_frame(rng, HandModel.default(), config) for _ in range(count)]
 
 
 def test_black_and_noise_frames_give_no_hands(detector):
@@ -54,7 +54,8 @@ def test_hands_at_the_edge_and_overlapping_hands_give_one_box_per_camera_and_sid
 
     hits = total = 0
     for seed, scene in ((12, {"periphery_share": 1.0}), (13, {"overlap_p": 1.0})):
-        for fr in _frames(seed, hand_count_p=(0.0, 0.0, 1.0), **scene):
+        # 40 frames each: on 12 the share swung from 0.82 to 0.94 between seeds
+        for fr in _frames(seed, 40, hand_count_p=(0.0, 0.0, 1.0), **scene):
             found, maps = detector.detect([v.image for v in fr.views])
             assert np.isfinite(maps).all()
             keys = [(d.camera, d.side) for d in found]

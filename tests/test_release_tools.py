@@ -103,7 +103,7 @@ def test_model_card_is_built_from_the_release_files(tmp_path):
     }
     stats = {"p50": 1.0, "p99": 2.0}
     det = {
-        "detector-summary": {"config": {"widths": [8, 16, 32, 64], "data": ["/x/da", "/x/de"],
+        "detector-summary": {"config": {"widths": [12, 24, 48, 96, 32], "data": ["/x/da", "/x/de"],
                                         "steps": 600, "batch_size": 64},
                              "train_images": 90, "images": 100, "val_images": 10, "wall_s": 120,
                              "best": {"step": 500}},

@@ -100,9 +100,11 @@ def detector_lines(a: argparse.Namespace) -> list[str]:
         )
     data = " ".join(f"--data {Path(p).name}" for p in cfg["data"])
     flags = f"--steps {cfg['steps']} --batch-size {cfg['batch_size']}"
-    for key in ("lr", "offset_weight", "size_weight"):
-        if key in cfg and cfg[key] != {"lr": 3e-3}.get(key, 1.0):
+    for key in ("lr", "offset_weight", "size_weight", "side_weight"):
+        if key in cfg:  # every weight spelt out: the command stays right when defaults move
             flags += f" --{key.replace('_', '-')} {cfg[key]:g}"
+    if "widths" in cfg:
+        flags += " --widths " + " ".join(str(w) for w in cfg["widths"])
     if cfg.get("init"):
         flags += f" --init {Path(cfg['init']).name}"
     lines += [

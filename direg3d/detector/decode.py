@@ -1,10 +1,14 @@
 """From the detector's maps to boxes (NumPy only: the runtime decodes with this).
 
-Per image and side, the best cell of that side's heatmap is the detection when its probability
-reaches the threshold (a user has one hand of each side). Its centre is the cell's centre plus
-the predicted offset, its square side ``SIZE_UNIT_PX x exp(size channel)``, both on the canvas.
-Where the right and left detections of one image are the same box (IoU >= ``CROSS_SIDE_IOU``)
-one hand fired both heatmaps: the likelier side is kept.
+Per image, the hand heatmap's local maxima (3x3) that reach the threshold are the candidates,
+best first; a candidate whose box overlaps a better one's at IoU >= ``SAME_HAND_IOU`` is the same
+hand and is dropped; at most two remain (a user has one hand of each side). A candidate's centre
+is its cell's centre plus the predicted offset, its square side ``SIZE_UNIT_PX x exp(size
+channel)``, both on the canvas; its probability of being a left hand is read at its cell.
+
+Sides: one hand takes its likelier side. Two hands are one right and one left: of the two ways
+to assign them, the one with the larger score-weighted log-likelihood of the side channel is
+taken, so a confident hand can settle the side of a doubtful one.
 """
 
 from __future__ import annotations
@@ -13,7 +17,9 @@ import numpy as np
 
 from direg3d.contract import DetectorContract
 
-CROSS_SIDE_IOU = 0.6
+SAME_HAND_IOU = 0.6
+#: heatmap peaks considered per image
+MAX_CANDIDATES = 4
 
 
 def box_iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -28,34 +34,67 @@ def box_iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return inter / np.maximum(area_a + area_b - inter, 1e-12)
 
 
+def _sigmoid(x):
+    return 1.0 / (1.0 + np.exp(-np.asarray(x, np.float64)))
+
+
+def _log_p(p: float) -> float:
+    return float(np.log(min(max(p, 1e-6), 1.0 - 1e-6)))
+
+
+def peaks(heat: np.ndarray) -> np.ndarray:
+    """(N, G, G) logits -> (N, G, G) bool: cells no lower than any of their 8 neighbours."""
+    n, g, _ = heat.shape
+    pad = np.full((n, g + 2, g + 2), -np.inf, np.float32)
+    pad[:, 1:-1, 1:-1] = heat
+    top = np.full_like(heat, -np.inf)
+    for dy in (0, 1, 2):
+        for dx in (0, 1, 2):
+            if dy != 1 or dx != 1:
+                np.maximum(top, pad[:, dy : dy + g, dx : dx + g], out=top)
+    return heat >= top
+
+
 def decode(
     maps: np.ndarray, threshold: float, contract: DetectorContract | None = None
 ) -> tuple[np.ndarray, np.ndarray]:
     """maps (N, 5, G, G) float32 -> (scores (N, 2) float64, boxes (N, 2, 4) canvas pixels).
 
-    Slot j is side j (0 right, 1 left); a score below ``threshold`` (or suppressed as the same
-    hand's other side) is 0 and its box NaN.
+    Slot j is side j (0 right, 1 left); an empty slot has score 0 and a NaN box.
     """
     c = contract or DetectorContract()
     maps = np.asarray(maps, np.float32)
     n, _, g, _ = maps.shape
-    logits = maps[:, :2].reshape(n, 2, g * g)
-    best = logits.argmax(-1)  # (N, 2)
-    top = np.take_along_axis(logits, best[..., None], -1)[..., 0].astype(np.float64)
-    scores = 1.0 / (1.0 + np.exp(-top))
-    iy, ix = np.divmod(best, g)
-    rows = np.arange(n)[:, None]
-    dx = maps[rows, 2, iy, ix]
-    dy = maps[rows, 3, iy, ix]
-    size = c.size_unit_px * np.exp(np.clip(maps[rows, 4, iy, ix], -4.0, 4.0))
-    cx = (ix + 0.5 + dx) * c.stride - 0.5
-    cy = (iy + 0.5 + dy) * c.stride - 0.5
-    half = 0.5 * size
-    boxes = np.stack([cx - half, cy - half, cx + half, cy + half], -1).astype(np.float64)
-    keep = scores >= threshold
-    both = keep.all(1) & (box_iou(boxes[:, 0], boxes[:, 1]) >= CROSS_SIDE_IOU)
-    loser = np.where(scores[:, 0] >= scores[:, 1], 1, 0)
-    keep[np.flatnonzero(both), loser[both]] = False
-    scores = np.where(keep, scores, 0.0)
-    boxes[~keep] = np.nan
+    scores = np.zeros((n, 2))
+    boxes = np.full((n, 2, 4), np.nan)
+    heat = maps[:, 0]
+    floor = float(np.log(threshold / (1.0 - threshold)))
+    cand = peaks(heat) & (heat >= floor)
+    for i in np.flatnonzero(cand.any((1, 2))):
+        flat = np.flatnonzero(cand[i])
+        flat = flat[np.argsort(-heat[i].reshape(-1)[flat], kind="stable")][:MAX_CANDIDATES]
+        iy, ix = np.divmod(flat, g)
+        m = maps[i, :, iy, ix]  # (K, 5)
+        size = c.size_unit_px * np.exp(np.clip(m[:, 4], -4.0, 4.0))
+        cx = (ix + 0.5 + m[:, 2]) * c.stride - 0.5
+        cy = (iy + 0.5 + m[:, 3]) * c.stride - 0.5
+        half = 0.5 * size
+        cb = np.stack([cx - half, cy - half, cx + half, cy + half], -1).astype(np.float64)
+        kept: list[int] = []
+        for k in range(len(flat)):
+            if all(box_iou(cb[k], cb[j]) < SAME_HAND_IOU for j in kept):
+                kept.append(k)
+                if len(kept) == 2:
+                    break
+        s = _sigmoid(m[kept, 0])
+        p_left = _sigmoid(m[kept, 1])
+        if len(kept) == 1:
+            sides = [int(p_left[0] >= 0.5)]
+        else:
+            a_right = s[0] * _log_p(1 - p_left[0]) + s[1] * _log_p(p_left[1])
+            a_left = s[0] * _log_p(p_left[0]) + s[1] * _log_p(1 - p_left[1])
+            sides = [0, 1] if a_right >= a_left else [1, 0]
+        for k, side in zip(kept, sides, strict=True):
+            scores[i, side] = s[kept.index(k)]
+            boxes[i, side] = cb[k]
     return scores, boxes

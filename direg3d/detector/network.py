@@ -1,16 +1,17 @@
-"""The hand detector's network: a tiny centre-heatmap CNN on the upright 160x160 canvas.
+"""The hand detector's network: a small centre-heatmap CNN on the upright 160x160 canvas.
 
 Input: (N, 1, S, S) uint8 canvases (``detector/frames.py``), scaled to [0, 1] inside the graph.
-Output: (N, 5, S / 8, S / 8) float32 maps at stride 8:
+Output: (N, 5, S / 4, S / 4) float32 maps at stride 4:
 
-* channels 0, 1: logits of "a right / left hand's centre is in this cell" (one heatmap per side:
-  a user has one hand of each, so each side's best peak is its detection, and two overlapping
-  hands of different sides never compete for one peak);
+* channel 0: logit of "a hand's centre is in this cell", whichever its side (so a hand whose
+  side is in doubt still scores as a hand: its score is not split between two heatmaps);
+* channel 1: logit of "the hand centred here is a left hand" (read at the peak);
 * channels 2, 3: the centre's offset from the cell's centre, in cells (x, y);
 * channel 4: log(box side / ``SIZE_UNIT_PX``), the square box in canvas pixels.
 
-Backbone: strided 3x3 conv-BN-ReLU stages to stride 32, the stride-16 and stride-32 features
-brought up to stride 8 and merged there (a small FPN), one 3x3 conv, 1x1 heads. About 24 M
+Backbone: strided 3x3 conv-BN-ReLU stages to stride 32; the stride-32 features are added to the
+stride-16 ones, those merged with stride 8's, and those with stride 4's (a small FPN), then one
+3x3 conv and 1x1 heads at stride 4, where a 10-pixel hand spans more than two cells. About 64 M
 multiply-adds per canvas at the default widths.
 """
 
@@ -24,8 +25,9 @@ from direg3d.contract import DetectorContract
 _C = DetectorContract()
 STRIDE = _C.stride
 NUM_MAP_CHANNELS = _C.map_channels
-#: the heatmap logits' initial bias: sigmoid(-4.6) = 0.01, the prior of a centre in a cell
+#: the heatmap logit's initial bias: sigmoid(-4.6) = 0.01, the prior of a centre in a cell
 HEAT_PRIOR_BIAS = -4.6
+DEFAULT_WIDTHS = (12, 24, 48, 96, 32)
 
 
 def _cbr(cin: int, cout: int, stride: int = 1, k: int = 3) -> nn.Sequential:
@@ -37,29 +39,35 @@ def _cbr(cin: int, cout: int, stride: int = 1, k: int = 3) -> nn.Sequential:
 
 
 class HandDetectorNet(nn.Module):
-    """``widths``: channels at strides 2, 4, 8 and 16 (stride 32 keeps the last)."""
+    """``widths``: channels at strides 2, 4, 8 and 16 (stride 32 keeps the last), and of the
+    stride-4 head."""
 
-    def __init__(self, widths: tuple[int, int, int, int] = (8, 16, 32, 64)) -> None:
+    def __init__(self, widths: tuple[int, int, int, int, int] = DEFAULT_WIDTHS) -> None:
         super().__init__()
-        a, b, c, d = widths
-        self.widths = tuple(widths)
+        if len(widths) != 5 or any(int(w) < 1 for w in widths):
+            raise ValueError(f"widths: expected 5 channel counts >= 1, got {widths!r}")
+        a, b, c, d, e = (int(w) for w in widths)
+        self.widths = (a, b, c, d, e)
         self.stem = _cbr(1, a, 2)
         self.stage4 = nn.Sequential(_cbr(a, b, 2), _cbr(b, b))
         self.stage8 = nn.Sequential(_cbr(b, c, 2), _cbr(c, c))
         self.stage16 = nn.Sequential(_cbr(c, d, 2), _cbr(d, d))
         self.stage32 = nn.Sequential(_cbr(d, d, 2), _cbr(d, d))
         self.up = nn.Upsample(scale_factor=2, mode="nearest")
-        self.merge = _cbr(c + d, c, 1, 1)
-        self.neck = _cbr(c, c)
-        self.head = nn.Conv2d(c, NUM_MAP_CHANNELS, 1)
+        self.merge8 = _cbr(c + d, c, 1, 1)
+        self.merge4 = _cbr(b + c, e, 1, 1)
+        self.neck = _cbr(e, e)
+        self.head = nn.Conv2d(e, NUM_MAP_CHANNELS, 1)
         with torch.no_grad():
             self.head.bias.zero_()
-            self.head.bias[:2] = HEAT_PRIOR_BIAS
+            self.head.bias[0] = HEAT_PRIOR_BIAS
 
     def forward(self, canvas: torch.Tensor) -> torch.Tensor:
         x = canvas.float() * (1.0 / 255.0)
-        x8 = self.stage8(self.stage4(self.stem(x)))
+        x4 = self.stage4(self.stem(x))
+        x8 = self.stage8(x4)
         x16 = self.stage16(x8)
         x16 = x16 + self.up(self.stage32(x16))
-        f = self.merge(torch.cat([x8, self.up(x16)], 1))
-        return self.head(self.neck(f))
+        f8 = self.merge8(torch.cat([x8, self.up(x16)], 1))
+        f4 = self.merge4(torch.cat([x4, self.up(f8)], 1))
+        return self.head(self.neck(f4))

@@ -153,21 +153,23 @@ def target_maps(
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Training targets of B images from their canvas labels (B, 2, 4), (B, 2), (B, 2).
 
-    Returns ``heat`` (B, 2, G, G) float32 (a Gaussian per required hand, 1 at its centre cell),
-    ``heat_weight`` (B, 2, G, G) float32 (0 over ignored hands: no loss there), ``reg`` (B, 3, G,
-    G) float32 (offset x, y of the centre from the cell's centre in cells, log size) and
-    ``reg_mask`` (B, 1, G, G) float32: 1 on the 3x3 cells around each centre cell (where a
-    heatmap peak may fall while it is not yet sharp: the box is read from the peak's cell), a
-    cell claimed by two hands going to the nearer centre.
+    Returns ``heat`` (B, 1, G, G) float32 (a Gaussian per required hand of either side, 1 at its
+    centre cell), ``heat_weight`` (B, 1, G, G) float32 (0 over ignored hands: no loss there),
+    ``reg`` (B, 4, G, G) float32 (side: 1 left, 0 right; offset x, y of the centre from the
+    cell's centre in cells; log size) and ``reg_mask`` (B, 1, G, G) float32: 1 on the 3x3 cells
+    around each centre cell (where a heatmap peak may fall while it is not yet sharp: the side
+    and box are read from the peak's cell), a cell claimed by two hands going to the nearer
+    centre.
     """
     g = size // STRIDE
     b_n = boxes.shape[0]
-    heat = np.zeros((b_n, 2, g, g), np.float32)
-    weight = np.ones((b_n, 2, g, g), np.float32)
-    reg = np.zeros((b_n, NUM_MAP_CHANNELS - 2, g, g), np.float32)
+    heat = np.zeros((b_n, 1, g, g), np.float32)
+    weight = np.ones((b_n, 1, g, g), np.float32)
+    reg = np.zeros((b_n, NUM_MAP_CHANNELS - 1, g, g), np.float32)
     mask = np.zeros((b_n, 1, g, g), np.float32)
     near = np.full((g, g), np.inf)
     cell = (np.arange(g) + 0.5) * STRIDE - 0.5  # cell centres, canvas pixels
+    grid = np.arange(g)
     for i in range(b_n):
         near[:] = np.inf
         for j in range(2):
@@ -178,25 +180,26 @@ def target_maps(
             if not required[i, j]:
                 c0 = np.clip(np.floor([x0, y0]) // STRIDE, 0, g - 1).astype(int)
                 c1 = np.clip(np.ceil([x1, y1]) // STRIDE, 0, g - 1).astype(int)
-                weight[i, :, c0[1] : c1[1] + 1, c0[0] : c1[0] + 1] = 0
+                weight[i, 0, c0[1] : c1[1] + 1, c0[0] : c1[0] + 1] = 0
                 continue
             cx, cy = 0.5 * (x0 + x1), 0.5 * (y0 + y1)
             side_px = max(x1 - x0, 1.0)
             ix = int(np.clip((cx + 0.5) // STRIDE, 0, g - 1))
             iy = int(np.clip((cy + 0.5) // STRIDE, 0, g - 1))
             sigma = max(0.5, 0.12 * side_px / STRIDE)
-            gx = np.exp(-0.5 * ((np.arange(g) - ix) / sigma) ** 2)
-            gy = np.exp(-0.5 * ((np.arange(g) - iy) / sigma) ** 2)
-            heat[i, s] = np.maximum(heat[i, s], np.outer(gy, gx))
-            heat[i, s, iy, ix] = 1.0
+            gx = np.exp(-0.5 * ((grid - ix) / sigma) ** 2)
+            gy = np.exp(-0.5 * ((grid - iy) / sigma) ** 2)
+            heat[i, 0] = np.maximum(heat[i, 0], np.outer(gy, gx))
+            heat[i, 0, iy, ix] = 1.0
             for yy in range(max(iy - 1, 0), min(iy + 2, g)):
                 for xx in range(max(ix - 1, 0), min(ix + 2, g)):
                     d = (cx - cell[xx]) ** 2 + (cy - cell[yy]) ** 2
                     if d >= near[yy, xx]:
                         continue
                     near[yy, xx] = d
-                    reg[i, 0, yy, xx] = (cx - cell[xx]) / STRIDE
-                    reg[i, 1, yy, xx] = (cy - cell[yy]) / STRIDE
-                    reg[i, 2, yy, xx] = np.log(side_px / SIZE_UNIT_PX)
+                    reg[i, 0, yy, xx] = float(s)
+                    reg[i, 1, yy, xx] = (cx - cell[xx]) / STRIDE
+                    reg[i, 2, yy, xx] = (cy - cell[yy]) / STRIDE
+                    reg[i, 3, yy, xx] = np.log(side_px / SIZE_UNIT_PX)
                     mask[i, 0, yy, xx] = 1.0
     return heat, weight, reg, mask

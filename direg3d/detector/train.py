@@ -1,8 +1,9 @@
 """``direg3d-train-detector --data DIR [--data DIR ...] --out DIR [--steps N]``.
 
 Trains the hand detector (``detector/network.py``) on the detector canvases of ``direg3d-synth
---detector-frames`` data sets: penalty-reduced focal loss on the two side heatmaps (CenterNet's),
-L1 on the centre offset and log size at the centre cells. Augmentation: a horizontal flip of the
+--detector-frames`` data sets: penalty-reduced focal loss on the hand heatmap (CenterNet's),
+binary cross-entropy on the side and L1 on the centre offset and log size at the 3x3 cells
+around each centre. Augmentation: a horizontal flip of the
 canvas that swaps the sides (a mirrored right hand is a left hand), gain, gamma and sensor
 noise. bf16 autocast where the CPU has it (``machine.has_bf16``). A share of the images is held
 out; every ``val_every`` steps the detection figures on it (``detector/metrics.py``) are logged
@@ -23,9 +24,10 @@ import torch
 from tqdm import tqdm
 
 from direg3d.configfile import from_namespace
+from direg3d.contract import DETECTOR_FORMAT_VERSION
 from direg3d.detector.frames import DETECTOR_SIZE, transform_boxes
 from direg3d.detector.metrics import choose_threshold, decode_raw, report_on, scores_by_threshold
-from direg3d.detector.network import HandDetectorNet
+from direg3d.detector.network import DEFAULT_WIDTHS, HandDetectorNet
 from direg3d.detector.targets import ImageLabels, concat_labels, image_labels, target_maps
 from direg3d.machine import has_bf16
 
@@ -43,9 +45,10 @@ class DetectorTrainConfig:
     lr: float = 3e-3
     weight_decay: float = 1e-4
     warmup_steps: int = 200
-    offset_weight: float = 1.0  # loss weights of the centre offset and the log size
-    size_weight: float = 1.0
-    widths: tuple[int, int, int, int] = (8, 16, 32, 64)
+    offset_weight: float = 2.0  # loss weights of the centre offset, the log size and the side
+    size_weight: float = 5.0
+    side_weight: float = 1.0
+    widths: tuple[int, int, int, int, int] = DEFAULT_WIDTHS
     val_share: float = 0.03
     val_every: int = 500
     threshold: float = 0.5
@@ -152,16 +155,25 @@ def focal_loss(logits: torch.Tensor, heat: torch.Tensor, weight: torch.Tensor) -
 
 
 def detector_loss(
-    maps: torch.Tensor, targets, offset_weight: float = 1.0, size_weight: float = 1.0
+    maps: torch.Tensor,
+    targets,
+    offset_weight: float = 1.0,
+    size_weight: float = 1.0,
+    side_weight: float = 1.0,
 ) -> tuple[torch.Tensor, dict]:
     heat, weight, reg, mask = (torch.from_numpy(t) for t in targets)
     maps = maps.float()
-    hm = focal_loss(maps[:, :2], heat, weight)
+    hm = focal_loss(maps[:, :1], heat, weight)
     n = mask.sum().clamp(min=1.0)
-    off = ((maps[:, 2:4] - reg[:, :2]).abs() * mask).sum() / n
-    size = ((maps[:, 4:5] - reg[:, 2:3]).abs() * mask).sum() / n
-    total = hm + offset_weight * off + size_weight * size
-    return total, {"heat": hm.item(), "offset": off.item(), "size": size.item()}
+    side_ce = torch.nn.functional.binary_cross_entropy_with_logits(
+        maps[:, 1:2], reg[:, 0:1], reduction="none"
+    )
+    side = (side_ce * mask).sum() / n
+    off = ((maps[:, 2:4] - reg[:, 1:3]).abs() * mask).sum() / n
+    size = ((maps[:, 4:5] - reg[:, 3:4]).abs() * mask).sum() / n
+    total = hm + side_weight * side + offset_weight * off + size_weight * size
+    parts = {"heat": hm.item(), "side": side.item(), "offset": off.item(), "size": size.item()}
+    return total, parts
 
 
 def predict(net: HandDetectorNet, canvas: np.ndarray, batch: int = 256) -> np.ndarray:
@@ -177,8 +189,9 @@ def predict(net: HandDetectorNet, canvas: np.ndarray, batch: int = 256) -> np.nd
 
 def save_detector(path: Path, net: HandDetectorNet, extra: dict) -> None:
     state = {k: v.detach().cpu() for k, v in net.state_dict().items()}
-    torch.save({"kind": CHECKPOINT_KIND, "widths": list(net.widths), "state_dict": state,
-                "extra": json.dumps(extra)}, path)  # fmt: skip
+    torch.save({"kind": CHECKPOINT_KIND, "format_version": DETECTOR_FORMAT_VERSION,
+                "widths": list(net.widths), "state_dict": state, "extra": json.dumps(extra)},
+               path)  # fmt: skip
 
 
 def load_detector(path: Path) -> tuple[HandDetectorNet, dict]:
@@ -192,6 +205,13 @@ def load_detector(path: Path) -> tuple[HandDetectorNet, dict]:
         ) from None
     if not isinstance(ck, dict) or ck.get("kind") != CHECKPOINT_KIND:
         raise ValueError(f"detector checkpoint {path}: not a direg3d detector checkpoint")
+    made = ck.get("format_version", "direg3d-detector-1")
+    if made != DETECTOR_FORMAT_VERSION:
+        raise ValueError(
+            f"detector checkpoint {path}: made for maps of format {made!r}, this direg3d's "
+            f"detector is {DETECTOR_FORMAT_VERSION!r} (one hand heatmap and a side channel at "
+            "stride 4): retrain it with direg3d-train-detector"
+        )
     net = HandDetectorNet(tuple(ck["widths"]))
     net.load_state_dict(ck["state_dict"])
     return net.eval(), json.loads(ck.get("extra", "{}"))
@@ -213,6 +233,8 @@ def train(cfg: DetectorTrainConfig) -> dict:
     val_labels = data.labels.take(val_idx)
     net = HandDetectorNet(cfg.widths)
     if init is not None:
+        if init.widths != net.widths:
+            raise ValueError(f"init: a detector of widths {init.widths}, expected {net.widths}")
         net.load_state_dict(init.state_dict())
     opt = torch.optim.AdamW(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     bf16 = cfg.bf16 == "on" or (cfg.bf16 == "auto" and has_bf16())
@@ -237,7 +259,9 @@ def train(cfg: DetectorTrainConfig) -> dict:
             targets = target_maps(boxes, side, req)
             with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
                 maps = net(torch.from_numpy(x[:, None]))
-            loss, parts = detector_loss(maps, targets, cfg.offset_weight, cfg.size_weight)
+            loss, parts = detector_loss(
+                maps, targets, cfg.offset_weight, cfg.size_weight, cfg.side_weight
+            )
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
@@ -288,6 +312,8 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--lr", type=float, default=d["lr"].default)
     p.add_argument("--offset-weight", type=float, default=d["offset_weight"].default)
     p.add_argument("--size-weight", type=float, default=d["size_weight"].default)
+    p.add_argument("--side-weight", type=float, default=d["side_weight"].default)
+    p.add_argument("--widths", type=int, nargs=5, default=list(d["widths"].default))
     p.add_argument("--val-every", type=int, default=d["val_every"].default)
     p.add_argument("--seed", type=int, default=d["seed"].default)
     p.add_argument("--bf16", default=d["bf16"].default, choices=("auto", "on", "off"))
@@ -295,7 +321,7 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--init", type=Path, default=None, help="start from a detector checkpoint")
     a = p.parse_args(argv)
     try:
-        cfg = from_namespace(DetectorTrainConfig, a, data=tuple(a.data))
+        cfg = from_namespace(DetectorTrainConfig, a, data=tuple(a.data), widths=tuple(a.widths))
         summary = train(cfg)
     except ValueError as exc:
         raise SystemExit(f"direg3d-train-detector: {exc}") from None

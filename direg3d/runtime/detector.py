@@ -92,7 +92,13 @@ def detector_session(
     if meta.get("format_version") != DETECTOR_FORMAT_VERSION:
         raise ValueError(
             f"{source}: not a direg3d hand detector of this version (format_version "
-            f"{meta.get('format_version')!r}, expected {DETECTOR_FORMAT_VERSION!r})"
+            f"{meta.get('format_version')!r}, expected {DETECTOR_FORMAT_VERSION!r}"
+            + (
+                "; format direg3d-detector-1 had one heatmap per side at stride 8, which this "
+                "direg3d no longer decodes: retrain and export it)"
+                if meta.get("format_version") == "direg3d-detector-1"
+                else ")"
+            )
         )
     contract = DetectorContract.from_json(meta.get("contract", ""), source)
     contract.check_session(session, source)

@@ -72,7 +72,7 @@ from direg3d.synth.scene import (
 )
 from direg3d.synth.sharded import ShardedArray
 
-GENERATOR_VERSION = "direg3d-synth-2"
+GENERATOR_VERSION = "direg3d-synth-3"
 #: A keypoint is visible where the rendered surface is at most this much nearer than the
 #: keypoint itself (joint centres lie up to ~1 cm under the skin).
 VISIBILITY_TOLERANCE_M = 0.015

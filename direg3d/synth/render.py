@@ -351,7 +351,11 @@ def _sensor(
     var = cv2.max(img, 0.0) * np.float32(lighting.shot_noise**2) + np.float32(
         lighting.read_noise**2
     )
-    noise = rng.standard_normal((h, w), dtype=np.float32)
-    img = img + cv2.sqrt(var) * noise
+    # unit noise: the sum of four uniform random bytes, centred (Irwin-Hall: a Gaussian within
+    # 3.5 SD, its variance 4 x (256^2 - 1) / 12 folded into the scale), 2-3x cheaper than
+    # rng.standard_normal for the same frame
+    noise = rng.integers(0, 256, (4, h, w), dtype=np.uint8).sum(0, dtype=np.uint16)
+    noise = noise.astype(np.float32) - np.float32(510.0)
+    img = img + cv2.sqrt(var * np.float32(12.0 / (4 * (256**2 - 1)))) * noise
     img = cv2.pow(np.clip(img, 0.0, 1.0), 1.0 / lighting.gamma)
     return cv2.convertScaleAbs(img, alpha=255.0)
