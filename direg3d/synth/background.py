@@ -67,13 +67,14 @@ def noise_texture(rng: np.random.Generator, width: int, height: int) -> np.ndarr
 
 def gradient(rng: np.random.Generator, width: int, height: int) -> np.ndarray:
     """A linear or radial gradient with a little texture."""
-    v, u = np.mgrid[0:height, 0:width].astype(np.float32)
+    u = np.arange(width, dtype=np.float32)[None, :]  # broadcast: no full-frame grids
+    v = np.arange(height, dtype=np.float32)[:, None]
     if rng.random() < 0.5:
         ang = rng.uniform(0, 2 * np.pi)
-        g = np.cos(ang) * u / width + np.sin(ang) * v / height
+        g = np.float32(np.cos(ang) / width) * u + np.float32(np.sin(ang) / height) * v
     else:
         cx, cy = rng.uniform(0, width), rng.uniform(0, height)
-        g = np.hypot(u - cx, v - cy) / max(width, height)
+        g = np.hypot(u - np.float32(cx), v - np.float32(cy)) / np.float32(max(width, height))
     g = (g - g.min()) / max(float(np.ptp(g)), 1e-6)
     return np.clip(0.85 * g + 0.15 * noise_texture(rng, width, height), 0, 1)
 

@@ -297,11 +297,10 @@ def render_view(
         near = lighting.emitter / (dist * dist)
         value = alb * (lighting.ambient + near * ndotl + lighting.directional * ndotd)
         value += spec * near * ndotl**shin
-        radiance = radiance.copy()
-        radiance[ys, xs] = value.astype(np.float32)
+        radiance[ys, xs] = value.astype(np.float32)  # radiance: a new array, not background
     img = _sensor(camera, radiance, lighting, rng)
-    depth = np.where(covered, zbuf, np.inf).astype(np.float32)
-    return RenderedView(img, hand_id, depth, owner)
+    # the z-buffer is +inf wherever no face was drawn (rasterize writes depth and face together)
+    return RenderedView(img, hand_id, zbuf, owner)
 
 
 def _outward_normals_meshes(
@@ -348,14 +347,17 @@ def _sensor(
         img = cv2.filter2D(img, -1, kernel / kernel.sum())
     img = cv2.GaussianBlur(img, (3, 3), 0.6)  # optics
     # shot noise variance grows with the signal, read noise is constant
-    var = cv2.max(img, 0.0) * np.float32(lighting.shot_noise**2) + np.float32(
-        lighting.read_noise**2
-    )
     # unit noise: the sum of four uniform random bytes, centred (Irwin-Hall: a Gaussian within
     # 3.5 SD, its variance 4 x (256^2 - 1) / 12 folded into the scale), 2-3x cheaper than
     # rng.standard_normal for the same frame
+    unit = np.float32(12.0 / (4 * (256**2 - 1)))
+    var = cv2.max(img, 0.0) * np.float32(lighting.shot_noise**2 * unit) + np.float32(
+        lighting.read_noise**2 * unit
+    )
     noise = rng.integers(0, 256, (4, h, w), dtype=np.uint8).sum(0, dtype=np.uint16)
     noise = noise.astype(np.float32) - np.float32(510.0)
-    img = img + cv2.sqrt(var * np.float32(12.0 / (4 * (256**2 - 1)))) * noise
-    img = cv2.pow(np.clip(img, 0.0, 1.0), 1.0 / lighting.gamma)
+    img = img + cv2.sqrt(var) * noise
+    # floored at 1e-9, not 0: OpenCV's pow takes a slow path on zeros (5x slower on a dark frame)
+    # and 1e-9 ** (1 / 2.4) is still 0 grey levels
+    img = cv2.pow(np.clip(img, np.float32(1e-9), np.float32(1.0)), 1.0 / lighting.gamma)
     return cv2.convertScaleAbs(img, alpha=255.0)
