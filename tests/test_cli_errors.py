@@ -52,6 +52,12 @@ def _cases(tmp):
         ("synth", ["--out", out, "--hands-p", "0.5,0.6,0"], "hands_p"),
         ("train-detector", ["--data", str(tmp / "missing")], "no such folder"),
         ("train-detector", ["--data", str(not_a_set), "--steps", "0"], "steps"),
+        (
+            "train-detector",
+            ["--data", str(not_a_set), "--widths", "8", "8", "0", "8", "8"],
+            "widths",
+        ),
+        ("demo", ["--detector-threshold", "1.5", "--out", out], "detector-threshold"),
         ("train-detector", ["--data", str(not_a_set), "--init", str(a_file)], "a_file"),
         (
             "eval",

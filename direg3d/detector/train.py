@@ -69,6 +69,9 @@ class DetectorTrainConfig:
                 raise ValueError(f"{name}: expected a whole number >= 1, got {v!r}")
         if not 0 < self.val_share < 0.5:
             raise ValueError(f"val_share: expected in (0, 0.5), got {self.val_share!r}")
+        w = self.widths
+        if len(w) != 5 or any(isinstance(x, bool) or not isinstance(x, int) or x < 1 for x in w):
+            raise ValueError(f"widths: expected 5 whole channel counts >= 1, got {w!r}")
         if self.bf16 not in ("auto", "on", "off"):
             raise ValueError(f"bf16: expected auto, on or off, got {self.bf16!r}")
         if self.init is not None and not Path(self.init).is_file():
