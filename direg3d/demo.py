@@ -53,6 +53,7 @@ class DemoConfig:
     boxes: str = "detector"  # "detector": the built-in detector; "simulated": from the masks
     detector: Path | None = None  # detector ONNX (default: the shipped int8 build)
     detector_threshold: float | None = None  # None: the detector's own (in its metadata)
+    unconfirmed_frames: int | None = None  # None: DetectorOptions' default
     json: Path | None = None  # also write the summary here
 
     def __post_init__(self) -> None:
@@ -65,6 +66,10 @@ class DemoConfig:
         if self.detector_threshold is not None and not 0 < self.detector_threshold < 1:
             raise ValueError(
                 f"detector_threshold: expected in (0, 1), got {self.detector_threshold!r}"
+            )
+        if self.unconfirmed_frames is not None and self.unconfirmed_frames < 0:
+            raise ValueError(
+                f"unconfirmed_frames: expected a whole number >= 0, got {self.unconfirmed_frames}"
             )
         if self.boxes not in ("detector", "simulated"):
             raise ValueError(f"boxes: expected 'detector' or 'simulated', got {self.boxes!r}")
@@ -246,6 +251,8 @@ def run(config: DemoConfig) -> dict:
         detector = replace(detector, model_path=config.detector)
     if config.detector_threshold is not None:
         detector = replace(detector, threshold=config.detector_threshold)
+    if config.unconfirmed_frames is not None:
+        detector = replace(detector, unconfirmed_frames=config.unconfirmed_frames)
     opts = HandTrackerOptions(
         rig=rig, mono_scale=MonoScaleSettings(enabled=config.mono_scale), detector=detector
     )
@@ -360,6 +367,13 @@ def main(argv: list[str] | None = None) -> None:
         type=float,
         default=None,
         help="the detector's score threshold (default: the one in the detector file)",
+    )
+    p.add_argument(
+        "--unconfirmed-frames",
+        type=int,
+        default=None,
+        help="drop a track the detector has not boxed for this many runs (default: the "
+        "tracker's, DetectorOptions.unconfirmed_frames; 0: never)",
     )
     p.add_argument("--json", type=Path, default=None, help="also write the summary to this file")
     a = p.parse_args(argv)

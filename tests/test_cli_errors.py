@@ -58,6 +58,7 @@ def _cases(tmp):
             "widths",
         ),
         ("demo", ["--detector-threshold", "1.5", "--out", out], "detector-threshold"),
+        ("demo", ["--unconfirmed-frames", "-1", "--out", out], "unconfirmed-frames"),
         ("train-detector", ["--data", str(not_a_set), "--init", str(a_file)], "a_file"),
         (
             "eval",

@@ -442,3 +442,19 @@ def test_a_right_and_a_left_hand_at_one_wrist_are_one_hand(scene):
     assert len(tracker._drop_ghost([right, apart])) == 2
     tracked = [hand("right", [0, 0, 0.4], 0.8, False), hand("left", [0.01, 0, 0.4], 0.6, False)]
     assert len(tracker._drop_ghost(tracked)) == 2  # only the detector's boxes make ghosts
+
+
+def test_a_track_the_detector_stops_boxing_is_dropped_after_unconfirmed_frames(scene):
+    def script(i):  # the hands at the first call, then never again
+        return scene["boxes"] if i == 0 else {}
+
+    tracker, session = _tracker(scene, script, unconfirmed_frames=2)
+    sides = [{h.side for h in tracker.track(scene["frames"], timestamp=0.1 * t).hands}
+             for t in range(3)]  # fmt: skip
+    # frame 1 follows the predicted boxes; at frame 2 the detector has run twice without them
+    assert sides == [{"right", "left"}, {"right", "left"}, set()] and len(session.calls) == 3
+    tracker, _ = _tracker(scene, script, unconfirmed_frames=0)  # 0: never dropped
+    sides = [len(tracker.track(scene["frames"], timestamp=0.1 * t).hands) for t in range(3)]
+    assert sides == [2, 2, 2]
+    with pytest.raises(ValueError, match="detector.unconfirmed_frames"):
+        DetectorOptions(unconfirmed_frames=-1)

@@ -47,13 +47,16 @@ class DetectorOptions:
     the last frame's hands, so 1 (every frame) keeps re-anchoring the tracks: with the shipped
     hand model, tracks left to detection-free tracking drift (``docs/ARCHITECTURE.md``).
     threshold: the least score (0-1) that makes a detection (None: the model's own, chosen on
-    its held-out frames at export). model_path: the detector ONNX file (default: the shipped
-    int8 build).
+    its held-out frames at export). unconfirmed_frames: a tracked hand that neither the detector
+    nor a passed detection has boxed in this many consecutive frames in which the detector ran
+    is dropped (a drifting track, or one born on a forearm; 0: never). model_path: the detector
+    ONNX file (default: the shipped int8 build).
     """
 
     mode: str = "auto"
     interval: int = 1
     threshold: float | None = None
+    unconfirmed_frames: int = 5
     model_path: Path = field(default_factory=_default_detector)
 
     def __post_init__(self) -> None:
@@ -68,6 +71,11 @@ class DetectorOptions:
         ):
             raise ValueError(
                 f"detector.interval: expected a whole number of frames >= 0, got {self.interval!r}"
+            )
+        u = self.unconfirmed_frames
+        if isinstance(u, bool) or not isinstance(u, int) or u < 0:
+            raise ValueError(
+                f"detector.unconfirmed_frames: expected a whole number of frames >= 0, got {u!r}"
             )
         if self.threshold is not None and not 0.0 < self.threshold < 1.0:
             raise ValueError(f"detector.threshold: expected in (0, 1), got {self.threshold!r}")

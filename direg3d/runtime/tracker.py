@@ -177,6 +177,7 @@ class HandTracker:
                 o.detector.model_path, o.rig, o.threads, o.detector.threshold, detector_session
             )
         self._since_detector = 0  # frames since the detector last ran
+        self._unconfirmed = dict.fromkeys(SIDES, 0)  # detector runs in a row without its box
         self._detector_camera = 0  # the camera it looks at next when shedding
         self.rig = o.rig
         self.cameras = [rc.camera for rc in self.rig]
@@ -247,6 +248,7 @@ class HandTracker:
         self._last.clear()
         self._timestamp = None
         self._since_detector = 0
+        self._unconfirmed = dict.fromkeys(SIDES, 0)
         for f in self._filters.values():
             f.reset()
 
@@ -391,6 +393,24 @@ class HandTracker:
         found, _ = self.detector.detect(images, cams)
         return found, tuple(self.rig.names[k] for k in cams)
 
+    def _expire_unconfirmed(self, found, ran, detections) -> None:
+        """Drop a track that the detector has run past ``unconfirmed_frames`` times in a row
+        without a box of its side (nor a passed detection of it): its predicted boxes have
+        drifted off the hand, or it was born on something else."""
+        limit = self.options.detector.unconfirmed_frames
+        for side in SIDES:
+            if side not in self._last:
+                self._unconfirmed[side] = 0
+        if not ran or not limit:
+            return
+        boxed = {d.side for d in found} | {d.side for d in detections or ()}
+        for side in list(self._last):
+            self._unconfirmed[side] = 0 if side in boxed else self._unconfirmed[side] + 1
+            if self._unconfirmed[side] >= limit:
+                self._last.pop(side)
+                self._filters[side].reset()
+                self._unconfirmed[side] = 0
+
     def _predict_box(self, k: int, hand: HandResult) -> np.ndarray | None:
         """Next frame's box: the previous 3D hand projected into camera k."""
         t = self._t_rig_cam[k]
@@ -461,6 +481,7 @@ class HandTracker:
         td = time.perf_counter()
         found, ran = self._detect(images, detections, level)
         detector_ms = (time.perf_counter() - td) * 1e3 if ran else 0.0
+        self._expire_unconfirmed(found, ran, detections)
         crops = self._collect(images, list(detections or ()), skipped, found)
         self._timestamp = float(timestamp)
         crops = self._shed(crops, level)
