@@ -145,6 +145,21 @@ class ModelContract:
 
 # --------------------------------------------------------------------------- the hand detector
 DETECTOR_FORMAT_VERSION = "direg3d-detector-2"
+#: what earlier detector formats' maps were (a file of one is refused, and says why)
+RETIRED_DETECTOR_FORMATS = {"direg3d-detector-1": "one centre heatmap per side at stride 8"}
+
+
+def detector_format_problem(made: str | None) -> str | None:
+    """Why a detector file or checkpoint of format ``made`` cannot be used here (None: it can)."""
+    if made == DETECTOR_FORMAT_VERSION:
+        return None
+    why = f"format_version {made!r}, expected {DETECTOR_FORMAT_VERSION!r}"
+    if made in RETIRED_DETECTOR_FORMATS:
+        why += (
+            f"; {made} had {RETIRED_DETECTOR_FORMATS[made]}, which this direg3d no longer "
+            "decodes: retrain it with direg3d-train-detector and export it"
+        )
+    return why
 
 
 @dataclass(frozen=True)

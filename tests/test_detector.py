@@ -458,3 +458,11 @@ def test_a_track_the_detector_stops_boxing_is_dropped_after_unconfirmed_frames(s
     assert sides == [2, 2, 2]
     with pytest.raises(ValueError, match="detector.unconfirmed_frames"):
         DetectorOptions(unconfirmed_frames=-1)
+
+
+def test_an_old_detector_format_is_refused_with_the_reason():
+    from direg3d.contract import DETECTOR_FORMAT_VERSION, detector_format_problem
+
+    assert detector_format_problem(DETECTOR_FORMAT_VERSION) is None
+    assert "one centre heatmap per side" in detector_format_problem("direg3d-detector-1")
+    assert "expected" in detector_format_problem(None)

@@ -94,7 +94,6 @@ def decode(
             a_right = s[0] * _log_p(1 - p_left[0]) + s[1] * _log_p(p_left[1])
             a_left = s[0] * _log_p(p_left[0]) + s[1] * _log_p(1 - p_left[1])
             sides = [0, 1] if a_right >= a_left else [1, 0]
-        for k, side in zip(kept, sides, strict=True):
-            scores[i, side] = s[kept.index(k)]
-            boxes[i, side] = cb[k]
+        scores[i, sides] = s
+        boxes[i, sides] = cb[kept]
     return scores, boxes

@@ -23,12 +23,12 @@ def evaluate_detector(
     """The detection figures (``detector/metrics.py``) of the detector file ``path`` on the
     ``SynthDataset`` ``data``, at ``threshold`` (None: the model's own); ``picture``: also a PNG
     of the first frames with hands (``detector/picture.py``)."""
-    from direg3d.runtime.detector import detector_session
+    from direg3d.runtime.detector import detector_session, model_threshold
 
     session, contract = detector_session(Path(path), threads)
     meta = session.get_modelmeta().custom_metadata_map
     if threshold is None:
-        threshold = float(meta.get("threshold", 0.5))
+        threshold = model_threshold(session)
     labels = image_labels(data)
     canvas = data["frame_detector"]
     size = contract.canvas_size

@@ -24,7 +24,7 @@ import torch
 from tqdm import tqdm
 
 from direg3d.configfile import from_namespace
-from direg3d.contract import DETECTOR_FORMAT_VERSION
+from direg3d.contract import DETECTOR_FORMAT_VERSION, detector_format_problem
 from direg3d.detector.frames import DETECTOR_SIZE, transform_boxes
 from direg3d.detector.metrics import choose_threshold, decode_raw, report_on, scores_by_threshold
 from direg3d.detector.network import DEFAULT_WIDTHS, HandDetectorNet
@@ -208,13 +208,10 @@ def load_detector(path: Path) -> tuple[HandDetectorNet, dict]:
         ) from None
     if not isinstance(ck, dict) or ck.get("kind") != CHECKPOINT_KIND:
         raise ValueError(f"detector checkpoint {path}: not a direg3d detector checkpoint")
-    made = ck.get("format_version", "direg3d-detector-1")
-    if made != DETECTOR_FORMAT_VERSION:
-        raise ValueError(
-            f"detector checkpoint {path}: made for maps of format {made!r}, this direg3d's "
-            f"detector is {DETECTOR_FORMAT_VERSION!r} (one hand heatmap and a side channel at "
-            "stride 4): retrain it with direg3d-train-detector"
-        )
+    # a checkpoint without a format is format 1's (saved before checkpoints carried it)
+    why = detector_format_problem(ck.get("format_version", "direg3d-detector-1"))
+    if why:
+        raise ValueError(f"detector checkpoint {path}: made for other maps ({why})")
     net = HandDetectorNet(tuple(ck["widths"]))
     net.load_state_dict(ck["state_dict"])
     return net.eval(), json.loads(ck.get("extra", "{}"))

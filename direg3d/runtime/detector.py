@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 import onnxruntime as ort
 
-from direg3d.contract import DETECTOR_FORMAT_VERSION, DetectorContract
+from direg3d.contract import DetectorContract, detector_format_problem
 from direg3d.detector.decode import decode
 from direg3d.detector.frames import (
     canvas_affine,
@@ -97,20 +97,18 @@ def detector_session(
         except Exception as exc:  # onnxruntime raises its own exception types
             raise ValueError(f"{source}: onnxruntime cannot load it ({exc})") from None
     meta = session.get_modelmeta().custom_metadata_map
-    if meta.get("format_version") != DETECTOR_FORMAT_VERSION:
-        raise ValueError(
-            f"{source}: not a direg3d hand detector of this version (format_version "
-            f"{meta.get('format_version')!r}, expected {DETECTOR_FORMAT_VERSION!r}"
-            + (
-                "; format direg3d-detector-1 had one heatmap per side at stride 8, which this "
-                "direg3d no longer decodes: retrain and export it)"
-                if meta.get("format_version") == "direg3d-detector-1"
-                else ")"
-            )
-        )
+    why = detector_format_problem(meta.get("format_version"))
+    if why:
+        raise ValueError(f"{source}: not a direg3d hand detector of this version ({why})")
     contract = DetectorContract.from_json(meta.get("contract", ""), source)
     contract.check_session(session, source)
     return session, contract
+
+
+def model_threshold(session: ort.InferenceSession) -> float:
+    """The detector's own operating threshold, chosen on its held-out frames at export
+    (``detector/export.py``) and carried in its metadata (0.5 where a file has none)."""
+    return float(session.get_modelmeta().custom_metadata_map.get("threshold", 0.5))
 
 
 class HandDetector:
@@ -131,8 +129,7 @@ class HandDetector:
         self.session, self.contract = detector_session(self.path, threads, session)
         meta = self.session.get_modelmeta().custom_metadata_map
         self.quantization = json.loads(meta.get("quantization", "null"))
-        # the model's threshold, chosen on its held-out frames (``detector/export.py``)
-        self.threshold = float(meta.get("threshold", 0.5)) if threshold is None else threshold
+        self.threshold = model_threshold(self.session) if threshold is None else threshold
         self.rig = rig
         size = self.contract.canvas_size
         self._turns = [quarter_turns(rc.T_rig_cam) for rc in rig]

@@ -8,6 +8,7 @@ model's own metadata_props, never guessed from shapes or node names: the model's
 from __future__ import annotations
 
 import json
+import time
 from pathlib import Path
 
 import numpy as np
@@ -33,8 +34,6 @@ def session_options(threads: int) -> ort.SessionOptions:
 def timed_runs(session, feed: dict, repeats: int, warmup: int = 20) -> np.ndarray:
     """Milliseconds of ``repeats`` ``session.run(None, feed)`` calls after ``warmup`` untimed
     ones (the export reports' latency)."""
-    import time
-
     for _ in range(warmup):
         session.run(None, feed)
     out = np.empty(repeats)

@@ -399,7 +399,7 @@ class HandTracker:
         drifted off the hand, or it was born on something else."""
         limit = self.options.detector.unconfirmed_frames
         for side in SIDES:
-            if side not in self._last:
+            if side not in self._last:  # also a track ended without _lose (no crops at all)
                 self._unconfirmed[side] = 0
         if not ran or not limit:
             return
@@ -407,9 +407,13 @@ class HandTracker:
         for side in list(self._last):
             self._unconfirmed[side] = 0 if side in boxed else self._unconfirmed[side] + 1
             if self._unconfirmed[side] >= limit:
-                self._last.pop(side)
-                self._filters[side].reset()
-                self._unconfirmed[side] = 0
+                self._lose(side)
+
+    def _lose(self, side: str) -> None:
+        """End the track of ``side``: no predicted boxes from it, its filter and counts reset."""
+        self._last.pop(side, None)
+        self._filters[side].reset()
+        self._unconfirmed[side] = 0
 
     def _predict_box(self, k: int, hand: HandResult) -> np.ndarray | None:
         """Next frame's box: the previous 3D hand projected into camera k."""
@@ -593,8 +597,7 @@ class HandTracker:
         for side in SIDES:
             mine = [i for i, c in enumerate(crops) if c.side == side]
             if not mine:
-                self._last.pop(side, None)
-                self._filters[side].reset()
+                self._lose(side)
                 continue
             if side in pair_sides:
                 p = pair_sides.index(side)
@@ -625,8 +628,7 @@ class HandTracker:
             conf = np.exp(-sigma / CONFIDENCE_SCALE_M)
             lost = np.linalg.norm(kps[0]) > self.options.max_distance_m
             if conf.mean() < self.options.min_confidence or lost:
-                self._last.pop(side, None)
-                self._filters[side].reset()
+                self._lose(side)
                 continue
             if pre:  # both views' mono predictions against the metric stereo result
                 self._learn_scale(side, out, pairs[p], p, stereo[p])
@@ -667,8 +669,7 @@ class HandTracker:
         if np.linalg.norm(a.keypoints[0] - b.keypoints[0]) >= GHOST_DISTANCE_M:
             return hands
         ghost = a if a.confidence.mean() < b.confidence.mean() else b
-        self._last.pop(ghost.side, None)
-        self._filters[ghost.side].reset()
+        self._lose(ghost.side)
         return [h for h in hands if h is not ghost]
 
     def _learn_scale(self, side: str, out, pair: np.ndarray, p: int, stereo_ab: np.ndarray) -> None:
