@@ -13,6 +13,8 @@ taken, so a confident hand can settle the side of a doubtful one.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 
 from direg3d.contract import DetectorContract
@@ -55,21 +57,32 @@ def peaks(heat: np.ndarray) -> np.ndarray:
     return heat >= top
 
 
-def decode(
-    maps: np.ndarray, threshold: float, contract: DetectorContract | None = None
-) -> tuple[np.ndarray, np.ndarray]:
-    """maps (N, 5, G, G) float32 -> (scores (N, 2) float64, boxes (N, 2, 4) canvas pixels).
+@dataclass(frozen=True)
+class Candidates:
+    """One image's hand candidates, best first, after same-hand suppression: ``score`` (K,)
+    probabilities, ``p_left`` (K,) probabilities of a left hand, ``box`` (K, 4) canvas pixels
+    (or raw pixels, once mapped back). K <= ``MAX_CANDIDATES``."""
 
-    Slot j is side j (0 right, 1 left); an empty slot has score 0 and a NaN box.
-    """
+    score: np.ndarray
+    p_left: np.ndarray
+    box: np.ndarray
+
+    def __len__(self) -> int:
+        return int(self.score.shape[0])
+
+
+def candidates(
+    maps: np.ndarray, threshold: float, contract: DetectorContract | None = None
+) -> list[Candidates]:
+    """maps (N, 5, G, G) float32 -> the candidates of each image whose score is >= threshold."""
     c = contract or DetectorContract()
     maps = np.asarray(maps, np.float32)
     n, _, g, _ = maps.shape
-    scores = np.zeros((n, 2))
-    boxes = np.full((n, 2, 4), np.nan)
     heat = maps[:, 0]
     floor = float(np.log(threshold / (1.0 - threshold)))
     cand = peaks(heat) & (heat >= floor)
+    none = Candidates(np.zeros(0), np.zeros(0), np.zeros((0, 4)))
+    out = [none] * n
     for i in np.flatnonzero(cand.any((1, 2))):
         flat = np.flatnonzero(cand[i])
         flat = flat[np.argsort(-heat[i].reshape(-1)[flat], kind="stable")][:MAX_CANDIDATES]
@@ -84,16 +97,40 @@ def decode(
         for k in range(len(flat)):
             if all(box_iou(cb[k], cb[j]) < SAME_HAND_IOU for j in kept):
                 kept.append(k)
-                if len(kept) == 2:
-                    break
-        s = _sigmoid(m[kept, 0])
-        p_left = _sigmoid(m[kept, 1])
-        if len(kept) == 1:
-            sides = [int(p_left[0] >= 0.5)]
-        else:
-            a_right = s[0] * _log_p(1 - p_left[0]) + s[1] * _log_p(p_left[1])
-            a_left = s[0] * _log_p(p_left[0]) + s[1] * _log_p(1 - p_left[1])
-            sides = [0, 1] if a_right >= a_left else [1, 0]
-        scores[i, sides] = s
-        boxes[i, sides] = cb[kept]
+        out[i] = Candidates(_sigmoid(m[kept, 0]), _sigmoid(m[kept, 1]), cb[kept])
+    return out
+
+
+def assign_sides(cand: Candidates, threshold: float) -> tuple[np.ndarray, np.ndarray]:
+    """The image's hands from its candidates: the (at most) two best with score >= threshold,
+    sides as the module says. Returns (scores (2,), boxes (2, 4)), slot = side (0 right, 1
+    left); an empty slot has score 0 and a NaN box."""
+    scores = np.zeros(2)
+    boxes = np.full((2, 4), np.nan)
+    order = [k for k in np.argsort(-cand.score, kind="stable") if cand.score[k] >= threshold][:2]
+    if not order:
+        return scores, boxes
+    s, p_left = cand.score[order], cand.p_left[order]
+    if len(order) == 1:
+        sides = [int(p_left[0] >= 0.5)]
+    else:
+        a_right = s[0] * _log_p(1 - p_left[0]) + s[1] * _log_p(p_left[1])
+        a_left = s[0] * _log_p(p_left[0]) + s[1] * _log_p(1 - p_left[1])
+        sides = [0, 1] if a_right >= a_left else [1, 0]
+    scores[sides] = s
+    boxes[sides] = cand.box[order]
     return scores, boxes
+
+
+def decode(
+    maps: np.ndarray, threshold: float, contract: DetectorContract | None = None
+) -> tuple[np.ndarray, np.ndarray]:
+    """maps (N, 5, G, G) float32 -> (scores (N, 2) float64, boxes (N, 2, 4) canvas pixels):
+    each image's :func:`candidates` through :func:`assign_sides`.
+
+    Slot j is side j (0 right, 1 left); an empty slot has score 0 and a NaN box.
+    """
+    found = [assign_sides(c, threshold) for c in candidates(maps, threshold, contract)]
+    if not found:
+        return np.zeros((0, 2)), np.zeros((0, 2, 4))
+    return np.stack([f[0] for f in found]), np.stack([f[1] for f in found])

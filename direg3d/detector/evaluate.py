@@ -1,28 +1,64 @@
 """The detector's figures on a data set made with ``direg3d-synth --detector-frames``: the
 stored canvases through the runtime's own session (``runtime/detector.py``), decoded as the
 runtime decodes them; ``direg3d-eval --detector [PATH]`` writes them as the ``"detector"``
-section. Besides the pooled figures, recall by wrist distance, so that a miss can be traced to
-far hands."""
+section. Each frame is decoded as the runtime decodes it, its views' candidates confirmed across
+cameras with the frame's own stored rig (``detector/stereo.py``); the figures of each camera
+alone stand beside them. Besides the pooled figures, recall by wrist distance, so that a miss
+can be traced to far hands."""
 
 from __future__ import annotations
 
+from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
 
-from direg3d.detector.metrics import decode_raw, detection_report, match
+from direg3d.detector.frames import invert_affine
+from direg3d.detector.metrics import detection_report, match
+from direg3d.detector.stereo import StereoOptions, decode_views
 from direg3d.detector.targets import image_labels
 
 #: wrist distance bins (m) of the recall table, as the hand model's eval
 DISTANCE_BINS_M = (0.0, 0.2, 0.35, 0.5, 0.7, 1.0, 10.0)
 
 
+#: candidates are decoded down to this score for the precision-recall curve
+AP_FLOOR = 0.05
+
+
+def decode_dataset(
+    maps: np.ndarray, data, stereo: StereoOptions | None, floor: float = AP_FLOOR
+) -> tuple[np.ndarray, np.ndarray]:
+    """Maps (F x K, 5, G, G) of every canvas of a ``SynthDataset`` (frame-major) -> (scores
+    (F x K, 2), boxes (F x K, 2, 4) raw pixels), decoded frame by frame as the runtime does
+    (``stereo.decode_views``, with each frame's stored cameras and T_rig_cam), every candidate
+    down to ``floor`` kept (threshold them after)."""
+    affine = np.asarray(data["frame_detector_affine"])  # (F, K, 2, 3)
+    f_n, k_n = affine.shape[:2]
+    t_rig_cam = np.asarray(data["frame_T_rig_cam"])
+    maps = np.asarray(maps).reshape(f_n, k_n, *maps.shape[1:])
+    scores = np.zeros((f_n, k_n, 2))
+    boxes = np.full((f_n, k_n, 2, 4), np.nan)
+    for f in range(f_n):
+        cams = [data.camera(f, k) for k in range(k_n)] if stereo is not None else [None] * k_n
+        to_raw = np.stack([invert_affine(affine[f, k]) for k in range(k_n)])
+        scores[f], boxes[f] = decode_views(maps[f], to_raw, cams, t_rig_cam[f], floor, stereo)
+    return scores.reshape(-1, 2), boxes.reshape(-1, 2, 4)
+
+
 def evaluate_detector(
-    path: Path, data, threads: int = 2, threshold: float | None = None, picture: Path | None = None
+    path: Path,
+    data,
+    threads: int = 2,
+    threshold: float | None = None,
+    picture: Path | None = None,
+    stereo: StereoOptions | None = None,
 ) -> dict:
     """The detection figures (``detector/metrics.py``) of the detector file ``path`` on the
-    ``SynthDataset`` ``data``, at ``threshold`` (None: the model's own); ``picture``: also a PNG
-    of the first frames with hands (``detector/picture.py``)."""
+    ``SynthDataset`` ``data``, at ``threshold`` (None: the model's own), decoded with
+    ``stereo`` (None: the runtime's default ``StereoOptions()``), and under ``each_camera_alone``
+    the same without cross-view confirmation; ``picture``: also a PNG of the first frames with
+    hands (``detector/picture.py``)."""
     from direg3d.runtime.detector import detector_session, model_threshold
 
     session, contract = detector_session(Path(path), threads)
@@ -37,9 +73,15 @@ def evaluate_detector(
         for s in range(0, canvas.shape[0], 32)
     ]
     affine = np.asarray(data["frame_detector_affine"]).reshape(-1, 2, 3)
-    scores, boxes = decode_raw(np.concatenate(maps), affine)
+    maps = np.concatenate(maps)
+    stereo = stereo or StereoOptions()
+    scores, boxes = decode_dataset(maps, data, stereo)
     rep = {"model": str(path), **detection_report(scores, boxes, labels, threshold)}
     rep["build"] = "fp32" if meta.get("quantization", "null") == "null" else "int8"
+    rep["stereo"] = asdict(stereo)
+    alone = detection_report(*decode_dataset(maps, data, None), labels, threshold)
+    keep = ("recall_iou50", "precision_iou50", "ap50", "side_accuracy")
+    rep["each_camera_alone"] = {k: alone[k] for k in keep + ("false_hands_per_1000_empty_frames",)}
     # recall by wrist distance: a labelled hand is found when a detection above the threshold
     # matched it (either side)
     outcome, matched = match(scores, boxes, labels)

@@ -20,7 +20,7 @@ import onnx
 import torch
 
 from direg3d.contract import DETECTOR_FORMAT_VERSION, DetectorContract
-from direg3d.detector.metrics import choose_threshold, decode_raw, scores_by_threshold
+from direg3d.detector.metrics import choose_threshold, detection_report, scores_by_threshold
 from direg3d.detector.targets import image_labels
 from direg3d.export.onnx_export import OPSET, set_metadata
 from direg3d.export.quantize import QuantizationSettings, quantize_int8
@@ -135,8 +135,11 @@ def export_detector(
 
     The operating threshold written into the model (``choose_threshold``) is chosen on
     ``threshold_data`` (a held-out set with frames without hands: the false hands they draw
-    limit it), else on the training run's held-out frames."""
-    from direg3d.detector.train import load_detector, predict, report_on
+    limit it), decoded as the runtime decodes (cross-view confirmation on), else on the training
+    run's held-out frames (each camera alone). The test figures are decoded the same way."""
+    from direg3d.detector.evaluate import decode_dataset
+    from direg3d.detector.stereo import StereoOptions
+    from direg3d.detector.train import load_detector, predict
     from direg3d.runtime.detector import detector_session
 
     def make_session(path, threads):
@@ -151,8 +154,7 @@ def export_detector(
         held = SynthDataset(threshold_data)
         c = np.asarray(held["frame_detector"])
         maps = predict(net, c.reshape(-1, *c.shape[2:]))
-        aff = np.asarray(held["frame_detector_affine"]).reshape(-1, 2, 3)
-        by = scores_by_threshold(*decode_raw(maps, aff), image_labels(held))
+        by = scores_by_threshold(*decode_dataset(maps, held, StereoOptions()), image_labels(held))
     threshold = choose_threshold(by) if by else 0.5
     meta = {"threshold": str(threshold), "threshold_choice": json.dumps(by)}
     fp32 = export_fp32(net, out / "detector_fp32.onnx", meta)
@@ -188,11 +190,11 @@ def export_detector(
         labels = image_labels(test)
         c = np.asarray(test["frame_detector"])
         c = c.reshape(-1, 1, *c.shape[2:])
-        aff = np.asarray(test["frame_detector_affine"]).reshape(-1, 2, 3)
         report["test"] = {}
         for key, name in report["files"].items():
             sess = make_session(out / name, threads)
             maps = np.concatenate([sess.run(None, {"frames": c[s : s + 64]})[0]
                                    for s in range(0, len(c), 64)])  # fmt: skip
-            report["test"][key] = report_on(maps, aff, labels, threshold)
+            decoded = decode_dataset(maps, test, StereoOptions())
+            report["test"][key] = detection_report(*decoded, labels, threshold)
     return report

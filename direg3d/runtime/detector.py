@@ -2,8 +2,10 @@
 
 One ``session.run`` per frame for all cameras: each frame is shrunk onto its upright canvas
 (``detector/frames.py``; the quarter turns come from the rig, fixed per camera), the canvases go
-through the network as one batch, and each canvas' maps are decoded to at most one box per side
-(``detector/decode.py``), mapped back to raw pixels. NumPy, OpenCV and onnxruntime only.
+through the network as one batch, each canvas' maps are decoded to candidates
+(``detector/decode.py``) mapped back to raw pixels, candidates of two cameras that are one hand
+share their evidence (``detector/stereo.py``), and each camera keeps at most one box per side.
+NumPy, OpenCV and onnxruntime only.
 """
 
 from __future__ import annotations
@@ -17,14 +19,8 @@ import numpy as np
 import onnxruntime as ort
 
 from direg3d.contract import DetectorContract, detector_format_problem
-from direg3d.detector.decode import decode
-from direg3d.detector.frames import (
-    canvas_affine,
-    fill_canvas,
-    invert_affine,
-    quarter_turns,
-    transform_boxes,
-)
+from direg3d.detector.frames import canvas_affine, fill_canvas, invert_affine, quarter_turns
+from direg3d.detector.stereo import StereoOptions, decode_views
 from direg3d.geometry import Rig
 from direg3d.runtime.results import Detection
 from direg3d.runtime.session import session_options
@@ -49,14 +45,16 @@ class DetectorOptions:
     threshold: the least score (0-1) that makes a detection (None: the model's own, chosen on
     its held-out frames at export). unconfirmed_frames: a tracked hand that neither the detector
     nor a passed detection has boxed in this many consecutive frames in which the detector ran
-    is dropped (a drifting track, or one born on a forearm; 0: never). model_path: the detector
-    ONNX file (default: the shipped int8 build).
+    is dropped (a drifting track, or one born on a forearm; 0: never). stereo: how candidates
+    of two cameras that are one hand confirm each other (``detector/stereo.py``; None: each
+    camera alone). model_path: the detector ONNX file (default: the shipped int8 build).
     """
 
     mode: str = "auto"
     interval: int = 1
     threshold: float | None = None
     unconfirmed_frames: int = 5
+    stereo: StereoOptions | None = field(default_factory=StereoOptions)
     model_path: Path = field(default_factory=_default_detector)
 
     def __post_init__(self) -> None:
@@ -79,6 +77,10 @@ class DetectorOptions:
             )
         if self.threshold is not None and not 0.0 < self.threshold < 1.0:
             raise ValueError(f"detector.threshold: expected in (0, 1), got {self.threshold!r}")
+        if self.stereo is not None and not isinstance(self.stereo, StereoOptions):
+            raise ValueError(
+                f"detector.stereo: expected a StereoOptions or None, got {type(self.stereo).__name__}"
+            )
 
 
 def detector_session(
@@ -114,7 +116,8 @@ def model_threshold(session: ort.InferenceSession) -> float:
 class HandDetector:
     """Detects each camera's hands in the rig's frames (``detect``), one batched pass.
 
-    ``session``: an onnxruntime session to use instead of loading ``path`` (tests).
+    ``stereo``: cross-view confirmation (None: each camera alone); ``session``: an onnxruntime
+    session to use instead of loading ``path`` (tests).
     """
 
     def __init__(
@@ -124,6 +127,7 @@ class HandDetector:
         threads: int = 2,
         threshold: float | None = None,
         session: ort.InferenceSession | None = None,
+        stereo: StereoOptions | None = None,
     ) -> None:
         self.path = Path(path)
         self.session, self.contract = detector_session(self.path, threads, session)
@@ -131,6 +135,9 @@ class HandDetector:
         self.quantization = json.loads(meta.get("quantization", "null"))
         self.threshold = model_threshold(self.session) if threshold is None else threshold
         self.rig = rig
+        self.stereo = stereo
+        self._cameras = [rc.camera for rc in rig]
+        self._t_rig_cam = [rc.T_rig_cam for rc in rig]
         size = self.contract.canvas_size
         self._turns = [quarter_turns(rc.T_rig_cam) for rc in rig]
         self._to_raw = [
@@ -157,19 +164,22 @@ class HandDetector:
         for i, k in enumerate(ks):
             fill_canvas(images[k], self._turns[k], self.contract.canvas_size, self._batch[i, 0])
         maps = self.session.run(None, {"frames": self._batch[: len(ks)]})[0]
-        scores, boxes = decode(maps, self.threshold, self.contract)
+        scores, boxes = decode_views(
+            maps,
+            np.stack([self._to_raw[k] for k in ks]),
+            [self._cameras[k] for k in ks],
+            [self._t_rig_cam[k] for k in ks],
+            self.threshold,
+            self.stereo,
+            self.contract,
+        )
         out = []
         for i, k in enumerate(ks):
             for s, side in enumerate(self.contract.sides):
                 if scores[i, s] <= 0:
                     continue
-                b = transform_boxes(boxes[i, s], self._to_raw[k])
-                # square again (the resize's x and y factors differ by its rounding)
-                c, half = 0.5 * (b[:2] + b[2:]), 0.25 * (b[2] - b[0] + b[3] - b[1])
-                box = (c[0] - half, c[1] - half, c[0] + half, c[1] + half)
-                out.append(
-                    Detection(self.rig.names[k], side, tuple(map(float, box)), float(scores[i, s]))
-                )
+                box = tuple(map(float, boxes[i, s]))
+                out.append(Detection(self.rig.names[k], side, box, float(scores[i, s])))
         return out, maps
 
     def warm_up(self, runs: int = 10) -> None:

@@ -174,7 +174,12 @@ class HandTracker:
         self.detector: HandDetector | None = None
         if o.detector.mode != "off":
             self.detector = HandDetector(
-                o.detector.model_path, o.rig, o.threads, o.detector.threshold, detector_session
+                o.detector.model_path,
+                o.rig,
+                o.threads,
+                o.detector.threshold,
+                detector_session,
+                o.detector.stereo,
             )
         self._since_detector = 0  # frames since the detector last ran
         self._unconfirmed = dict.fromkeys(SIDES, 0)  # detector runs in a row without its box

@@ -1,0 +1,246 @@
+"""Cross-view confirmation: a hand seen by two cameras of the rig is one hand (NumPy only).
+
+The detector looks at each camera's canvas alone; a rig's cameras overlap, so most hands are in
+two images at once (97 % of the hands to find in the synthetic world). Two candidates
+(``decode.Candidates``, boxes in raw pixels) in two cameras are **the same hand** when
+
+* the rays through the two box centres pass near each other: at their closest points (each
+  kept ``depth_m[0]`` to ``depth_m[1]`` metres from its camera) the gap between them, seen
+  from either camera, is at most ``max_epipolar`` x that camera's box (both as angles: the
+  epipolar test in units of the box), and
+* at those depths the two boxes have the same metric size within a factor ``max_size_ratio``
+  (a box's metric size: its angular side x its depth; the visible part of a hand differs
+  between views, hence the tolerance).
+
+Candidates are paired greedily, the nearest to one hand first (both gaps in box units plus the
+log size ratio: two hands side by side can each pass the tests with the other's box, along the
+epipolar line, but fit their own better), each at most once per camera pair.
+A pair then shares its evidence:
+
+* score: each gets ``1 - (1 - s) (1 - support s_other)``, so two weak looks at one hand can
+  make a detection that neither makes alone, and a phantom in one camera gains nothing;
+* side: both get the side probability of the summed side logits (each clipped to
+  +-``SIDE_LOGIT_CLIP``), the naive-Bayes fusion of two looks at one hand, so a confident view
+  settles a doubtful one.
+
+Rig cameras and transforms come from the ``Rig`` at run time, and from each frame's stored
+cameras in an evaluation, so both take the same path (``fuse_views``).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from direg3d.detector.decode import Candidates
+from direg3d.geometry.fisheye import FisheyeCamera
+
+SIDE_LOGIT_CLIP = 6.0
+
+
+@dataclass(frozen=True)
+class StereoOptions:
+    """How candidates of two cameras are matched and fused (module docstring).
+
+    max_epipolar: the largest gap between the two centre rays, seen from a camera, in units of
+    its box (angles). max_size_ratio: the largest ratio of the two boxes' metric sizes.
+    depth_m: the range of distances (m) from each camera a hand may have. support: the weight
+    of the other view's score (0: scores are not fused). fuse_sides: whether a pair's side
+    probabilities are fused. floor: the least score of a candidate that takes part (decoding
+    at a lower threshold, for a precision-recall curve, then fuses what the runtime fuses).
+    """
+
+    max_epipolar: float = 0.3
+    max_size_ratio: float = 1.6
+    depth_m: tuple[float, float] = (0.08, 2.0)
+    support: float = 0.75
+    fuse_sides: bool = True
+    floor: float = 0.2
+
+    def __post_init__(self) -> None:
+        if not self.max_epipolar > 0:
+            raise ValueError(f"max_epipolar: expected > 0, got {self.max_epipolar!r}")
+        if not self.max_size_ratio >= 1:
+            raise ValueError(f"max_size_ratio: expected >= 1, got {self.max_size_ratio!r}")
+        lo, hi = self.depth_m
+        if not 0 < lo < hi:
+            raise ValueError(f"depth_m: expected 0 < near < far metres, got {self.depth_m!r}")
+        if not 0 <= self.support <= 1:
+            raise ValueError(f"support: expected in [0, 1], got {self.support!r}")
+        if not 0 < self.floor < 1:
+            raise ValueError(f"floor: expected in (0, 1), got {self.floor!r}")
+
+
+@dataclass(frozen=True)
+class _Rays:
+    """Candidate boxes of one view as rig-frame rays: ``origin`` (3,), ``direction`` (K, 3)
+    unit, ``angle`` (K,) the box's angular side in radians, ``ok`` (K,) whether the box centre
+    has a ray."""
+
+    origin: np.ndarray
+    direction: np.ndarray
+    angle: np.ndarray
+    ok: np.ndarray
+
+
+def _rays(camera: FisheyeCamera, t_rig_cam: np.ndarray, boxes: np.ndarray) -> _Rays:
+    b = np.asarray(boxes, np.float64).reshape(-1, 4)
+    c = 0.5 * (b[:, :2] + b[:, 2:])
+    half = 0.5 * (b[:, 2] - b[:, 0])
+    off = np.stack([half, np.zeros_like(half)], 1)
+    pts = np.concatenate([c, c - off, c + off])
+    rays, ok = camera.unproject(pts)
+    k = len(b)
+    centre, left, right = rays[:k], rays[k : 2 * k], rays[2 * k :]
+    cos = np.clip(np.sum(left * right, 1), -1.0, 1.0)
+    r = np.asarray(t_rig_cam, np.float64)
+    return _Rays(
+        r[:3, 3].copy(), centre @ r[:3, :3].T, np.arccos(cos), ok[:k] & ok[k : 2 * k] & ok[2 * k :]
+    )
+
+
+def pair_costs(
+    view_a: tuple[Candidates, FisheyeCamera, np.ndarray],
+    view_b: tuple[Candidates, FisheyeCamera, np.ndarray],
+    options: StereoOptions,
+) -> np.ndarray:
+    """(Ka, Kb) float: for candidates of view a and view b (candidates with raw-pixel boxes,
+    camera, T_rig_cam (4, 4)) that pass the module's two tests, how far they are from one
+    hand (both gaps in box units plus the log size ratio); inf where they are not one hand
+    (candidates under ``options.floor`` are no one's)."""
+    (ca, cam_a, t_a), (cb, cam_b, t_b) = view_a, view_b
+    out = np.full((len(ca), len(cb)), np.inf)
+    ia = np.flatnonzero(ca.score >= options.floor)
+    ib = np.flatnonzero(cb.score >= options.floor)
+    if not len(ia) or not len(ib):
+        return out
+    ra, rb = _rays(cam_a, t_a, ca.box[ia]), _rays(cam_b, t_b, cb.box[ib])
+    lo, hi = options.depth_m
+    da, db = ra.direction[:, None, :], rb.direction[None, :, :]  # (Ka, 1, 3), (1, Kb, 3)
+    w0 = ra.origin - rb.origin
+    cos = np.sum(da * db, -1)  # (Ka, Kb)
+    d, e = da @ w0, db @ w0  # (Ka, 1), (1, Kb)
+    denom = np.maximum(1.0 - cos * cos, 1e-12)
+    # the closest points of the two rays, kept within the depth range on both
+    za = np.clip((cos * e - d) / denom, lo, hi)
+    zb = np.clip(e + za * cos, lo, hi)
+    za = np.clip(zb * cos - d, lo, hi)
+    gap = np.linalg.norm(w0 + za[..., None] * da - zb[..., None] * db, axis=-1)
+    # the gap seen from each camera, in box sides (angles: a box side is its angular side)
+    miss_a = gap / za / ra.angle[:, None]
+    miss_b = gap / zb / rb.angle[None, :]
+    size_a, size_b = ra.angle[:, None] * za, rb.angle[None, :] * zb
+    ratio = np.maximum(size_a, size_b) / np.maximum(np.minimum(size_a, size_b), 1e-9)
+    ok = (
+        ra.ok[:, None]
+        & rb.ok[None, :]
+        & (miss_a <= options.max_epipolar)
+        & (miss_b <= options.max_epipolar)
+        & (ratio <= options.max_size_ratio)
+    )
+    out[np.ix_(ia, ib)] = np.where(ok, miss_a + miss_b + np.log(ratio), np.inf)
+    return out
+
+
+def _logit(p: np.ndarray) -> np.ndarray:
+    p = np.clip(np.asarray(p, np.float64), 1e-6, 1 - 1e-6)
+    return np.clip(np.log(p / (1 - p)), -SIDE_LOGIT_CLIP, SIDE_LOGIT_CLIP)
+
+
+def fuse_views(
+    cands: Sequence[Candidates],
+    cameras: Sequence[FisheyeCamera],
+    transforms: Sequence[np.ndarray],
+    options: StereoOptions,
+) -> tuple[list[Candidates], list[tuple[int, int, int, int]]]:
+    """The candidates of one frame's views (raw-pixel boxes; ``cameras`` and ``transforms``
+    T_rig_cam (4, 4) per view) with each pair's evidence shared (module docstring).
+
+    Returns the fused candidates per view and the pairs ``(view a, candidate, view b,
+    candidate)`` found.
+    """
+    n = len(cands)
+    score = [np.array(c.score, np.float64) for c in cands]
+    logit = [_logit(c.p_left) for c in cands]
+    pairs: list[tuple[int, int, int, int]] = []
+    for a in range(n):
+        for b in range(a + 1, n):
+            cost = pair_costs(
+                (cands[a], cameras[a], transforms[a]),
+                (cands[b], cameras[b], transforms[b]),
+                options,
+            )
+            ia, ib = np.nonzero(np.isfinite(cost))
+            order = np.argsort(cost[ia, ib], kind="stable")
+            used_a: set[int] = set()
+            used_b: set[int] = set()
+            for o in order:
+                i, j = int(ia[o]), int(ib[o])
+                if i in used_a or j in used_b:
+                    continue
+                used_a.add(i)
+                used_b.add(j)
+                pairs.append((a, i, b, j))
+    fused_score = [s.copy() for s in score]
+    fused_logit = [g.copy() for g in logit]
+    for a, i, b, j in pairs:
+        sa, sb = score[a][i], score[b][j]
+        fused_score[a][i] = max(fused_score[a][i], 1 - (1 - sa) * (1 - options.support * sb))
+        fused_score[b][j] = max(fused_score[b][j], 1 - (1 - sb) * (1 - options.support * sa))
+        if options.fuse_sides:
+            both = logit[a][i] + logit[b][j]
+            fused_logit[a][i] = both
+            fused_logit[b][j] = both
+    out = [
+        replace(c, score=s, p_left=1.0 / (1.0 + np.exp(-g)))
+        for c, s, g in zip(cands, fused_score, fused_logit, strict=True)
+    ]
+    return out, pairs
+
+
+def squared(boxes: np.ndarray) -> np.ndarray:
+    """Boxes (..., 4) made square about their centres (side: the mean of width and height;
+    a canvas box mapped to raw pixels is off square by the resize's rounding)."""
+    b = np.asarray(boxes, np.float64)
+    c = 0.5 * (b[..., :2] + b[..., 2:])
+    half = 0.25 * (b[..., 2:3] - b[..., 0:1] + b[..., 3:4] - b[..., 1:2])
+    return np.concatenate([c - half, c + half], -1)
+
+
+def decode_views(
+    maps: np.ndarray,
+    to_raw: np.ndarray,
+    cameras: Sequence[FisheyeCamera],
+    transforms: Sequence[np.ndarray],
+    threshold: float,
+    options: StereoOptions | None,
+    contract=None,
+    floor: float | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """One frame's hands: maps (K, 5, G, G) of its K views, ``to_raw`` (K, 2, 3) canvas -> raw
+    affines, the views' cameras and T_rig_cam (4, 4); ``options`` None: each view alone.
+
+    Candidates down to ``floor`` (default: the lower of ``threshold`` and ``options.floor``)
+    are mapped to raw pixels, fused across views, and each view's hands assigned
+    (``decode.assign_sides``) at ``threshold``. Returns (scores (K, 2), boxes (K, 2, 4) raw
+    pixels, square), slot = side.
+    """
+    from direg3d.detector.decode import assign_sides, candidates
+    from direg3d.detector.frames import transform_boxes
+
+    if floor is None:
+        floor = threshold if options is None else min(threshold, options.floor)
+    cands = candidates(maps, floor, contract)
+    raw = [
+        replace(c, box=squared(transform_boxes(c.box, a))) if len(c) else c
+        for c, a in zip(cands, to_raw, strict=True)
+    ]
+    if options is not None and len(raw) > 1:
+        raw, _ = fuse_views(raw, cameras, transforms, options)
+    found = [assign_sides(c, threshold) for c in raw]
+    k = len(found)
+    scores = np.stack([f[0] for f in found]) if k else np.zeros((0, 2))
+    boxes = np.stack([f[1] for f in found]) if k else np.zeros((0, 2, 4))
+    return scores, boxes

@@ -1,0 +1,164 @@
+"""Cross-view confirmation of the detector's candidates (``detector/stereo.py``): boxes of one
+hand projected into the default rig's two cameras are one hand, boxes off the epipolar curve or
+of another metric size are not, and a pair shares its score and side evidence; decoding each
+camera alone is the plain decoder's output mapped to raw pixels."""
+
+import numpy as np
+import pytest
+
+from direg3d.detector.decode import Candidates, decode
+from direg3d.detector.frames import canvas_affine, invert_affine, transform_boxes
+from direg3d.detector.stereo import StereoOptions, decode_views, fuse_views, pair_costs, squared
+from direg3d.geometry import default_rig
+
+
+def _box_of(rc, point_rig, size_m):
+    """The square box (raw pixels) of a hand of metric size ``size_m`` centred at a rig point."""
+    cam = rc.camera
+    p = rc.rig_to_camera(np.asarray(point_rig)[None])[0]
+    px, ok = cam.project(p[None])
+    assert ok[0]
+    # the box's side: the pixel distance of two points size_m apart across the ray
+    across = np.cross(p, [0.0, 1.0, 0.0])
+    across *= 0.5 * size_m / np.linalg.norm(across)
+    ends, _ = cam.project(np.stack([p - across, p + across]))
+    side = np.linalg.norm(ends[1] - ends[0])
+    c = px[0]
+    return np.array([c[0] - side / 2, c[1] - side / 2, c[0] + side / 2, c[1] + side / 2])
+
+
+def same_hand(view_a, view_b, options):
+    return np.isfinite(pair_costs(view_a, view_b, options))
+
+
+def _view(rc, boxes, scores, p_left):
+    cand = Candidates(np.array(scores, float), np.array(p_left, float), np.array(boxes, float))
+    return cand, rc.camera, rc.T_rig_cam
+
+
+@pytest.mark.parametrize("point", [(-0.15, 0.2, 0.35), (0.1, 0.25, 0.6), (0.02, 0.1, 0.9)])
+def test_one_hand_in_two_cameras_is_one_hand(point):
+    rig = default_rig()
+    a, b = rig[rig.names[0]], rig[rig.names[1]]
+    box_a, box_b = _box_of(a, point, 0.18), _box_of(b, point, 0.18)
+    opt = StereoOptions()
+    assert same_hand(_view(a, [box_a], [0.9], [0.5]), _view(b, [box_b], [0.9], [0.5]), opt)[0, 0]
+    # moved by a box side off the hand in one camera: another hand
+    off = box_b + np.array([1, 0, 1, 0]) * (box_b[2] - box_b[0])
+    assert not same_hand(_view(a, [box_a], [0.9], [0.5]), _view(b, [off], [0.9], [0.5]), opt)[0, 0]
+    # the same centre, but a box of 2.5 x the metric size: another thing
+    c, half = 0.5 * (box_b[:2] + box_b[2:]), 1.25 * (box_b[2] - box_b[0])
+    big = np.concatenate([c - half, c + half])
+    assert not same_hand(_view(a, [box_a], [0.9], [0.5]), _view(b, [big], [0.9], [0.5]), opt)[0, 0]
+
+
+def test_a_candidate_under_the_floor_is_no_ones_partner():
+    rig = default_rig()
+    a, b = rig[rig.names[0]], rig[rig.names[1]]
+    p = (0.0, 0.2, 0.45)
+    va = _view(a, [_box_of(a, p, 0.18)], [0.1], [0.5])
+    vb = _view(b, [_box_of(b, p, 0.18)], [0.9], [0.5])
+    assert not same_hand(va, vb, StereoOptions(floor=0.2))[0, 0]
+    assert same_hand(va, vb, StereoOptions(floor=0.05))[0, 0]
+
+
+def test_a_pair_shares_its_score_and_side_and_a_lone_candidate_keeps_its_own():
+    rig = default_rig()
+    a, b = rig[rig.names[0]], rig[rig.names[1]]
+    hand, other = (-0.1, 0.2, 0.4), (0.2, 0.25, 0.5)
+    views = [
+        _view(a, [_box_of(a, hand, 0.18), _box_of(a, other, 0.18)], [0.45, 0.6], [0.3, 0.5]),
+        _view(b, [_box_of(b, hand, 0.18)], [0.8], [0.95]),
+    ]
+    opt = StereoOptions(support=0.75)
+    fused, pairs = fuse_views(
+        [v[0] for v in views], [v[1] for v in views], [v[2] for v in views], opt
+    )
+    assert pairs == [(0, 0, 1, 0)]
+    assert fused[0].score[0] == pytest.approx(1 - 0.55 * (1 - 0.75 * 0.8))
+    assert fused[1].score[0] == pytest.approx(1 - 0.2 * (1 - 0.75 * 0.45))
+    assert fused[0].score[1] == 0.6 and fused[0].p_left[1] == pytest.approx(0.5)
+    # the sides: the summed logits, the same for both views
+    both = np.log(0.3 / 0.7) + np.log(0.95 / 0.05)
+    assert fused[0].p_left[0] == pytest.approx(1 / (1 + np.exp(-both)))
+    assert fused[1].p_left[0] == pytest.approx(fused[0].p_left[0])
+    # no support, no side fusion: nothing changes
+    none, _ = fuse_views(
+        [v[0] for v in views],
+        [v[1] for v in views],
+        [v[2] for v in views],
+        StereoOptions(support=0.0, fuse_sides=False),
+    )
+    for got, v in zip(none, views, strict=True):
+        assert np.allclose(got.score, v[0].score) and np.allclose(got.p_left, v[0].p_left)
+
+
+def _maps(boxes_canvas, logit=2.0, side=-3.0):
+    """Maps (5, 40, 40) with one candidate per box (a peak of ``logit``; offset and size exact)."""
+    maps = np.full((5, 40, 40), -8.0, np.float32)
+    maps[1] = side
+    maps[2:4] = 0.0
+    for b in boxes_canvas:
+        cx, cy = 0.5 * (b[0] + b[2]), 0.5 * (b[1] + b[3])
+        ix, iy = int((cx + 0.5) // 4), int((cy + 0.5) // 4)
+        maps[0, iy, ix] = logit
+        maps[2, iy, ix] = (cx + 0.5) / 4 - ix - 0.5
+        maps[3, iy, ix] = (cy + 0.5) / 4 - iy - 0.5
+        maps[4, iy, ix] = np.log((b[2] - b[0]) / 16.0)
+    return maps
+
+
+def test_decoding_each_camera_alone_is_the_decoder_mapped_to_raw_pixels():
+    rig = default_rig()
+    aff = [canvas_affine(rc.camera.width, rc.camera.height, 0) for rc in rig]
+    maps = np.stack([_maps([[40, 30, 70, 60]]), _maps([[90, 50, 110, 70], [20, 20, 36, 36]])])
+    to_raw = np.stack([invert_affine(a) for a in aff])
+    cams, ts = [rc.camera for rc in rig], [rc.T_rig_cam for rc in rig]
+    scores, boxes = decode_views(maps, to_raw, cams, ts, 0.5, None)
+    ref_s, ref_b = decode(maps, 0.5)
+    assert np.array_equal(scores > 0, ref_s > 0) and np.allclose(scores, ref_s)
+    for k in range(2):
+        ok = ref_s[k] > 0
+        assert np.allclose(boxes[k, ok], squared(transform_boxes(ref_b[k, ok], to_raw[k])))
+
+
+def test_a_hand_both_cameras_see_weakly_is_found_and_a_phantom_in_one_is_not():
+    rig = default_rig()
+    a, b = rig[rig.names[0]], rig[rig.names[1]]
+    aff = [canvas_affine(rc.camera.width, rc.camera.height, 0) for rc in rig]
+    p = (-0.05, 0.22, 0.45)
+    raw = [_box_of(a, p, 0.18), _box_of(b, p, 0.18)]
+    canvas = [transform_boxes(r, m) for r, m in zip(raw, aff, strict=True)]
+    phantom = [[120.0, 10.0, 140.0, 30.0]]
+    # heat logit -0.3: 0.43 alone, under the threshold 0.5 in each camera
+    maps = np.stack([_maps([canvas[0]] + phantom, -0.3), _maps([canvas[1]], -0.3)])
+    to_raw = np.stack([invert_affine(m) for m in aff])
+    cams, ts = [a.camera, b.camera], [a.T_rig_cam, b.T_rig_cam]
+    alone, _ = decode_views(maps, to_raw, cams, ts, 0.5, None)
+    assert (alone == 0).all()
+    scores, boxes = decode_views(maps, to_raw, cams, ts, 0.5, StereoOptions())
+    assert (scores[:, 0] > 0.5).all() and (scores[:, 1] == 0).all()  # right hands (side -3)
+    for k in range(2):
+        c = 0.5 * (boxes[k, 0, :2] + boxes[k, 0, 2:])
+        assert np.allclose(c, 0.5 * (raw[k][:2] + raw[k][2:]), atol=1.0)
+
+
+def test_stereo_options_refuse_bad_values():
+    for bad in (
+        dict(max_epipolar=0.0),
+        dict(max_size_ratio=0.9),
+        dict(depth_m=(0.5, 0.2)),
+        dict(support=1.5),
+        dict(floor=0.0),
+    ):
+        with pytest.raises(ValueError, match=next(iter(bad))):
+            StereoOptions(**bad)
+
+
+def test_detector_options_take_stereo_options_or_none():
+    from direg3d.runtime.detector import DetectorOptions
+
+    assert isinstance(DetectorOptions().stereo, StereoOptions)
+    assert DetectorOptions(stereo=None).stereo is None
+    with pytest.raises(ValueError, match="detector.stereo"):
+        DetectorOptions(stereo={"support": 0.5})
