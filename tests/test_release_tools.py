@@ -214,3 +214,29 @@ def test_ray_fusion_scale_grids_the_blend_weight_and_the_spread_scale(small_expo
     assert bad.returncode == 1 and "param_weights: expected values in [0, 1]" in bad.stderr
     onnx = _run("ray_fusion_scale.py", "--model", str(small_export["fp32"]), "--data", "x")
     assert onnx.returncode == 1 and "expected a torch checkpoint" in onnx.stderr
+
+
+def test_roll_benchmark_quest_variants_change_only_baseline_or_yaw(monkeypatch):
+    import importlib.util
+
+    from direg3d.geometry import Rig, default_rig
+
+    spec = importlib.util.spec_from_file_location(
+        "roll_invariance", ROOT / "benchmarks" / "roll_invariance.py"
+    )
+    ri = importlib.util.module_from_spec(spec)
+    monkeypatch.setitem(sys.modules, "roll_invariance", ri)  # its dataclass looks it up
+    spec.loader.exec_module(ri)
+    quest = Rig.load(ri.QUEST_RIG)
+    ref = default_rig()
+    wide = ri.with_baseline(quest, ri._baseline(ref))
+    assert abs(ri._baseline(wide) - 0.1) < 1e-9
+    for a, b in zip(wide, quest, strict=True):
+        assert np.allclose(a.T_rig_cam[:3, :3], b.T_rig_cam[:3, :3])
+    yaws = tuple(ri._yaw(rc.T_rig_cam) for rc in ref)
+    yawed = ri.with_yaws(quest, yaws)
+    for rc, q, y in zip(yawed, quest, yaws, strict=True):
+        assert abs(ri._yaw(rc.T_rig_cam) - y) < 1e-9
+        assert np.allclose(rc.T_rig_cam[:3, 3], q.T_rig_cam[:3, 3])
+        # the pitch (the axis' height) and the roll about it are the rig's own
+        assert abs(rc.T_rig_cam[1, 2] - q.T_rig_cam[1, 2]) < 1e-9
