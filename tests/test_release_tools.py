@@ -100,7 +100,10 @@ def test_model_card_is_built_from_the_release_files(tmp_path):
         "side_accuracy": 0.97,
         "false_hands_per_1000_empty_frames": 2.5,
         "recall_by_distance_m": [{"low": 0.2, "high": 0.35, "count": 9, "recall": 1.0}],
-    }
+        "stereo": {"support": 0.75},
+        "each_camera_alone": {"recall_iou50": 0.8, "precision_iou50": 0.96, "ap50": 0.88,
+                              "side_accuracy": 0.95, "false_hands_per_1000_empty_frames": 2.0},
+    }  # fmt: skip
     stats = {"p50": 1.0, "p99": 2.0}
     det = {
         "detector-summary": {"config": {"widths": [12, 24, 48, 96, 32], "data": ["/x/da", "/x/de"],
@@ -129,7 +132,11 @@ def test_model_card_is_built_from_the_release_files(tmp_path):
     assert r.returncode == 0, r.stderr
     text = out.read_text()
     assert "## The hand detector" in text
-    assert "| 0.9000 | 0.9500 | 0.9100 | 0.9700 | 2.50 |" in text
+    assert (
+        "| cross-view confirmation (the runtime's) | 0.9000 | 0.9500 | 0.9100 | 0.9700 | 2.50 |"
+        in text
+    )
+    assert "| each camera alone | 0.8000 | 0.9600 | 0.8800 | 0.9500 | 2.00 |" in text
     assert "direg3d-synth --out de --frames 5 --seed 8 --detector-frames --hands-p 1,0,0" in text
     assert "direg3d-train-detector --data da --data de --steps 600" in text
     assert "end to end p50 6.50 / p99 8.50 ms" in text and "p50 5.50 / p99 7.50 ms" in text

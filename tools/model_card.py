@@ -132,10 +132,19 @@ def detector_lines(a: argparse.Namespace) -> list[str]:
             f"hands to find, {ev['empty_frames']} frames without a hand; {ev['build']} build, "
             f"threshold {ev['threshold']:g}):",
             "",
-            "| recall@0.5 | precision@0.5 | AP50 | side accuracy | false hands / 1000 empty frames |",
-            "| --- | --- | --- | --- | --- |",
-            f"| {ev['recall_iou50']:.4f} | {ev['precision_iou50']:.4f} | {ev['ap50']:.4f} | "
-            f"{ev['side_accuracy']:.4f} | {ev['false_hands_per_1000_empty_frames']:.2f} |",
+            "| decoding | recall@0.5 | precision@0.5 | AP50 | side accuracy | false hands / 1000 "
+            "empty frames |",
+            "| --- | --- | --- | --- | --- | --- |",
+        ]
+        rows = [("cross-view confirmation (the runtime's)" if "stereo" in ev else "", ev)]
+        if "each_camera_alone" in ev:
+            rows.append(("each camera alone", ev["each_camera_alone"]))
+        lines += [
+            f"| {name} | {r['recall_iou50']:.4f} | {r['precision_iou50']:.4f} | {r['ap50']:.4f} | "
+            f"{r['side_accuracy']:.4f} | {r['false_hands_per_1000_empty_frames']:.2f} |"
+            for name, r in rows
+        ]
+        lines += [
             "",
             "Recall by wrist distance: "
             + ", ".join(
