@@ -28,7 +28,7 @@ def _box_of(rc, point_rig, size_m):
 
 
 def same_hand(view_a, view_b, options):
-    return np.isfinite(pair_costs(view_a, view_b, options))
+    return np.isfinite(pair_costs(view_a, view_b, options)[0])
 
 
 def _view(rc, boxes, scores, p_left):
@@ -162,3 +162,23 @@ def test_detector_options_take_stereo_options_or_none():
     assert DetectorOptions(stereo=None).stereo is None
     with pytest.raises(ValueError, match="detector.stereo"):
         DetectorOptions(stereo={"support": 0.5})
+
+
+def test_a_pair_is_scaled_to_its_mean_metric_size():
+    rig = default_rig()
+    a, b = rig[rig.names[0]], rig[rig.names[1]]
+    p = (0.05, 0.2, 0.5)
+    box_a, box_b = _box_of(a, p, 0.18), _box_of(b, p, 0.18)
+    c, half = 0.5 * (box_b[:2] + box_b[2:]), 0.5 * 1.3 * (box_b[2:] - box_b[:2])
+    big_b = np.concatenate([c - half, c + half])  # 1.3 x the metric size in camera b
+    views = [_view(a, [box_a], [0.9], [0.5]), _view(b, [big_b], [0.9], [0.5])]
+    args = ([v[0] for v in views], [v[1] for v in views], [v[2] for v in views])
+    fused, pairs = fuse_views(*args, StereoOptions())
+    assert pairs == [(0, 0, 1, 0)]
+    side = [f.box[0, 2] - f.box[0, 0] for f in fused]
+    assert side[0] / (box_a[2] - box_a[0]) == pytest.approx(np.sqrt(1.3), rel=0.03)
+    assert side[1] / (big_b[2] - big_b[0]) == pytest.approx(1 / np.sqrt(1.3), rel=0.03)
+    for f, v in zip(fused, views, strict=True):  # centres stay
+        assert np.allclose(f.box[0, :2] + f.box[0, 2:], v[0].box[0, :2] + v[0].box[0, 2:])
+    kept, _ = fuse_views(*args, StereoOptions(share_size=False))
+    assert np.allclose(kept[1].box, big_b[None])

@@ -21,7 +21,9 @@ A pair then shares its evidence:
   make a detection that neither makes alone, and a phantom in one camera gains nothing;
 * side: both get the side probability of the summed side logits (each clipped to
   +-``SIDE_LOGIT_CLIP``), the naive-Bayes fusion of two looks at one hand, so a confident view
-  settles a doubtful one.
+  settles a doubtful one;
+* size: both boxes are scaled about their centres to the pair's mean metric size (the
+  geometric mean), which halves either view's error in the box size.
 
 Rig cameras and transforms come from the ``Rig`` at run time, and from each frame's stored
 cameras in an evaluation, so both take the same path (``fuse_views``).
@@ -48,7 +50,8 @@ class StereoOptions:
     its box (angles). max_size_ratio: the largest ratio of the two boxes' metric sizes.
     depth_m: the range of distances (m) from each camera a hand may have. support: the weight
     of the other view's score (0: scores are not fused). fuse_sides: whether a pair's side
-    probabilities are fused. floor: the least score of a candidate that takes part (decoding
+    probabilities are fused. share_size: whether a pair's boxes are scaled to their mean
+    metric size. floor: the least score of a candidate that takes part (decoding
     at a lower threshold, for a precision-recall curve, then fuses what the runtime fuses).
     """
 
@@ -57,6 +60,7 @@ class StereoOptions:
     depth_m: tuple[float, float] = (0.08, 2.0)
     support: float = 0.75
     fuse_sides: bool = True
+    share_size: bool = True
     floor: float = 0.2
 
     def __post_init__(self) -> None:
@@ -105,17 +109,19 @@ def pair_costs(
     view_a: tuple[Candidates, FisheyeCamera, np.ndarray],
     view_b: tuple[Candidates, FisheyeCamera, np.ndarray],
     options: StereoOptions,
-) -> np.ndarray:
-    """(Ka, Kb) float: for candidates of view a and view b (candidates with raw-pixel boxes,
-    camera, T_rig_cam (4, 4)) that pass the module's two tests, how far they are from one
-    hand (both gaps in box units plus the log size ratio); inf where they are not one hand
-    (candidates under ``options.floor`` are no one's)."""
+) -> tuple[np.ndarray, np.ndarray]:
+    """For candidates of view a and view b (candidates with raw-pixel boxes, camera, T_rig_cam
+    (4, 4)): (Ka, Kb) costs, how far each two that pass the module's two tests are from one
+    hand (both gaps in box units plus the absolute log size ratio), inf where they are not one
+    hand (candidates under ``options.floor`` are no one's); and (Ka, Kb) log(metric size of b /
+    metric size of a) (0 where not one hand)."""
     (ca, cam_a, t_a), (cb, cam_b, t_b) = view_a, view_b
     out = np.full((len(ca), len(cb)), np.inf)
+    log_ratio = np.zeros((len(ca), len(cb)))
     ia = np.flatnonzero(ca.score >= options.floor)
     ib = np.flatnonzero(cb.score >= options.floor)
     if not len(ia) or not len(ib):
-        return out
+        return out, log_ratio
     ra, rb = _rays(cam_a, t_a, ca.box[ia]), _rays(cam_b, t_b, cb.box[ib])
     lo, hi = options.depth_m
     da, db = ra.direction[:, None, :], rb.direction[None, :, :]  # (Ka, 1, 3), (1, Kb, 3)
@@ -141,7 +147,16 @@ def pair_costs(
         & (ratio <= options.max_size_ratio)
     )
     out[np.ix_(ia, ib)] = np.where(ok, miss_a + miss_b + np.log(ratio), np.inf)
-    return out
+    log_ratio[np.ix_(ia, ib)] = np.where(
+        ok, np.log(np.maximum(size_b, 1e-9) / np.maximum(size_a, 1e-9)), 0.0
+    )
+    return out, log_ratio
+
+
+def _scaled(box: np.ndarray, factor: float) -> np.ndarray:
+    """A box (4,) scaled about its centre."""
+    c, half = 0.5 * (box[:2] + box[2:]), 0.5 * factor * (box[2:] - box[:2])
+    return np.concatenate([c - half, c + half])
 
 
 def _logit(p: np.ndarray) -> np.ndarray:
@@ -164,10 +179,11 @@ def fuse_views(
     n = len(cands)
     score = [np.array(c.score, np.float64) for c in cands]
     logit = [_logit(c.p_left) for c in cands]
+    boxes = [np.array(c.box, np.float64) for c in cands]
     pairs: list[tuple[int, int, int, int]] = []
     for a in range(n):
         for b in range(a + 1, n):
-            cost = pair_costs(
+            cost, log_ratio = pair_costs(
                 (cands[a], cameras[a], transforms[a]),
                 (cands[b], cameras[b], transforms[b]),
                 options,
@@ -183,6 +199,9 @@ def fuse_views(
                 used_a.add(i)
                 used_b.add(j)
                 pairs.append((a, i, b, j))
+                if options.share_size:  # both boxes to the pair's mean metric size
+                    boxes[a][i] = _scaled(boxes[a][i], np.exp(0.5 * log_ratio[i, j]))
+                    boxes[b][j] = _scaled(boxes[b][j], np.exp(-0.5 * log_ratio[i, j]))
     fused_score = [s.copy() for s in score]
     fused_logit = [g.copy() for g in logit]
     for a, i, b, j in pairs:
@@ -194,8 +213,8 @@ def fuse_views(
             fused_logit[a][i] = both
             fused_logit[b][j] = both
     out = [
-        replace(c, score=s, p_left=1.0 / (1.0 + np.exp(-g)))
-        for c, s, g in zip(cands, fused_score, fused_logit, strict=True)
+        Candidates(s, 1.0 / (1.0 + np.exp(-g)), bx)
+        for s, g, bx in zip(fused_score, fused_logit, boxes, strict=True)
     ]
     return out, pairs
 
