@@ -62,7 +62,7 @@ def test_a_candidate_under_the_floor_is_no_ones_partner():
     assert same_hand(va, vb, StereoOptions(floor=0.05))[0, 0]
 
 
-def test_a_pair_shares_its_score_and_side_and_a_lone_candidate_keeps_its_own():
+def test_a_pair_shares_its_score_and_side_and_a_lone_candidate_loses_some():
     rig = default_rig()
     a, b = rig[rig.names[0]], rig[rig.names[1]]
     hand, other = (-0.1, 0.2, 0.4), (0.2, 0.25, 0.5)
@@ -77,7 +77,9 @@ def test_a_pair_shares_its_score_and_side_and_a_lone_candidate_keeps_its_own():
     assert pairs == [(0, 0, 1, 0)]
     assert fused[0].score[0] == pytest.approx(1 - 0.55 * (1 - 0.75 * 0.8))
     assert fused[1].score[0] == pytest.approx(1 - 0.2 * (1 - 0.75 * 0.45))
-    assert fused[0].score[1] == 0.6 and fused[0].p_left[1] == pytest.approx(0.5)
+    # the other hand: camera b sees where it is, yet has nothing there: a lone candidate
+    assert fused[0].score[1] == pytest.approx(0.6 * opt.lone_factor)
+    assert fused[0].p_left[1] == pytest.approx(0.5)
     # the sides: the summed logits, the same for both views
     both = np.log(0.3 / 0.7) + np.log(0.95 / 0.05)
     assert fused[0].p_left[0] == pytest.approx(1 / (1 + np.exp(-both)))
@@ -87,7 +89,7 @@ def test_a_pair_shares_its_score_and_side_and_a_lone_candidate_keeps_its_own():
         [v[0] for v in views],
         [v[1] for v in views],
         [v[2] for v in views],
-        StereoOptions(support=0.0, fuse_sides=False),
+        StereoOptions(support=0.0, fuse_sides=False, lone_factor=1.0),
     )
     for got, v in zip(none, views, strict=True):
         assert np.allclose(got.score, v[0].score) and np.allclose(got.p_left, v[0].p_left)
@@ -150,6 +152,7 @@ def test_stereo_options_refuse_bad_values():
         dict(depth_m=(0.5, 0.2)),
         dict(support=1.5),
         dict(floor=0.0),
+        dict(lone_factor=0.0),
     ):
         with pytest.raises(ValueError, match=next(iter(bad))):
             StereoOptions(**bad)
@@ -182,3 +185,19 @@ def test_a_pair_is_scaled_to_its_mean_metric_size():
         assert np.allclose(f.box[0, :2] + f.box[0, 2:], v[0].box[0, :2] + v[0].box[0, 2:])
     kept, _ = fuse_views(*args, StereoOptions(share_size=False))
     assert np.allclose(kept[1].box, big_b[None])
+
+
+def test_a_lone_candidate_outside_the_other_cameras_view_keeps_its_score():
+    rig = default_rig()
+    a, b = rig[rig.names[0]], rig[rig.names[1]]
+    # far to the left camera's side: at 0.2-0.8 m its ray leaves the right camera's image
+    p = np.array([-0.6, 0.1, 0.25])
+    box = _box_of(a, p, 0.18)
+    far = _box_of(b, (0.1, 0.25, 0.5), 0.18)
+    cands = [Candidates(np.array([0.6]), np.array([0.5]), box[None]),
+             Candidates(np.array([0.7]), np.array([0.5]), far[None])]  # fmt: skip
+    fused, pairs = fuse_views(
+        cands, [a.camera, b.camera], [a.T_rig_cam, b.T_rig_cam], StereoOptions()
+    )
+    assert pairs == [] and fused[0].score[0] == pytest.approx(0.6)
+    assert fused[1].score[0] == pytest.approx(0.7 * StereoOptions().lone_factor)

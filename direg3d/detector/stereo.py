@@ -25,6 +25,10 @@ A pair then shares its evidence:
 * size: both boxes are scaled about their centres to the pair's mean metric size (the
   geometric mean), which halves either view's error in the box size.
 
+A candidate that no other camera's candidate pairs with, though every other camera sees its ray
+from 0.2 to 0.8 m, scores ``lone_factor`` x its own: most phantoms are such (clutter in one
+view), while most hands are found in both views.
+
 Rig cameras and transforms come from the ``Rig`` at run time, and from each frame's stored
 cameras in an evaluation, so both take the same path (``fuse_views``).
 """
@@ -51,7 +55,9 @@ class StereoOptions:
     depth_m: the range of distances (m) from each camera a hand may have. support: the weight
     of the other view's score (0: scores are not fused). fuse_sides: whether a pair's side
     probabilities are fused. share_size: whether a pair's boxes are scaled to their mean
-    metric size. floor: the least score of a candidate that takes part (decoding
+    metric size. lone_factor: what a candidate's score is multiplied by when every other camera
+    sees its ray (0.2-0.8 m) yet none of their candidates pairs with it (1: not at all).
+    floor: the least score of a candidate that takes part (decoding
     at a lower threshold, for a precision-recall curve, then fuses what the runtime fuses).
     """
 
@@ -61,6 +67,7 @@ class StereoOptions:
     support: float = 0.75
     fuse_sides: bool = True
     share_size: bool = True
+    lone_factor: float = 0.9
     floor: float = 0.2
 
     def __post_init__(self) -> None:
@@ -73,6 +80,8 @@ class StereoOptions:
             raise ValueError(f"depth_m: expected 0 < near < far metres, got {self.depth_m!r}")
         if not 0 <= self.support <= 1:
             raise ValueError(f"support: expected in [0, 1], got {self.support!r}")
+        if not 0 < self.lone_factor <= 1:
+            raise ValueError(f"lone_factor: expected in (0, 1], got {self.lone_factor!r}")
         if not 0 < self.floor < 1:
             raise ValueError(f"floor: expected in (0, 1), got {self.floor!r}")
 
@@ -105,24 +114,14 @@ def _rays(camera: FisheyeCamera, t_rig_cam: np.ndarray, boxes: np.ndarray) -> _R
     )
 
 
-def pair_costs(
-    view_a: tuple[Candidates, FisheyeCamera, np.ndarray],
-    view_b: tuple[Candidates, FisheyeCamera, np.ndarray],
-    options: StereoOptions,
-) -> tuple[np.ndarray, np.ndarray]:
-    """For candidates of view a and view b (candidates with raw-pixel boxes, camera, T_rig_cam
-    (4, 4)): (Ka, Kb) costs, how far each two that pass the module's two tests are from one
-    hand (both gaps in box units plus the absolute log size ratio), inf where they are not one
-    hand (candidates under ``options.floor`` are no one's); and (Ka, Kb) log(metric size of b /
-    metric size of a) (0 where not one hand)."""
-    (ca, cam_a, t_a), (cb, cam_b, t_b) = view_a, view_b
-    out = np.full((len(ca), len(cb)), np.inf)
-    log_ratio = np.zeros((len(ca), len(cb)))
-    ia = np.flatnonzero(ca.score >= options.floor)
-    ib = np.flatnonzero(cb.score >= options.floor)
-    if not len(ia) or not len(ib):
-        return out, log_ratio
-    ra, rb = _rays(cam_a, t_a, ca.box[ia]), _rays(cam_b, t_b, cb.box[ib])
+def _view_rays(cand: Candidates, camera, t_rig_cam, options: StereoOptions) -> _Rays:
+    """The rays of a view's candidates, ``ok`` False for those under ``options.floor``."""
+    r = _rays(camera, t_rig_cam, cand.box)
+    return replace(r, ok=r.ok & (np.asarray(cand.score) >= options.floor))
+
+
+def _costs(ra: _Rays, rb: _Rays, options: StereoOptions) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`pair_costs` of two views' rays."""
     lo, hi = options.depth_m
     da, db = ra.direction[:, None, :], rb.direction[None, :, :]  # (Ka, 1, 3), (1, Kb, 3)
     w0 = ra.origin - rb.origin
@@ -134,23 +133,51 @@ def pair_costs(
     zb = np.clip(e + za * cos, lo, hi)
     za = np.clip(zb * cos - d, lo, hi)
     gap = np.linalg.norm(w0 + za[..., None] * da - zb[..., None] * db, axis=-1)
+    angle_a = np.maximum(ra.angle[:, None], 1e-9)
+    angle_b = np.maximum(rb.angle[None, :], 1e-9)
     # the gap seen from each camera, in box sides (angles: a box side is its angular side)
-    miss_a = gap / za / ra.angle[:, None]
-    miss_b = gap / zb / rb.angle[None, :]
-    size_a, size_b = ra.angle[:, None] * za, rb.angle[None, :] * zb
-    ratio = np.maximum(size_a, size_b) / np.maximum(np.minimum(size_a, size_b), 1e-9)
+    miss_a = gap / za / angle_a
+    miss_b = gap / zb / angle_b
+    log_ratio = np.log(angle_b * zb) - np.log(angle_a * za)  # metric size b / a
     ok = (
         ra.ok[:, None]
         & rb.ok[None, :]
         & (miss_a <= options.max_epipolar)
         & (miss_b <= options.max_epipolar)
-        & (ratio <= options.max_size_ratio)
+        & (np.abs(log_ratio) <= np.log(options.max_size_ratio))
     )
-    out[np.ix_(ia, ib)] = np.where(ok, miss_a + miss_b + np.log(ratio), np.inf)
-    log_ratio[np.ix_(ia, ib)] = np.where(
-        ok, np.log(np.maximum(size_b, 1e-9) / np.maximum(size_a, 1e-9)), 0.0
-    )
-    return out, log_ratio
+    cost = np.where(ok, miss_a + miss_b + np.abs(log_ratio), np.inf)
+    return cost, np.where(ok, log_ratio, 0.0)
+
+
+def pair_costs(
+    view_a: tuple[Candidates, FisheyeCamera, np.ndarray],
+    view_b: tuple[Candidates, FisheyeCamera, np.ndarray],
+    options: StereoOptions,
+) -> tuple[np.ndarray, np.ndarray]:
+    """For candidates of view a and view b (candidates with raw-pixel boxes, camera, T_rig_cam
+    (4, 4)): (Ka, Kb) costs, how far each two that pass the module's two tests are from one
+    hand (both gaps in box units plus the absolute log size ratio), inf where they are not one
+    hand (candidates under ``options.floor`` are no one's); and (Ka, Kb) log(metric size of b /
+    metric size of a) (0 where not one hand)."""
+    (ca, cam_a, t_a), (cb, cam_b, t_b) = view_a, view_b
+    if not len(ca) or not len(cb):
+        return np.full((len(ca), len(cb)), np.inf), np.zeros((len(ca), len(cb)))
+    return _costs(_view_rays(ca, cam_a, t_a, options), _view_rays(cb, cam_b, t_b, options), options)
+
+
+#: distances (m) along a lone candidate's ray at which the other cameras must see it
+LONE_DEPTHS_M = np.array([0.2, 0.4, 0.8])
+
+
+def _seen_by(r: _Rays, idx: np.ndarray, camera: FisheyeCamera, t_rig_cam) -> np.ndarray:
+    """(len(idx),) bool: whether ``camera`` sees the rays ``idx`` of ``r`` at each of
+    ``LONE_DEPTHS_M`` (a hand there would be in its image too)."""
+    pts = r.origin + LONE_DEPTHS_M[None, :, None] * r.direction[idx, None, :]  # (L, 3, 3)
+    t = np.asarray(t_rig_cam, np.float64)
+    px, ok = camera.project(((pts - t[:3, 3]) @ t[:3, :3]).reshape(-1, 3))
+    ok = ok & camera.in_image(px) & camera.in_lens(px)
+    return ok.reshape(len(idx), -1).all(1) & r.ok[idx]
 
 
 def _scaled(box: np.ndarray, factor: float) -> np.ndarray:
@@ -180,14 +207,16 @@ def fuse_views(
     score = [np.array(c.score, np.float64) for c in cands]
     logit = [_logit(c.p_left) for c in cands]
     boxes = [np.array(c.box, np.float64) for c in cands]
+    rays = [
+        _view_rays(c, cam, t, options) if len(c) else None
+        for c, cam, t in zip(cands, cameras, transforms, strict=True)
+    ]
     pairs: list[tuple[int, int, int, int]] = []
     for a in range(n):
         for b in range(a + 1, n):
-            cost, log_ratio = pair_costs(
-                (cands[a], cameras[a], transforms[a]),
-                (cands[b], cameras[b], transforms[b]),
-                options,
-            )
+            if rays[a] is None or rays[b] is None:
+                continue
+            cost, log_ratio = _costs(rays[a], rays[b], options)
             ia, ib = np.nonzero(np.isfinite(cost))
             order = np.argsort(cost[ia, ib], kind="stable")
             used_a: set[int] = set()
@@ -203,6 +232,19 @@ def fuse_views(
                     boxes[a][i] = _scaled(boxes[a][i], np.exp(0.5 * log_ratio[i, j]))
                     boxes[b][j] = _scaled(boxes[b][j], np.exp(-0.5 * log_ratio[i, j]))
     fused_score = [s.copy() for s in score]
+    if options.lone_factor < 1 and n > 1:
+        paired = {(a, i) for a, i, _, _ in pairs} | {(b, j) for _, _, b, j in pairs}
+        for a in range(n):
+            if rays[a] is None:
+                continue
+            lone = np.array([i for i in np.flatnonzero(rays[a].ok) if (a, int(i)) not in paired])
+            if not len(lone):
+                continue
+            seen = np.ones(len(lone), bool)
+            for b in range(n):
+                if b != a:
+                    seen &= _seen_by(rays[a], lone, cameras[b], transforms[b])
+            fused_score[a][lone[seen]] *= options.lone_factor
     fused_logit = [g.copy() for g in logit]
     for a, i, b, j in pairs:
         sa, sb = score[a][i], score[b][j]
