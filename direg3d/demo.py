@@ -54,6 +54,7 @@ class DemoConfig:
     detector: Path | None = None  # detector ONNX (default: the shipped int8 build)
     detector_threshold: float | None = None  # None: the detector's own (in its metadata)
     unconfirmed_frames: int | None = None  # None: DetectorOptions' default
+    detector_stereo: bool = True  # the detector's cross-view confirmation (detector/stereo.py)
     json: Path | None = None  # also write the summary here
 
     def __post_init__(self) -> None:
@@ -253,6 +254,8 @@ def run(config: DemoConfig) -> dict:
         detector = replace(detector, threshold=config.detector_threshold)
     if config.unconfirmed_frames is not None:
         detector = replace(detector, unconfirmed_frames=config.unconfirmed_frames)
+    if not config.detector_stereo:
+        detector = replace(detector, stereo=None)
     opts = HandTrackerOptions(
         rig=rig, mono_scale=MonoScaleSettings(enabled=config.mono_scale), detector=detector
     )
@@ -283,6 +286,7 @@ def run(config: DemoConfig) -> dict:
         "hands_tracked": len(mono) + len(stereo),
         "hands_tracked_mono": len(mono),
         "boxes": config.boxes,
+        "detector_stereo": config.boxes == "detector" and config.detector_stereo,
         "hand_frames_visible": sum(r["visible"] for r in runs),
         "hand_frames_missed": sum(r["lost"] for r in runs),
         "hand_frames_missed_share": round(
@@ -375,10 +379,17 @@ def main(argv: list[str] | None = None) -> None:
         help="drop a track the detector has not boxed for this many runs (default: the "
         "tracker's, DetectorOptions.unconfirmed_frames; 0: never)",
     )
+    p.add_argument(
+        "--no-detector-stereo",
+        action="store_true",
+        help="the detector looks at each camera alone (no cross-view confirmation)",
+    )
     p.add_argument("--json", type=Path, default=None, help="also write the summary to this file")
     a = p.parse_args(argv)
     try:
-        cfg = from_namespace(DemoConfig, a, mono_scale=not a.no_mono_scale)
+        cfg = from_namespace(
+            DemoConfig, a, mono_scale=not a.no_mono_scale, detector_stereo=not a.no_detector_stereo
+        )
     except ValueError as exc:  # the config names the option; the CLI adds the dashes
         name, _, why = str(exc).partition(":")
         p.error(f"--{name.replace('_', '-')}:{why}")

@@ -22,6 +22,7 @@ def test_summary_counts_and_picture(two_sequences):
     assert [p["seed"] for p in s["per_sequence"]] == [5, 6]
     # a hand-frame is missed where a camera sees the hand and the tracker gives none of it
     assert s["boxes"] == "detector" and s["hands_tracked"] <= 2 * 2 * 6
+    assert s["detector_stereo"] is True
     assert 0 <= s["hand_frames_missed"] <= s["hand_frames_visible"] <= 2 * 2 * 6
     assert s["hands_tracked"] > 0 and s["hand_frames_from_detector"] > 0
     det = s["detector"]
@@ -65,6 +66,25 @@ def test_cli_prints_the_summary_as_json(tmp_path, capsys):
     assert json.loads((tmp_path / "s.json").read_text()) == s
     for key in ("mkpe_mm", "mkpe_mono_mm", "mkpe_stereo_mm", "hand_frames_missed", "detector"):
         assert key in s
+
+
+def test_no_detector_stereo_flag_reaches_the_tracker(tmp_path, capsys, monkeypatch):
+    pytest.importorskip("numba")
+    import direg3d.runtime.tracker as tracker_module
+
+    seen = []
+    real = tracker_module.HandDetector
+
+    def recording(*args, **kwargs):
+        det = real(*args, **kwargs)
+        seen.append(det.stereo)
+        return det
+
+    monkeypatch.setattr(tracker_module, "HandDetector", recording)
+    main(["--out", str(tmp_path), "--frames", "3", "--seed", "2", "--no-detector-stereo"])
+    s = json.loads(capsys.readouterr().out)
+    assert s["detector_stereo"] is False and s["detector"]["frames_run"] >= 1
+    assert seen == [None]
 
 
 def test_simulated_boxes_leave_the_detector_off(tmp_path):
