@@ -61,11 +61,14 @@ json.dump(r, open('$R/eval_detector_quest.json', 'w'), indent=1)"
 
 "$BIN/direg3d-demo" --sequences "$SEQ" --out out/demo --json out/demo_detector.json > /dev/null
 cp out/demo/demo.png docs/images/demo.png
+"$BIN/direg3d-demo" --sequences "$SEQ" --no-detector-stereo --out out/demo_alone \
+    --json out/demo_detector_each_camera_alone.json > /dev/null
 "$BIN/direg3d-demo" --sequences "$SEQ" --boxes simulated --out out/demo_simulated \
     --json out/demo_simulated.json > /dev/null
 "$BIN/python" -c "
 import json
-out = {k: json.load(open(f'out/demo_{k}.json')) for k in ('detector', 'simulated')}
+names = ('detector', 'detector_each_camera_alone', 'simulated')
+out = {k: json.load(open(f'out/demo_{k}.json')) for k in names}
 json.dump(out, open('$R/demo_detector_vs_simulated.json', 'w'), indent=1)"
 
 "$BIN/python" tools/model_card.py --summary "$R/train_summary.json" \
