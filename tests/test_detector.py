@@ -223,6 +223,25 @@ def test_training_writes_a_loadable_checkpoint_and_its_log(small_detector):
     assert any("val" in json.loads(line) for line in log)
 
 
+def test_a_wall_time_schedule_stops_training_when_its_minutes_are_spent(small_detector, tmp_path):
+    from direg3d.detector.train import DetectorTrainConfig, _schedule_done, train
+
+    root = small_detector["root"]
+    cfg = DetectorTrainConfig(
+        data=(root / "data",), out=tmp_path / "run", steps=100000, batch_size=4, val_every=100000,
+        warmup_steps=1, val_share=0.2, widths=(4, 8, 8, 8, 8), max_minutes=0.01,
+    )  # fmt: skip
+    s = train(cfg)
+    assert 1 <= s["steps_run"] < 100000 and s["wall_s"] < 60
+    assert s["best"]["step"] == s["steps_run"]  # the last step is validated and kept
+    assert s["device"] in ("cpu", "cuda")
+    # the cosine's progress: by steps, or by wall time
+    assert _schedule_done(replace(cfg, max_minutes=0.0), 50000, 1e9) == 0.5
+    assert _schedule_done(cfg, 1, 0.3) == pytest.approx(0.5)
+    with pytest.raises(ValueError, match="max_minutes"):
+        replace(cfg, max_minutes=-1.0)
+
+
 def test_export_matches_torch_and_int8_stays_close(small_detector):
     rep = small_detector["report"]
     assert rep["fp32_vs_torch_max_abs"] < 1e-3

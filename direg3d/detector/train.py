@@ -56,6 +56,9 @@ class DetectorTrainConfig:
     bf16: str = "auto"  # auto | on | off
     threads: int = 0  # torch threads (0: torch's default)
     init: Path | None = None  # start from this detector checkpoint
+    # > 0: the cosine runs over this much wall time and training stops when it is spent
+    # (``steps`` then bounds it); 0: over ``steps``
+    max_minutes: float = 0.0
 
     def __post_init__(self) -> None:
         if not self.data:
@@ -76,6 +79,8 @@ class DetectorTrainConfig:
             raise ValueError(f"bf16: expected auto, on or off, got {self.bf16!r}")
         if self.init is not None and not Path(self.init).is_file():
             raise ValueError(f"init: no such file {self.init}")
+        if not (isinstance(self.max_minutes, (int, float)) and self.max_minutes >= 0):
+            raise ValueError(f"max_minutes: expected >= 0, got {self.max_minutes!r}")
 
 
 @dataclass
@@ -164,7 +169,7 @@ def detector_loss(
     size_weight: float = 1.0,
     side_weight: float = 1.0,
 ) -> tuple[torch.Tensor, dict]:
-    heat, weight, reg, mask = (torch.from_numpy(t) for t in targets)
+    heat, weight, reg, mask = (torch.from_numpy(t).to(maps.device) for t in targets)
     maps = maps.float()
     hm = focal_loss(maps[:, :1], heat, weight)
     n = mask.sum().clamp(min=1.0)
@@ -182,10 +187,12 @@ def detector_loss(
 def predict(net: HandDetectorNet, canvas: np.ndarray, batch: int = 256) -> np.ndarray:
     """Maps (N, 5, G, G) of canvases (N, S, S) uint8 (eval mode, fp32)."""
     net.eval()
+    device = next(net.parameters()).device
     out = []
     with torch.no_grad():
         for s in range(0, len(canvas), batch):
-            out.append(net(torch.from_numpy(np.ascontiguousarray(canvas[s : s + batch, None]))))
+            x = torch.from_numpy(np.ascontiguousarray(canvas[s : s + batch, None])).to(device)
+            out.append(net(x).float().cpu())
     net.train()
     return torch.cat(out).numpy()
 
@@ -236,18 +243,23 @@ def train(cfg: DetectorTrainConfig) -> dict:
         if init.widths != net.widths:
             raise ValueError(f"init: a detector of widths {init.widths}, expected {net.widths}")
         net.load_state_dict(init.state_dict())
+    device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    net.to(device)
     opt = torch.optim.AdamW(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
-    bf16 = cfg.bf16 == "on" or (cfg.bf16 == "auto" and has_bf16())
+    fast_bf16 = torch.cuda.is_bf16_supported() if device.type == "cuda" else has_bf16()
+    bf16 = cfg.bf16 == "on" or (cfg.bf16 == "auto" and fast_bf16)
     cfg.out.mkdir(parents=True, exist_ok=True)
     log = (cfg.out / "log.jsonl").open("w")
     best, best_val = -1.0, None
     t0 = time.perf_counter()
     summary = {"config": _jsonable(cfg), "images": n, "train_images": len(train_idx),
-               "val_images": len(val_idx), "bf16": bf16}  # fmt: skip
+               "val_images": len(val_idx), "bf16": bf16, "device": str(device)}  # fmt: skip
     with tqdm(range(1, cfg.steps + 1), desc="direg3d-train-detector") as bar:
         for step in bar:
+            done = _schedule_done(cfg, step, time.perf_counter() - t0)
+            last = step == cfg.steps or done >= 1.0
             lr = cfg.lr * min(1.0, step / cfg.warmup_steps)
-            lr *= 0.5 * (1 + math.cos(math.pi * min(step, cfg.steps) / cfg.steps))
+            lr *= 0.5 * (1 + math.cos(math.pi * min(done, 1.0)))
             for group in opt.param_groups:
                 group["lr"] = lr
             idx = rng.choice(train_idx, cfg.batch_size)
@@ -257,8 +269,8 @@ def train(cfg: DetectorTrainConfig) -> dict:
                 data.content_width[idx],
             )  # fmt: skip
             targets = target_maps(boxes, side, req)
-            with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
-                maps = net(torch.from_numpy(x[:, None]))
+            with torch.autocast(device.type, dtype=torch.bfloat16, enabled=bf16):
+                maps = net(torch.from_numpy(x[:, None]).to(device))
             loss, parts = detector_loss(
                 maps, targets, cfg.offset_weight, cfg.size_weight, cfg.side_weight
             )
@@ -267,11 +279,11 @@ def train(cfg: DetectorTrainConfig) -> dict:
             opt.step()
             if step % 20 == 0:
                 bar.set_postfix(
-                    loss=f"{float(loss):.3f}", **{k: f"{v:.3f}" for k, v in parts.items()}
+                    loss=f"{loss.item():.3f}", **{k: f"{v:.3f}" for k, v in parts.items()}
                 )
-                log.write(json.dumps({"step": step, "lr": lr, "loss": float(loss), **parts,
+                log.write(json.dumps({"step": step, "lr": lr, "loss": loss.item(), **parts,
                                       "wall_s": time.perf_counter() - t0}) + "\n")  # fmt: skip
-            if step % cfg.val_every == 0 or step == cfg.steps:
+            if step % cfg.val_every == 0 or last:
                 maps_v = predict(net, data.canvas[val_idx])
                 val = report_on(maps_v, data.affine[val_idx], val_labels, cfg.threshold)
                 # the operating threshold is chosen on held-out images, never on a test set
@@ -290,10 +302,20 @@ def train(cfg: DetectorTrainConfig) -> dict:
                 if score > best:
                     best, best_val = score, {"step": step, **val}
                     save_detector(cfg.out / "detector.pt", net, {**summary, "val": best_val})
+            if last:
+                break
     log.close()
-    summary.update(wall_s=time.perf_counter() - t0, best=best_val)
+    summary.update(wall_s=time.perf_counter() - t0, steps_run=step, best=best_val)
     (cfg.out / "summary.json").write_text(json.dumps(summary, indent=1))
     return summary
+
+
+def _schedule_done(cfg: DetectorTrainConfig, step: int, elapsed_s: float) -> float:
+    """How far the cosine schedule has run (0-1): over ``steps``, or with ``max_minutes`` over
+    that wall time."""
+    if cfg.max_minutes > 0:
+        return elapsed_s / (60.0 * cfg.max_minutes)
+    return step / cfg.steps
 
 
 def _jsonable(cfg: DetectorTrainConfig) -> dict:
@@ -319,6 +341,12 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--bf16", default=d["bf16"].default, choices=("auto", "on", "off"))
     p.add_argument("--threads", type=int, default=d["threads"].default)
     p.add_argument("--init", type=Path, default=None, help="start from a detector checkpoint")
+    p.add_argument(
+        "--max-minutes",
+        type=float,
+        default=d["max_minutes"].default,
+        help="the schedule runs over this wall time, then training stops (--steps bounds it)",
+    )
     a = p.parse_args(argv)
     try:
         cfg = from_namespace(DetectorTrainConfig, a, data=tuple(a.data), widths=tuple(a.widths))
