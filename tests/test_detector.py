@@ -223,6 +223,37 @@ def test_training_writes_a_loadable_checkpoint_and_its_log(small_detector):
     assert any("val" in json.loads(line) for line in log)
 
 
+def test_augment_flips_the_frames_part_of_the_canvas_and_swaps_the_sides():
+    torch = pytest.importorskip("torch")
+    from direg3d.detector.train import augment
+
+    class Fixed:  # flip the first canvas only; no gain, gamma or noise
+        def random(self, n):
+            return np.array([0.1, 0.9])
+
+        def normal(self, mean, sd, shape):
+            return np.zeros(shape)
+
+        def uniform(self, lo, hi, shape):
+            return np.zeros(shape)
+
+    img = np.random.default_rng(0).integers(0, 255, (2, 160, 160), dtype=np.uint8)
+    boxes = np.tile(np.array([[[40.0, 30, 70, 60], [100, 90, 140, 130]]]), (2, 1, 1))
+    side = np.tile(np.array([[0, 1]], np.int8), (2, 1))
+    req = np.array([[True, False], [True, True]])
+    x, b, s, r = augment(Fixed(), torch.from_numpy(img), boxes, side, req, np.array([150, 160]))
+    ref = img.astype(np.float32)
+    ref[0, :, :150] = img[0, :, 149::-1]  # the black margin past column 150 stays put
+    assert x.shape == (2, 1, 160, 160) and np.array_equal(x[:, 0].numpy(), ref)
+    # the flipped canvas: x -> 149 - x, and a right hand is now a left one (slots swapped)
+    assert np.allclose(b[0], [[9.0, 90, 49, 130], [79, 30, 109, 60]]) and np.allclose(
+        b[1], boxes[1]
+    )
+    assert (
+        s[0].tolist() == [0, 1] and r[0].tolist() == [False, True] and r[1].tolist() == [True, True]
+    )
+
+
 def test_a_wall_time_schedule_stops_training_when_its_minutes_are_spent(small_detector, tmp_path):
     from direg3d.detector.train import DetectorTrainConfig, _schedule_done, train
 

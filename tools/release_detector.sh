@@ -22,13 +22,17 @@ mkdir -p out "$R" docs/images
 
 cp "$RUN/detector.pt" "$A/detector_default.pt"
 cp "$RUN/summary.json" "$R/detector_train_summary.json"
-"$BIN/python" - "$RUN/summary.json" "$R/detector_data_cards.json" <<'PY'
+if [ -f "$RUN/detector_data_cards.json" ]; then  # a run made elsewhere (scripts/gpu_stage_detector.sh)
+    cp "$RUN/detector_data_cards.json" "$R/detector_data_cards.json"
+else
+    "$BIN/python" - "$RUN/summary.json" "$R/detector_data_cards.json" <<'PY'
 import json, sys
 from pathlib import Path
 cfg = json.loads(Path(sys.argv[1]).read_text())["config"]
 cards = [json.loads((Path(p) / "card.json").read_text()) | {"path": p} for p in cfg["data"]]
 Path(sys.argv[2]).write_text(json.dumps(cards, indent=1))
 PY
+fi
 "$BIN/direg3d-export" --detector "$A/detector_default.pt" --int8 --calibration "$CALIB" \
     --threshold-data "$VAL" --test-data "$TEST" --out out/export_detector > out/export_detector.log
 cp out/export_detector/detector_fp32.onnx out/export_detector/detector_int8.onnx "$A/"

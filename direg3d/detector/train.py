@@ -124,33 +124,39 @@ def load_images(paths: tuple[Path, ...]) -> DetectorData:
 
 
 def augment(
-    rng: np.random.Generator, images: np.ndarray, boxes: np.ndarray, side: np.ndarray,
-    required: np.ndarray, width: np.ndarray,
-) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:  # fmt: skip
-    """Flip (sides swapped), gain, gamma, noise: (B, S, S) uint8 -> float32 0-255, and the
-    labels (boxes, side, required: slot = side, so a flip swaps the slots)."""
-    images = images.astype(np.float32)
+    rng: np.random.Generator, images: torch.Tensor, boxes: np.ndarray, side: np.ndarray,
+    required: np.ndarray, width: np.ndarray, gen: torch.Generator | None = None,
+) -> tuple[torch.Tensor, np.ndarray, np.ndarray, np.ndarray]:  # fmt: skip
+    """Flip (sides swapped), gain, gamma, noise: canvases (B, S, S) uint8 (a tensor, on the
+    device that trains) -> (B, 1, S, S) float32 0-255 on that device, and the labels (NumPy:
+    boxes, side, required, slot = side, so a flip swaps the slots). A flip mirrors the frame's
+    part of the canvas (the first ``width`` columns), so the black margin stays put. ``gen``:
+    the generator of the pixel noise (on the images' device)."""
+    b, size = images.shape[0], images.shape[-1]
     boxes = boxes.copy()
     side = side.copy()
     required = required.copy()
-    flip = rng.random(len(images)) < 0.5
+    flip = rng.random(b) < 0.5
     for i in np.flatnonzero(flip):
         w = int(width[i])
-        images[i, :, :w] = images[i, :, w - 1 :: -1] if w < images.shape[2] else images[i, :, ::-1]
         x0, x1 = boxes[i, :, 0].copy(), boxes[i, :, 2].copy()
         boxes[i, :, 0], boxes[i, :, 2] = w - 1 - x1, w - 1 - x0
         boxes[i] = boxes[i, ::-1]  # slot = side: right <-> left
         s = side[i, ::-1].copy()
         side[i] = np.where(s >= 0, 1 - s, -1)
         required[i] = required[i, ::-1].copy()
-    b = len(images)
-    gain = np.exp(rng.normal(0, 0.3, (b, 1, 1)))
-    gamma = np.exp(rng.normal(0, 0.2, (b, 1, 1)))
-    x = 255.0 * (np.clip(images / 255.0 * gain, 0, 1) ** gamma)
-    x += rng.standard_normal(x.shape, dtype=np.float32) * rng.uniform(0, 5, (b, 1, 1)).astype(
-        np.float32
-    )
-    return np.clip(x, 0, 255).astype(np.float32), boxes, side, required
+    dev = images.device
+    col = torch.arange(size, device=dev)[None, :]
+    w = torch.as_tensor(np.asarray(width), device=dev)[:, None]
+    f = torch.as_tensor(flip, device=dev)[:, None]
+    src = torch.where(f & (col < w), w - 1 - col, col)  # (B, S): the column each one reads
+    x = images.float().gather(2, src[:, None, :].expand(b, size, size))
+    gain = torch.as_tensor(np.exp(rng.normal(0, 0.3, (b, 1, 1))), dtype=torch.float32, device=dev)
+    gamma = torch.as_tensor(np.exp(rng.normal(0, 0.2, (b, 1, 1))), dtype=torch.float32, device=dev)
+    sigma = torch.as_tensor(rng.uniform(0, 5, (b, 1, 1)), dtype=torch.float32, device=dev)
+    x = 255.0 * torch.clamp(x / 255.0 * gain, 0, 1) ** gamma
+    x = x + torch.randn(x.shape, generator=gen, device=dev) * sigma
+    return torch.clamp(x, 0, 255)[:, None], boxes, side, required
 
 
 def focal_loss(logits: torch.Tensor, heat: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
@@ -245,6 +251,7 @@ def train(cfg: DetectorTrainConfig) -> dict:
         net.load_state_dict(init.state_dict())
     device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
     net.to(device)
+    gen = torch.Generator(device=device).manual_seed(cfg.seed)
     opt = torch.optim.AdamW(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     fast_bf16 = torch.cuda.is_bf16_supported() if device.type == "cuda" else has_bf16()
     bf16 = cfg.bf16 == "on" or (cfg.bf16 == "auto" and fast_bf16)
@@ -265,12 +272,12 @@ def train(cfg: DetectorTrainConfig) -> dict:
             idx = rng.choice(train_idx, cfg.batch_size)
             lab = data.labels
             x, boxes, side, req = augment(
-                rng, data.canvas[idx], lab.boxes_canvas[idx], lab.side[idx], lab.required[idx],
-                data.content_width[idx],
+                rng, torch.from_numpy(data.canvas[idx]).to(device), lab.boxes_canvas[idx],
+                lab.side[idx], lab.required[idx], data.content_width[idx], gen,
             )  # fmt: skip
             targets = target_maps(boxes, side, req)
             with torch.autocast(device.type, dtype=torch.bfloat16, enabled=bf16):
-                maps = net(torch.from_numpy(x[:, None]).to(device))
+                maps = net(x)
             loss, parts = detector_loss(
                 maps, targets, cfg.offset_weight, cfg.size_weight, cfg.side_weight
             )
