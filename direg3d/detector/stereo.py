@@ -30,7 +30,7 @@ from 0.2 to 0.8 m, scores ``lone_factor`` x its own: most phantoms are such (clu
 view), while most hands are found in both views.
 
 Rig cameras and transforms come from the ``Rig`` at run time, and from each frame's stored
-cameras in an evaluation, so both take the same path (``fuse_views``).
+cameras in an evaluation, so both take the same path (``decode_views``).
 """
 
 from __future__ import annotations
@@ -40,6 +40,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
+from direg3d.contract import DetectorContract
 from direg3d.detector.decode import Candidates
 from direg3d.geometry.fisheye import FisheyeCamera
 
@@ -57,8 +58,8 @@ class StereoOptions:
     probabilities are fused. share_size: whether a pair's boxes are scaled to their mean
     metric size. lone_factor: what a candidate's score is multiplied by when every other camera
     sees its ray (0.2-0.8 m) yet none of their candidates pairs with it (1: not at all).
-    floor: the least score of a candidate that takes part (decoding
-    at a lower threshold, for a precision-recall curve, then fuses what the runtime fuses).
+    floor: the least score of a candidate that takes part (decoding at a lower threshold, for
+    a precision-recall curve, then fuses what the runtime fuses).
     """
 
     max_epipolar: float = 0.3
@@ -99,6 +100,8 @@ class _Rays:
 
 
 def _rays(camera: FisheyeCamera, t_rig_cam: np.ndarray, boxes: np.ndarray) -> _Rays:
+    """Boxes (K, 4) raw pixels of ``camera`` -> their centre rays in the rig frame, and each
+    box's angular side (between the rays through the middles of its left and right edges)."""
     b = np.asarray(boxes, np.float64).reshape(-1, 4)
     c = 0.5 * (b[:, :2] + b[:, 2:])
     half = 0.5 * (b[:, 2] - b[:, 0])
@@ -277,7 +280,7 @@ def decode_views(
     transforms: Sequence[np.ndarray],
     threshold: float,
     options: StereoOptions | None,
-    contract=None,
+    contract: DetectorContract | None = None,
     floor: float | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """One frame's hands: maps (K, 5, G, G) of its K views, ``to_raw`` (K, 2, 3) canvas -> raw
