@@ -8,8 +8,9 @@ import pytest
 
 from direg3d.detector.decode import Candidates, decode
 from direg3d.detector.frames import canvas_affine, invert_affine, transform_boxes
-from direg3d.detector.stereo import StereoOptions, decode_views, fuse_views, pair_costs, squared
+from direg3d.detector.stereo import StereoOptions, decode_views, fuse_views, pair_costs
 from direg3d.geometry import default_rig
+from direg3d.geometry.boxes import square_boxes
 
 
 def _box_of(rc, point_rig, size_m):
@@ -121,7 +122,7 @@ def test_decoding_each_camera_alone_is_the_decoder_mapped_to_raw_pixels():
     assert np.array_equal(scores > 0, ref_s > 0) and np.allclose(scores, ref_s)
     for k in range(2):
         ok = ref_s[k] > 0
-        assert np.allclose(boxes[k, ok], squared(transform_boxes(ref_b[k, ok], to_raw[k])))
+        assert np.allclose(boxes[k, ok], square_boxes(transform_boxes(ref_b[k, ok], to_raw[k])))
 
 
 def test_a_hand_both_cameras_see_weakly_is_found_and_a_phantom_in_one_is_not():

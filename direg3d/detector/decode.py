@@ -130,7 +130,11 @@ def decode(
 
     Slot j is side j (0 right, 1 left); an empty slot has score 0 and a NaN box.
     """
-    found = [assign_sides(c, threshold) for c in candidates(maps, threshold, contract)]
+    return stack_hands([assign_sides(c, threshold) for c in candidates(maps, threshold, contract)])
+
+
+def stack_hands(found: list[tuple[np.ndarray, np.ndarray]]) -> tuple[np.ndarray, np.ndarray]:
+    """Images' :func:`assign_sides` results -> (scores (N, 2), boxes (N, 2, 4))."""
     if not found:
         return np.zeros((0, 2)), np.zeros((0, 2, 4))
     return np.stack([f[0] for f in found]), np.stack([f[1] for f in found])

@@ -41,7 +41,9 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from direg3d.contract import DetectorContract
-from direg3d.detector.decode import Candidates
+from direg3d.detector.decode import Candidates, assign_sides, candidates, stack_hands
+from direg3d.detector.frames import transform_boxes
+from direg3d.geometry.boxes import square_boxes
 from direg3d.geometry.fisheye import FisheyeCamera
 
 SIDE_LOGIT_CLIP = 6.0
@@ -183,12 +185,6 @@ def _seen_by(r: _Rays, idx: np.ndarray, camera: FisheyeCamera, t_rig_cam) -> np.
     return ok.reshape(len(idx), -1).all(1) & r.ok[idx]
 
 
-def _scaled(box: np.ndarray, factor: float) -> np.ndarray:
-    """A box (4,) scaled about its centre."""
-    c, half = 0.5 * (box[:2] + box[2:]), 0.5 * factor * (box[2:] - box[:2])
-    return np.concatenate([c - half, c + half])
-
-
 def _logit(p: np.ndarray) -> np.ndarray:
     p = np.clip(np.asarray(p, np.float64), 1e-6, 1 - 1e-6)
     return np.clip(np.log(p / (1 - p)), -SIDE_LOGIT_CLIP, SIDE_LOGIT_CLIP)
@@ -232,8 +228,12 @@ def fuse_views(
                 used_b.add(j)
                 pairs.append((a, i, b, j))
                 if options.share_size:  # both boxes to the pair's mean metric size
-                    boxes[a][i] = _scaled(boxes[a][i], np.exp(0.5 * log_ratio[i, j]))
-                    boxes[b][j] = _scaled(boxes[b][j], np.exp(-0.5 * log_ratio[i, j]))
+                    boxes[a][i] = square_boxes(boxes[a][i : i + 1], np.exp(0.5 * log_ratio[i, j]))[
+                        0
+                    ]
+                    boxes[b][j] = square_boxes(boxes[b][j : j + 1], np.exp(-0.5 * log_ratio[i, j]))[
+                        0
+                    ]
     fused_score = [s.copy() for s in score]
     if options.lone_factor < 1 and n > 1:
         paired = {(a, i) for a, i, _, _ in pairs} | {(b, j) for _, _, b, j in pairs}
@@ -264,15 +264,6 @@ def fuse_views(
     return out, pairs
 
 
-def squared(boxes: np.ndarray) -> np.ndarray:
-    """Boxes (..., 4) made square about their centres (side: the mean of width and height;
-    a canvas box mapped to raw pixels is off square by the resize's rounding)."""
-    b = np.asarray(boxes, np.float64)
-    c = 0.5 * (b[..., :2] + b[..., 2:])
-    half = 0.25 * (b[..., 2:3] - b[..., 0:1] + b[..., 3:4] - b[..., 1:2])
-    return np.concatenate([c - half, c + half], -1)
-
-
 def decode_views(
     maps: np.ndarray,
     to_raw: np.ndarray,
@@ -289,22 +280,15 @@ def decode_views(
     Candidates down to ``floor`` (default: the lower of ``threshold`` and ``options.floor``)
     are mapped to raw pixels, fused across views, and each view's hands assigned
     (``decode.assign_sides``) at ``threshold``. Returns (scores (K, 2), boxes (K, 2, 4) raw
-    pixels, square), slot = side.
+    pixels, squared about their centres), slot = side.
     """
-    from direg3d.detector.decode import assign_sides, candidates
-    from direg3d.detector.frames import transform_boxes
-
     if floor is None:
         floor = threshold if options is None else min(threshold, options.floor)
     cands = candidates(maps, floor, contract)
     raw = [
-        replace(c, box=squared(transform_boxes(c.box, a))) if len(c) else c
+        replace(c, box=square_boxes(transform_boxes(c.box, a))) if len(c) else c
         for c, a in zip(cands, to_raw, strict=True)
     ]
     if options is not None and len(raw) > 1:
         raw, _ = fuse_views(raw, cameras, transforms, options)
-    found = [assign_sides(c, threshold) for c in raw]
-    k = len(found)
-    scores = np.stack([f[0] for f in found]) if k else np.zeros((0, 2))
-    boxes = np.stack([f[1] for f in found]) if k else np.zeros((0, 2, 4))
-    return scores, boxes
+    return stack_hands([assign_sides(c, threshold) for c in raw])

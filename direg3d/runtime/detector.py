@@ -140,10 +140,12 @@ class HandDetector:
         self._t_rig_cam = [rc.T_rig_cam for rc in rig]
         size = self.contract.canvas_size
         self._turns = [quarter_turns(rc.T_rig_cam) for rc in rig]
-        self._to_raw = [
-            invert_affine(canvas_affine(rc.camera.width, rc.camera.height, t, size))
-            for rc, t in zip(rig, self._turns, strict=True)
-        ]
+        self._to_raw = np.stack(
+            [
+                invert_affine(canvas_affine(rc.camera.width, rc.camera.height, t, size))
+                for rc, t in zip(rig, self._turns, strict=True)
+            ]
+        )  # (K, 2, 3) canvas -> raw pixels, fixed per camera
         self._batch = np.zeros((len(rig), 1, size, size), np.uint8)
 
     def detect(self, images: Sequence[np.ndarray | None], cameras: Sequence[int] | None = None):
@@ -166,7 +168,7 @@ class HandDetector:
         maps = self.session.run(None, {"frames": self._batch[: len(ks)]})[0]
         scores, boxes = decode_views(
             maps,
-            np.stack([self._to_raw[k] for k in ks]),
+            self._to_raw[ks],
             [self._cameras[k] for k in ks],
             [self._t_rig_cam[k] for k in ks],
             self.threshold,
