@@ -68,6 +68,17 @@ def test_crop_rays_point_at_the_keypoints_and_match_opencv(rng):
         crop_rays(a["px"], a["meta"][:1])
 
 
+def test_crop_rays_of_crops_through_two_lenses(rng):
+    a, _, _ = _views(rng, hands=2)
+    meta = np.concatenate([a["meta"], a["meta"]])
+    other = np.array([0.02, -0.01, 0.004, -0.001])
+    meta[2:, 24:28] = other  # the second lens: the same pixels mean other rays
+    rays = crop_rays(np.concatenate([a["px"], a["px"]]), meta)
+    np.testing.assert_allclose(rays[:2], crop_rays(a["px"], a["meta"]), atol=1e-12)
+    np.testing.assert_allclose(rays[2:], crop_rays(a["px"], meta[2:]), atol=1e-12)
+    assert np.abs(rays[2:] - rays[:2]).max() > 1e-4
+
+
 def test_one_view_moves_keypoints_onto_their_rays_and_keeps_depth(rng):
     truth = rng.normal([0.0, 0.0, 0.5], 0.04, (21, 3))
     rays = truth / np.linalg.norm(truth, axis=1, keepdims=True)
@@ -125,8 +136,14 @@ def test_two_views_triangulate_as_opencv_does(rng):
     }
     outputs.update(pair_keypoints=pred, pair_logvar=loose_prior, keypoints_2d=px)
     outputs["keypoints_2d_spread"] = spread
-    _, frame_pairs = fuse_frame(outputs, meta, pairs, stereo, tight_rays)
+    frame_mono, frame_pairs = fuse_frame(outputs, meta, pairs, stereo, tight_rays)
     np.testing.assert_allclose(frame_pairs, got, atol=1e-12)
+    # (the crops and the pairs go through one batched solve; each crop as fuse_crops has it)
+    views_all = ray_views(px, spread, meta, tight_rays)
+    np.testing.assert_allclose(
+        frame_mono, fuse_crops(outputs["keypoints"], outputs["logvar"], views_all), atol=1e-12
+    )
+    np.testing.assert_allclose(frame_mono[:n], mono, atol=1e-12)
     off_settings = RayFusionSettings(enabled=False)
     np.testing.assert_array_equal(fuse_frame(outputs, meta, pairs, stereo, off_settings)[1], pred)
 

@@ -29,14 +29,19 @@ from functools import lru_cache
 import numpy as np
 
 from direg3d.geometry._checks import check_shape
-from direg3d.geometry.fisheye import _solve_theta, monotonic_theta_limit
+from direg3d.geometry.fisheye import _solve_theta, inverse_table, monotonic_theta_limit
 
 
 @lru_cache(maxsize=64)
-def _theta_limit(k: tuple[float, ...]) -> float:
-    """:func:`monotonic_theta_limit`, memoised: a rig has one or two lenses, and the search
-    over 20,001 angles would cost more than the rest of a frame's fusion."""
-    return monotonic_theta_limit(np.asarray(k))
+def _lens_inverse(k: tuple[float, ...]) -> tuple[float, tuple[np.ndarray, np.ndarray]]:
+    """A lens' valid angle (:func:`monotonic_theta_limit`) and its inverse table (Newton's start
+    by interpolation, so it ends in two or three steps), memoised: a rig has one or two lenses,
+    and the search over 20,001 angles would cost more than the rest of a frame's fusion."""
+    limit = monotonic_theta_limit(np.asarray(k))
+    table = inverse_table(np.asarray(k), limit)
+    for a in table:
+        a.flags.writeable = False
+    return limit, table
 
 
 def crop_rays(pixels: np.ndarray, metadata: np.ndarray) -> np.ndarray:
@@ -64,11 +69,17 @@ def crop_rays(pixels: np.ndarray, metadata: np.ndarray) -> np.ndarray:
     a = (px[..., 0] - cx) / fx
     b = (px[..., 1] - cy) / fy
     theta_d = np.sqrt(a * a + b * b)
-    theta = np.empty_like(theta_d)
-    lenses, lens_of = np.unique(meta[:, 24:28], axis=0, return_inverse=True)
-    for i, k in enumerate(lenses):  # a rig has one or two lenses; crops of one share theirs
-        rows = lens_of.reshape(-1) == i
-        theta[rows] = _solve_theta(theta_d[rows], k, _theta_limit(tuple(k.tolist())))
+    k = meta[:, 24:28]
+    if (k == k[0]).all():  # one lens (the usual rig): one solve
+        limit, table = _lens_inverse(tuple(k[0].tolist()))
+        theta = _solve_theta(theta_d, k[0], limit, table)
+    else:  # a rig has one or two lenses; crops of one share theirs
+        theta = np.empty_like(theta_d)
+        lenses, lens_of = np.unique(k, axis=0, return_inverse=True)
+        for i, lens in enumerate(lenses):
+            rows = lens_of.reshape(-1) == i
+            limit, table = _lens_inverse(tuple(lens.tolist()))
+            theta[rows] = _solve_theta(theta_d[rows], lens, limit, table)
     valid = theta >= 0.0
     with np.errstate(divide="ignore", invalid="ignore"):
         ratio = np.where(theta_d > 1e-300, np.sin(theta) / theta_d, 1.0)
@@ -104,23 +115,43 @@ class RayView:
     sigma: np.ndarray
 
 
+def _fuse_stacked(
+    x0: np.ndarray, sigma_3d: np.ndarray, centres: np.ndarray, rays: np.ndarray, sigma: np.ndarray
+) -> np.ndarray:
+    """:func:`fuse_keypoints` for M hands of V views each at once, one batched 3x3 solve.
+
+    x0 (M, K, 3), sigma_3d (M, K), centres (M, V, 3), rays (M, V, K, 3), sigma (M, V, K) (a
+    view a hand lacks: ``inf`` sigma). With P_v = I - r r^T the normal equations are
+    ``(w0 + sum w_v) I - sum w_v r r^T`` times X = ``w0 X0 + sum w_v (c_v - r (r . c_v))``.
+    """
+    ok = np.isfinite(rays).all(-1) & np.isfinite(sigma) & (sigma > 0)
+    r = np.where(ok[..., None], rays, 0.0)
+    d = np.maximum(np.linalg.norm(x0[:, None] - centres[:, :, None], axis=-1), 1e-3)
+    w = np.where(ok, 1.0 / (np.where(ok, sigma, 1.0) * d) ** 2, 0.0)  # (M, V, K)
+    w0 = 1.0 / sigma_3d**2
+    wr = w[..., None] * r
+    a = -np.einsum("mvki,mvkj->mkij", wr, r)
+    diag = np.arange(3)
+    a[..., diag, diag] += (w0 + w.sum(1))[..., None]
+    c = centres[:, :, None]
+    b = w0[..., None] * x0 + (w[..., None] * c - wr * (r * c).sum(-1, keepdims=True)).sum(1)
+    return np.linalg.solve(a, b[..., None])[..., 0]
+
+
 def _fuse_batch(
     x0: np.ndarray, sigma_3d: np.ndarray, views: list[tuple[np.ndarray, np.ndarray, np.ndarray]]
 ) -> np.ndarray:
     """:func:`fuse_keypoints` for M hands at once: x0 (M, K, 3), sigma_3d (M, K), views of
     (centres (M, 3), rays (M, K, 3), sigma (M, K))."""
-    w0 = 1.0 / sigma_3d**2
-    a = np.eye(3) * w0[..., None, None]
-    b = x0 * w0[..., None]
-    for c, r, s in views:
-        ok = np.isfinite(r).all(-1) & np.isfinite(s) & (s > 0)
-        r = np.where(ok[..., None], r, 0.0)
-        d = np.maximum(np.linalg.norm(x0 - c[:, None], axis=-1), 1e-3)
-        w = np.where(ok, 1.0 / (np.where(ok, s, 1.0) * d) ** 2, 0.0)
-        p = (np.eye(3) - r[..., :, None] * r[..., None, :]) * w[..., None, None]
-        a = a + p
-        b = b + np.einsum("mkij,mj->mki", p, c)
-    return np.linalg.solve(a, b[..., None])[..., 0]
+    if not views:
+        return np.array(x0, np.float64)
+    return _fuse_stacked(
+        x0,
+        sigma_3d,
+        np.stack([v[0] for v in views], 1),
+        np.stack([v[1] for v in views], 1),
+        np.stack([v[2] for v in views], 1),
+    )
 
 
 def fuse_keypoints(
@@ -234,6 +265,14 @@ def fuse_crops(
     return _fuse_batch(kps, s3, [(np.zeros((len(kps), 3)), rays, sigma)])
 
 
+def _second_view(stereo: np.ndarray, rays_b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """A pair's second camera centre (P, 3) and its rays (P, K, 3) in the first crop's virtual
+    frame, from the raw extrinsics (P, 12) (p_vb = R_ab p_va + t_ab)."""
+    r_ab, t_ab = stereo[:, :9].reshape(-1, 3, 3), stereo[:, 9:12]
+    centre_b = -np.einsum("pji,pj->pi", r_ab, t_ab)  # -R_ab^T t_ab
+    return centre_b, np.einsum("pkj,pji->pki", rays_b, r_ab)  # R_ab^T r_b
+
+
 def fuse_pairs(
     keypoints: np.ndarray,
     logvar: np.ndarray,
@@ -264,10 +303,8 @@ def fuse_pairs(
     rays, sigma = views
     pairs = np.asarray(pairs, np.int64).reshape(-1, 2)
     st = check_shape(stereo, (kps.shape[0], 12), "stereo")
-    r_ab, t_ab = st[:, :9].reshape(-1, 3, 3), st[:, 9:12]
     a, b = pairs[:, 0], pairs[:, 1]
-    centre_b = -np.einsum("pji,pj->pi", r_ab, t_ab)  # -R_ab^T t_ab
-    rays_b = np.einsum("pkj,pji->pki", rays[b], r_ab)  # R_ab^T r_b, b's rays in a's frame
+    centre_b, rays_b = _second_view(st, rays[b])
     return _fuse_batch(
         kps, s3, [(np.zeros((len(kps), 3)), rays[a], sigma[a]), (centre_b, rays_b, sigma[b])]
     )
@@ -303,8 +340,24 @@ def fuse_frame(
     kps, pair_kps = outputs["keypoints"], outputs["pair_keypoints"]
     if not settings.enabled or "keypoints_2d" not in outputs or not len(kps):
         return kps, pair_kps
-    views = ray_views(outputs["keypoints_2d"], outputs["keypoints_2d_spread"], metadata, settings)
-    mono = fuse_crops(kps, outputs["logvar"], views)
-    if len(pair_kps):
-        pair_kps = fuse_pairs(pair_kps, outputs["pair_logvar"], pairs, stereo, views)
-    return mono, pair_kps
+    rays, sigma = ray_views(
+        outputs["keypoints_2d"], outputs["keypoints_2d_spread"], metadata, settings
+    )
+    n, p = len(kps), len(pair_kps)
+    if not p:
+        return fuse_crops(kps, outputs["logvar"], (rays, sigma)), pair_kps
+    # the crops (one view: a second of inf sigma) and the pairs (two) in one batched solve
+    st = check_shape(stereo, (p, 12), "stereo")
+    ab = np.asarray(pairs, np.int64).reshape(-1, 2)
+    centre_b, rays_b = _second_view(st, rays[ab[:, 1]])
+    k = rays.shape[1]
+    centres = np.zeros((n + p, 2, 3))
+    centres[n:, 1] = centre_b
+    all_rays = np.zeros((n + p, 2, k, 3))
+    all_rays[:n, 0], all_rays[n:, 0], all_rays[n:, 1] = rays, rays[ab[:, 0]], rays_b
+    all_sigma = np.full((n + p, 2, k), np.inf)
+    all_sigma[:n, 0], all_sigma[n:, 0], all_sigma[n:, 1] = sigma, sigma[ab[:, 0]], sigma[ab[:, 1]]
+    x0 = np.concatenate([check_shape(kps, (None, k, 3), "keypoints"), pair_kps])
+    logvar = np.concatenate([outputs["logvar"], outputs["pair_logvar"]])
+    fused = _fuse_stacked(x0, keypoint_sigma(logvar), centres, all_rays, all_sigma)
+    return fused[:n], fused[n:]

@@ -19,15 +19,18 @@ from direg3d.handmodel.builtin import RETIRED_TEMPLATES
 
 
 def session_options(threads: int) -> ort.SessionOptions:
-    """Chosen by measurement (benchmarks/results): intra-op threads = cores, one inter-op
-    thread (the graph is a chain), all graph optimisations, sequential execution, no spinning
-    between frames (it only burns the core the app needs)."""
+    """Chosen by measurement (``docs/experiments.md``): intra-op threads = cores, one inter-op
+    thread (the graph is a chain), all graph optimisations, sequential execution. The intra-op
+    threads spin while a run lasts (a graph of ~300 small nodes otherwise pays a thread wake-up
+    per parallel node) and stop the moment it ends (``session.force_spinning_stop``), so they
+    never burn the cores the app, the other session or the next frame's NumPy work need."""
     opts = ort.SessionOptions()
     opts.intra_op_num_threads = threads
     opts.inter_op_num_threads = 1
     opts.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
     opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
-    opts.add_session_config_entry("session.intra_op.allow_spinning", "0")
+    opts.add_session_config_entry("session.intra_op.allow_spinning", "1")
+    opts.add_session_config_entry("session.force_spinning_stop", "1")
     return opts
 
 
