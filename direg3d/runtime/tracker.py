@@ -598,7 +598,7 @@ class HandTracker:
     def _postprocess(
         self, crops, rotations, out, pair_sides, pairs, stereo, timestamp
     ) -> list[HandResult]:
-        hands = []
+        kept = []  # per hand: side, its crops, row, output prefix, views, R, scale, kps, verts
         for side in SIDES:
             mine = [i for i, c in enumerate(crops) if c.side == side]
             if not mine:
@@ -606,13 +606,9 @@ class HandTracker:
                 continue
             if side in pair_sides:
                 p = pair_sides.index(side)
-                i = int(pairs[p, 0])
-                pre = "pair_"
-                row = p
-                views = (
-                    self.rig.names[crops[pairs[p, 0]].camera],
-                    self.rig.names[crops[pairs[p, 1]].camera],
-                )
+                i, pre, row = int(pairs[p, 0]), "pair_", p
+                names = self.rig.names
+                views = (names[crops[i].camera], names[crops[int(pairs[p, 1])].camera])
             else:
                 i = max(mine, key=lambda j: crops[j].score)
                 pre, row = "", i
@@ -628,27 +624,36 @@ class HandTracker:
             # hand's depth (scale about the camera centre)
             f = 1.0 if pre else (self.mono_scale(side) or 1.0)
             kps = (f * out[pre + "keypoints"][row]) @ r.T + t[:3, 3]
-            verts = (f * out[pre + "vertices"][row]) @ r.T + t[:3, 3]
-            sigma = np.exp(0.5 * out[pre + "logvar"][row])
-            conf = np.exp(-sigma / CONFIDENCE_SCALE_M)
-            lost = np.linalg.norm(kps[0]) > self.options.max_distance_m
+            conf = np.exp(-np.exp(0.5 * out[pre + "logvar"][row]) / CONFIDENCE_SCALE_M)
+            lost = math.hypot(*kps[0]) > self.options.max_distance_m
             if conf.mean() < self.options.min_confidence or lost:
                 self._lose(side)
                 continue
             if pre:  # both views' mono predictions against the metric stereo result
                 self._learn_scale(side, out, pairs[p], p, stereo[p])
-            raw = kps
-            kps = self._filters[side](kps, timestamp)
-            # the mesh and the hand's rotation follow the filtered skeleton: the rigid motion
-            # that takes the raw keypoints onto the filtered ones (identity when unfiltered)
-            turn = np.eye(3)
-            if kps is not raw:
-                mr, mk = raw.mean(0), kps.mean(0)
-                turn = kabsch_rotations((raw - mr)[None], (kps - mk)[None])[0]
+            verts = (f * out[pre + "vertices"][row]) @ r.T + t[:3, 3]
+            kept.append((side, mine, row, pre, views, r, f, kps, verts, conf))
+        # the mesh and the hand's rotation follow the filtered skeleton: the rigid motion that
+        # takes the raw keypoints onto the filtered ones (identity when unfiltered), one
+        # batched fit for the frame's hands
+        filtered = [self._filters[h[0]](h[7], timestamp) for h in kept]
+        moved = [j for j, h in enumerate(kept) if filtered[j] is not h[7]]
+        turns = [np.eye(3)] * len(kept)
+        if moved:
+            raw = np.stack([kept[j][7] for j in moved])
+            new = np.stack([filtered[j] for j in moved])
+            mr, mk = raw.mean(1, keepdims=True), new.mean(1, keepdims=True)
+            for j, turn in zip(moved, kabsch_rotations(raw - mr, new - mk), strict=True):
+                turns[j] = turn
+        hands = []
+        for j, (side, mine, row, pre, views, r, f, raw_kps, verts, conf) in enumerate(kept):
+            turn = turns[j]
+            if filtered[j] is not raw_kps:
+                mr, mk = raw_kps.mean(0), filtered[j].mean(0)
                 verts = (verts - mr) @ turn.T + mk
             hand = HandResult(
                 side=side,
-                keypoints=kps,
+                keypoints=filtered[j],
                 vertices=verts,
                 confidence=conf,
                 pose=out[pre + "pose"][row],  # HandResult keeps read-only copies
@@ -656,8 +661,8 @@ class HandTracker:
                 global_rotation=turn @ r @ out[pre + "rotation"][row],
                 views=views,
                 stereo=pre == "pair_",
-                from_detection=any(crops[j].from_detection for j in mine),
-                from_detector=any(crops[j].from_detector for j in mine),
+                from_detection=any(crops[m].from_detection for m in mine),
+                from_detector=any(crops[m].from_detector for m in mine),
                 mono_scale=f,
             )
             self._last[side] = hand
