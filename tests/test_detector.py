@@ -212,6 +212,36 @@ def test_box_iou():
 
 
 # ------------------------------------------------------------------ training, export, session
+def test_merges_compute_the_concatenated_1x1_blocks_in_training_and_out_of_it():
+    torch = pytest.importorskip("torch")
+    from direg3d.detector.network import HandDetectorNet
+
+    torch.manual_seed(0)
+    net = HandDetectorNet((4, 6, 8, 10, 5))
+    for m in net.modules():  # BN statistics and affine terms away from their identity
+        if isinstance(m, torch.nn.BatchNorm2d):
+            m.running_mean.uniform_(-0.5, 0.5)
+            m.running_var.uniform_(0.5, 2.0)
+            m.weight.data.uniform_(0.5, 1.5)
+            m.bias.data.uniform_(-0.2, 0.2)
+
+    def reference(x):  # the blocks on cat([fine, up(coarse)]), as first written
+        x = x.float() / 255.0
+        x4 = net.stage4(net.stem(x))
+        x8 = net.stage8(x4)
+        x16 = net.stage16(x8)
+        x16 = x16 + net.up(net.stage32(x16))
+        f8 = net.merge8(torch.cat([x8, net.up(x16)], 1))
+        f4 = net.merge4(torch.cat([x4, net.up(f8)], 1))
+        return net.head(net.neck(f4))
+
+    x = torch.randint(0, 256, (3, 1, 64, 64), dtype=torch.uint8)
+    for training in (False, True):
+        net.train(training)
+        with torch.no_grad():
+            torch.testing.assert_close(net(x), reference(x), atol=1e-5, rtol=1e-5)
+
+
 def test_training_writes_a_loadable_checkpoint_and_its_log(small_detector):
     from direg3d.detector.train import load_detector
 

@@ -18,6 +18,7 @@ multiply-adds per canvas at the default widths.
 from __future__ import annotations
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 from direg3d.contract import DetectorContract
@@ -68,6 +69,24 @@ class HandDetectorNet(nn.Module):
         x8 = self.stage8(x4)
         x16 = self.stage16(x8)
         x16 = x16 + self.up(self.stage32(x16))
-        f8 = self.merge8(torch.cat([x8, self.up(x16)], 1))
-        f4 = self.merge4(torch.cat([x4, self.up(f8)], 1))
+        f8 = self._merge(self.merge8, x8, x16, self.widths[2])
+        f4 = self._merge(self.merge4, x4, f8, self.widths[1])
         return self.head(self.neck(f4))
+
+    def _merge(self, block: nn.Sequential, fine: torch.Tensor, coarse: torch.Tensor, c: int):
+        """``block`` (1x1 conv, BN, ReLU) on ``cat([fine, up(coarse)])``, computed as
+        ``conv_a(fine) + up(conv_b(coarse))``: a 1x1 convolution commutes with nearest
+        upsampling, so the coarse half is convolved at a quarter of the pixels and the
+        upsampled tensor has the block's channels, not the coarse input's (the exported graph
+        upsamples fewer channels and concatenates nothing). Out of training the BN is folded
+        into both halves, so the export has two convolutions, one resize and one add. ``c``:
+        the fine input's channels (a constant, so the export slices the weights once)."""
+        conv, bn, relu = block
+        w = conv.weight
+        if self.training:
+            y = F.conv2d(fine, w[:, :c]) + self.up(F.conv2d(coarse, w[:, c:]))
+            return relu(bn(y))
+        scale = bn.weight / torch.sqrt(bn.running_var + bn.eps)
+        w = w * scale[:, None, None, None]
+        bias = bn.bias - bn.running_mean * scale
+        return relu(F.conv2d(fine, w[:, :c], bias) + self.up(F.conv2d(coarse, w[:, c:])))
