@@ -519,3 +519,13 @@ def test_filtered_mesh_and_rotation_follow_the_filtered_skeleton(setup):
             np.testing.assert_allclose(da, db, atol=1e-9)
             r = ha.global_rotation
             np.testing.assert_allclose(abs(np.linalg.det(r)), 1.0, atol=1e-5)  # float32 output
+
+
+def test_session_threads_spin_only_while_a_run_lasts():
+    from direg3d.runtime.session import session_options
+
+    opts = session_options(2)
+    assert opts.intra_op_num_threads == 2 and opts.inter_op_num_threads == 1
+    # spinning within a run (many small nodes), stopped at its end (docs/experiments.md)
+    assert opts.get_session_config_entry("session.intra_op.allow_spinning") == "1"
+    assert opts.get_session_config_entry("session.force_spinning_stop") == "1"
