@@ -51,6 +51,13 @@ done
 "$BIN/direg3d-demo" --out out/demo
 cp out/demo/demo.png docs/images/demo.png
 
+# what the model card says of this release beyond its figures, for tools/release_detector.sh
+# (which writes the whole card again with the detector's section)
+"$BIN/python" -c "
+import json, sys
+json.dump(dict(zip(('recipe', 'init_name', 'init_note'), sys.argv[1:])),
+          open('$R/hand_release.json', 'w'), indent=1)" "${RECIPE:-}" "${INIT_NAME:-}" "${INIT_NOTE:-}"
+
 "$BIN/python" tools/model_card.py --summary "$R/train_summary.json" \
     --data-card "$R/data_card_train.json" --test-card "$R/data_card_test.json" \
     --eval "$R/eval_test.json" --eval-int8 "$R/eval_test_int8.json" \
