@@ -101,9 +101,13 @@ def test_mono_from_withholds_the_second_camera_and_mono_scale_only_moves_mono(tm
     kw = {"frames": 12, "seed": 5, "strip": 2, "mono_from": 0.5, "boxes": "simulated"}
     on = run(DemoConfig(out=tmp_path / "on", **kw))
     off = run(DemoConfig(out=tmp_path / "off", mono_scale=False, **kw))
-    assert on["hands_tracked"] == off["hands_tracked"] > 0
+    # the first (stereo) half is tracked alike; in the mono half the scale moves the hands, so
+    # the boxes predicted from them, so a track may end a frame earlier or later
+    stereo_on = on["hands_tracked"] - on["hands_tracked_mono"]
+    assert stereo_on == off["hands_tracked"] - off["hands_tracked_mono"] > 0
+    assert on["hands_tracked_mono"] > 0 and off["hands_tracked_mono"] > 0
     # at most the 2 x 6 hand-frames of the first half can be stereo
-    assert on["hands_tracked_mono"] >= on["hands_tracked"] - 12
+    assert stereo_on <= 12
     assert on["mkpe_stereo_mm"] == off["mkpe_stereo_mm"]
     assert on["mkpe_mono_mm"] != off["mkpe_mono_mm"]
     with pytest.raises(ValueError, match=r"mono_from: expected a fraction in \[0, 1\], got 1.5"):
