@@ -138,22 +138,6 @@ def _fuse_stacked(
     return np.linalg.solve(a, b[..., None])[..., 0]
 
 
-def _fuse_batch(
-    x0: np.ndarray, sigma_3d: np.ndarray, views: list[tuple[np.ndarray, np.ndarray, np.ndarray]]
-) -> np.ndarray:
-    """:func:`fuse_keypoints` for M hands at once: x0 (M, K, 3), sigma_3d (M, K), views of
-    (centres (M, 3), rays (M, K, 3), sigma (M, K))."""
-    if not views:
-        return np.array(x0, np.float64)
-    return _fuse_stacked(
-        x0,
-        sigma_3d,
-        np.stack([v[0] for v in views], 1),
-        np.stack([v[1] for v in views], 1),
-        np.stack([v[2] for v in views], 1),
-    )
-
-
 def fuse_keypoints(
     points: np.ndarray, sigma_3d: np.ndarray | float, views: list[RayView]
 ) -> np.ndarray:
@@ -177,13 +161,14 @@ def fuse_keypoints(
     s3 = np.broadcast_to(np.asarray(sigma_3d, np.float64), (k,))
     if not (np.isfinite(s3).all() and (s3 > 0).all()):
         raise ValueError(f"sigma_3d: expected finite values > 0, got {s3.tolist()}")
-    batch = []
+    if not views:
+        return np.array(x0, np.float64)
     for i, v in enumerate(views):
-        c = check_shape(v.centre, (3,), f"views[{i}].centre")
-        r = check_shape(v.rays, (k, 3), f"views[{i}].rays")
-        s = check_shape(v.sigma, (k,), f"views[{i}].sigma")
-        batch.append((c[None], r[None], s[None]))
-    return _fuse_batch(x0[None], s3[None], batch)[0]
+        check_shape(v.centre, (3,), f"views[{i}].centre")
+        check_shape(v.rays, (k, 3), f"views[{i}].rays")
+        check_shape(v.sigma, (k,), f"views[{i}].sigma")
+    stacked = (np.stack([getattr(v, f) for v in views])[None] for f in ("centre", "rays", "sigma"))
+    return _fuse_stacked(x0[None], s3[None], *stacked)[0]
 
 
 @dataclass(frozen=True)
@@ -262,15 +247,34 @@ def fuse_crops(
     kps = check_shape(keypoints, (None, 21, 3), "keypoints")
     rays, sigma = views
     s3 = keypoint_sigma(check_shape(logvar, kps.shape[:2], "logvar"))
-    return _fuse_batch(kps, s3, [(np.zeros((len(kps), 3)), rays, sigma)])
+    return _fuse_stacked(kps, s3, np.zeros((len(kps), 1, 3)), rays[:, None], sigma[:, None])
 
 
-def _second_view(stereo: np.ndarray, rays_b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """A pair's second camera centre (P, 3) and its rays (P, K, 3) in the first crop's virtual
-    frame, from the raw extrinsics (P, 12) (p_vb = R_ab p_va + t_ab)."""
+def _crop_views(rays: np.ndarray, sigma: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The crops' own views for :func:`_fuse_stacked`, two slots each (the second empty, inf
+    sigma, so crops and pairs stack): centres (N, 2, 3), rays (N, 2, K, 3), sigma (N, 2, K)."""
+    n, k = rays.shape[:2]
+    centres = np.zeros((n, 2, 3))
+    all_rays = np.zeros((n, 2, k, 3))
+    all_rays[:, 0] = rays
+    all_sigma = np.full((n, 2, k), np.inf)
+    all_sigma[:, 0] = sigma
+    return centres, all_rays, all_sigma
+
+
+def _pair_views(
+    rays: np.ndarray, sigma: np.ndarray, pairs: np.ndarray, stereo: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The pairs' two views in each pair's first crop's virtual frame, for
+    :func:`_fuse_stacked`: centres (P, 2, 3) (a's at the origin, b's at -R_ab^T t_ab), rays
+    (P, 2, K, 3) (b's turned by R_ab^T), sigma (P, 2, K), from the crops' rays and sigma and the
+    raw extrinsics (P, 12) (p_vb = R_ab p_va + t_ab)."""
+    a, b = pairs[:, 0], pairs[:, 1]
     r_ab, t_ab = stereo[:, :9].reshape(-1, 3, 3), stereo[:, 9:12]
-    centre_b = -np.einsum("pji,pj->pi", r_ab, t_ab)  # -R_ab^T t_ab
-    return centre_b, np.einsum("pkj,pji->pki", rays_b, r_ab)  # R_ab^T r_b
+    centres = np.zeros((len(pairs), 2, 3))
+    centres[:, 1] = -np.einsum("pji,pj->pi", r_ab, t_ab)
+    rays_b = np.einsum("pkj,pji->pki", rays[b], r_ab)
+    return centres, np.stack([rays[a], rays_b], 1), np.stack([sigma[a], sigma[b]], 1)
 
 
 def fuse_pairs(
@@ -303,11 +307,7 @@ def fuse_pairs(
     rays, sigma = views
     pairs = np.asarray(pairs, np.int64).reshape(-1, 2)
     st = check_shape(stereo, (kps.shape[0], 12), "stereo")
-    a, b = pairs[:, 0], pairs[:, 1]
-    centre_b, rays_b = _second_view(st, rays[b])
-    return _fuse_batch(
-        kps, s3, [(np.zeros((len(kps), 3)), rays[a], sigma[a]), (centre_b, rays_b, sigma[b])]
-    )
+    return _fuse_stacked(kps, s3, *_pair_views(rays, sigma, pairs, st))
 
 
 def fuse_frame(
@@ -343,21 +343,12 @@ def fuse_frame(
     rays, sigma = ray_views(
         outputs["keypoints_2d"], outputs["keypoints_2d_spread"], metadata, settings
     )
-    n, p = len(kps), len(pair_kps)
-    if not p:
-        return fuse_crops(kps, outputs["logvar"], (rays, sigma)), pair_kps
-    # the crops (one view: a second of inf sigma) and the pairs (two) in one batched solve
-    st = check_shape(stereo, (p, 12), "stereo")
+    # the crops and the pairs in one batched solve
     ab = np.asarray(pairs, np.int64).reshape(-1, 2)
-    centre_b, rays_b = _second_view(st, rays[ab[:, 1]])
-    k = rays.shape[1]
-    centres = np.zeros((n + p, 2, 3))
-    centres[n:, 1] = centre_b
-    all_rays = np.zeros((n + p, 2, k, 3))
-    all_rays[:n, 0], all_rays[n:, 0], all_rays[n:, 1] = rays, rays[ab[:, 0]], rays_b
-    all_sigma = np.full((n + p, 2, k), np.inf)
-    all_sigma[:n, 0], all_sigma[n:, 0], all_sigma[n:, 1] = sigma, sigma[ab[:, 0]], sigma[ab[:, 1]]
-    x0 = np.concatenate([check_shape(kps, (None, k, 3), "keypoints"), pair_kps])
+    st = check_shape(stereo, (len(pair_kps), 12), "stereo")
+    views = zip(_crop_views(rays, sigma), _pair_views(rays, sigma, ab, st), strict=True)
+    x0 = np.concatenate([check_shape(kps, (None, rays.shape[1], 3), "keypoints"), pair_kps])
     logvar = np.concatenate([outputs["logvar"], outputs["pair_logvar"]])
-    fused = _fuse_stacked(x0, keypoint_sigma(logvar), centres, all_rays, all_sigma)
+    fused = _fuse_stacked(x0, keypoint_sigma(logvar), *(np.concatenate(v) for v in views))
+    n = len(kps)
     return fused[:n], fused[n:]
