@@ -598,7 +598,8 @@ class HandTracker:
     def _postprocess(
         self, crops, rotations, out, pair_sides, pairs, stereo, timestamp
     ) -> list[HandResult]:
-        kept = []  # per hand: side, its crops, row, output prefix, views, R, scale, kps, verts
+        kept = []  # per hand: side, its crops, output row and prefix, views, R, scale, verts, conf
+        raw_kps = []  # per hand: its keypoints, rig frame, before the filter
         for side in SIDES:
             mine = [i for i, c in enumerate(crops) if c.side == side]
             if not mine:
@@ -632,24 +633,25 @@ class HandTracker:
             if pre:  # both views' mono predictions against the metric stereo result
                 self._learn_scale(side, out, pairs[p], p, stereo[p])
             verts = (f * out[pre + "vertices"][row]) @ r.T + t[:3, 3]
-            kept.append((side, mine, row, pre, views, r, f, kps, verts, conf))
+            kept.append((side, mine, row, pre, views, r, f, verts, conf))
+            raw_kps.append(kps)
         # the mesh and the hand's rotation follow the filtered skeleton: the rigid motion that
         # takes the raw keypoints onto the filtered ones (identity when unfiltered), one
         # batched fit for the frame's hands
-        filtered = [self._filters[h[0]](h[7], timestamp) for h in kept]
-        moved = [j for j, h in enumerate(kept) if filtered[j] is not h[7]]
-        turns = [np.eye(3)] * len(kept)
+        filtered = [self._filters[h[0]](k, timestamp) for h, k in zip(kept, raw_kps, strict=True)]
+        moved = [j for j, (k, fk) in enumerate(zip(raw_kps, filtered, strict=True)) if fk is not k]
+        motion = {}  # hand j -> (rotation, raw centroid, filtered centroid)
         if moved:
-            raw = np.stack([kept[j][7] for j in moved])
+            raw = np.stack([raw_kps[j] for j in moved])
             new = np.stack([filtered[j] for j in moved])
-            mr, mk = raw.mean(1, keepdims=True), new.mean(1, keepdims=True)
-            for j, turn in zip(moved, kabsch_rotations(raw - mr, new - mk), strict=True):
-                turns[j] = turn
+            mr, mk = raw.mean(1), new.mean(1)
+            turns = kabsch_rotations(raw - mr[:, None], new - mk[:, None])
+            motion = {j: (turns[m], mr[m], mk[m]) for m, j in enumerate(moved)}
         hands = []
-        for j, (side, mine, row, pre, views, r, f, raw_kps, verts, conf) in enumerate(kept):
-            turn = turns[j]
-            if filtered[j] is not raw_kps:
-                mr, mk = raw_kps.mean(0), filtered[j].mean(0)
+        for j, (side, mine, row, pre, views, r, f, verts, conf) in enumerate(kept):
+            turn = np.eye(3)
+            if j in motion:
+                turn, mr, mk = motion[j]
                 verts = (verts - mr) @ turn.T + mk
             hand = HandResult(
                 side=side,
