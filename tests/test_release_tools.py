@@ -85,6 +85,15 @@ def test_model_card_is_built_from_the_release_files(tmp_path):
     assert "| stereo, int8 ONNX | 22.25 |" in text and "| mono | 21.50 |" in text
     assert "| quest3_like | 33.00 | 21.00 | 1.100 | 1.050 |" in text
     assert "4321 steps in 10.0 min on Some CPU" in text
+    # the hand release's own record (tools/release.sh) stands in for the flags
+    rel = tmp_path / "hand_release.json"
+    rel.write_text(json.dumps({"recipe": "recipes/h.json", "init_name": "w.pt", "init_note": "W"}))
+    r = _run_tool("model_card.py", *args, "--hand-release", str(rel), "--out", str(out))
+    assert r.returncode == 0, r.stderr
+    text = out.read_text()
+    line = next(x for x in text.splitlines() if x.startswith("direg3d-train "))
+    assert "--recipe recipes/h.json" in line and "--init w.pt" in line
+    assert "- Initial weights: W." in text
     bad = _run_tool("model_card.py", *args[:-2], "--eval", str(tmp_path / "missing.json"))
     assert bad.returncode != 0 and "missing.json" in bad.stderr
     # the hand detector's section, from its own release files

@@ -349,9 +349,20 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--recipe", default=None, help="the recipe file the run used")
     p.add_argument("--init-name", default=None, help="the --init the card shows")
     p.add_argument("--init-note", default="", help="where the initial weights came from")
+    p.add_argument(
+        "--hand-release",
+        type=Path,
+        default=None,
+        help="JSON {recipe, init_name, init_note} that tools/release.sh wrote (the flags above "
+        "override it), so a later run of this tool tells the hand model's story alike",
+    )
     p.add_argument("--template", default="direg3d-builtin-hand-v2")
     p.add_argument("--out", type=Path, default=MODEL_CARD)
-    write_card(p.parse_args(argv))
+    a = p.parse_args(argv)
+    for key, value in (_load(a.hand_release) or {}).items():
+        if key in ("recipe", "init_name", "init_note") and value and not getattr(a, key):
+            setattr(a, key, value)
+    write_card(a)
 
 
 if __name__ == "__main__":

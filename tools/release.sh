@@ -62,5 +62,4 @@ json.dump(dict(zip(('recipe', 'init_name', 'init_note'), sys.argv[1:])),
     --data-card "$R/data_card_train.json" --test-card "$R/data_card_test.json" \
     --eval "$R/eval_test.json" --eval-int8 "$R/eval_test_int8.json" \
     --eval-int8-vnni "$R/eval_test_int8_vnni.json" --roll "$R/roll_invariance.json" \
-    --bench "$R/bench_4crops.json" ${RECIPE:+--recipe "$RECIPE"} \
-    ${INIT_NAME:+--init-name "$INIT_NAME"} --init-note "${INIT_NOTE:-}"
+    --bench "$R/bench_4crops.json" --hand-release "$R/hand_release.json"

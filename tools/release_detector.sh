@@ -75,21 +75,11 @@ names = ('detector', 'detector_each_camera_alone', 'simulated')
 out = {k: json.load(open(f'out/demo_{k}.json')) for k in names}
 json.dump(out, open('$R/demo_detector_vs_simulated.json', 'w'), indent=1)"
 
-# the hand model's release (tools/release.sh) says what its part of the card needs
-HAND=$("$BIN/python" -c "
-import json, shlex
-r = json.load(open('$R/hand_release.json'))
-print(' '.join(f'{k}={shlex.quote(r[v])}' for k, v in
-               (('HAND_RECIPE', 'recipe'), ('HAND_INIT_NAME', 'init_name'), ('HAND_INIT_NOTE', 'init_note'))))")
-eval "$HAND"
-
 "$BIN/python" tools/model_card.py --summary "$R/train_summary.json" \
     --data-card "$R/data_card_train.json" --test-card "$R/data_card_test.json" \
     --eval "$R/eval_test.json" --eval-int8 "$R/eval_test_int8.json" \
     --eval-int8-vnni "$R/eval_test_int8_vnni.json" --roll "$R/roll_invariance.json" \
-    --bench "$R/bench_4crops.json" \
-    ${HAND_RECIPE:+--recipe "$HAND_RECIPE"} ${HAND_INIT_NAME:+--init-name "$HAND_INIT_NAME"} \
-    --init-note "$HAND_INIT_NOTE" \
+    --bench "$R/bench_4crops.json" --hand-release "$R/hand_release.json" \
     --detector-summary "$R/detector_train_summary.json" \
     --detector-export "$R/detector_export_report.json" --detector-eval "$R/eval_detector.json" \
     --detector-bench "$R/bench_4crops_detector.json" --detector-quest "$R/eval_detector_quest.json" \
