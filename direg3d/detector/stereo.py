@@ -228,12 +228,9 @@ def fuse_views(
                 used_b.add(j)
                 pairs.append((a, i, b, j))
                 if options.share_size:  # both boxes to the pair's mean metric size
-                    boxes[a][i] = square_boxes(boxes[a][i : i + 1], np.exp(0.5 * log_ratio[i, j]))[
-                        0
-                    ]
-                    boxes[b][j] = square_boxes(boxes[b][j : j + 1], np.exp(-0.5 * log_ratio[i, j]))[
-                        0
-                    ]
+                    half = 0.5 * log_ratio[i, j]
+                    boxes[a][i] = square_boxes(boxes[a][None, i], np.exp(half))[0]
+                    boxes[b][j] = square_boxes(boxes[b][None, j], np.exp(-half))[0]
     fused_score = [s.copy() for s in score]
     if options.lone_factor < 1 and n > 1:
         paired = {(a, i) for a, i, _, _ in pairs} | {(b, j) for _, _, b, j in pairs}
