@@ -31,17 +31,15 @@ INIT=${INIT:-direg3d/assets/direg3d_default.pt}
 BACKBONE=${BACKBONE:-}            # empty: the checkpoint's; another name grows it
 RECIPE=${RECIPE:-recipes/gpu_stage.json}  # the 2D head, its learning-rate scale, loss weights
                                   # stage 14's 2D-head flags; empty for a network without the head
-WORKERS=${WORKERS:-$(($(nproc) - 2))}
 WORK=${WORK:-/tmp/direg3d_gpu}
-export PYTHONPATH=$PWD${PYTHONPATH:+:$PYTHONPATH}
-PY=${PY:-python3}
+# shellcheck source=scripts/gpu_env.sh
+. "$(dirname "$0")/gpu_env.sh"  # WORKERS, PYTHONPATH, PY, gpu_device
 
 mkdir -p "$WORK" "$OUT"
 log=$OUT/gpu_stage.log
 {
     date -u
-    "$PY" -c "import torch; print('torch', torch.__version__, 'cuda', torch.cuda.is_available(),
-torch.cuda.get_device_name() if torch.cuda.is_available() else 'cpu')"
+    gpu_device
     "$PY" -m direg3d.synth.cli --out "$WORK/train" --frames "$FRAMES" --seed "$SEED" \
         --workers "$WORKERS"
     "$PY" -m direg3d.synth.cli --out "$WORK/test" --frames "$TEST_FRAMES" --seed 999 \

@@ -28,17 +28,15 @@ BATCH=${BATCH:-256}
 LR=${LR:-6e-3}
 WIDTHS=${WIDTHS:-16 32 64 128 48}
 INIT=${INIT:-}                    # a detector checkpoint of these widths to start from
-WORKERS=${WORKERS:-$(($(nproc) - 2))}
 WORK=${WORK:-/tmp/direg3d_gpu_detector}
-export PYTHONPATH=$PWD${PYTHONPATH:+:$PYTHONPATH}
-PY=${PY:-python3}
+# shellcheck source=scripts/gpu_env.sh
+. "$(dirname "$0")/gpu_env.sh"  # WORKERS, PYTHONPATH, PY, gpu_device
 
 mkdir -p "$WORK" "$OUT"
 log=$OUT/gpu_stage_detector.log
 {
     date -u
-    "$PY" -c "import torch; print('torch', torch.__version__, 'cuda', torch.cuda.is_available(),
-torch.cuda.get_device_name() if torch.cuda.is_available() else 'cpu')"
+    gpu_device
     "$PY" -m direg3d.synth.cli --out "$WORK/train" --frames "$FRAMES" --seed "$SEED" \
         --workers "$WORKERS" --detector-frames
     "$PY" -m direg3d.synth.cli --out "$WORK/empty" --frames "$EMPTY" --seed "$EMPTY_SEED" \
