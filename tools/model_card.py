@@ -224,7 +224,7 @@ def write_card(a: argparse.Namespace) -> str:
         "",
         f"- Training data: {data['frames']} frames, {data['crops']} crops, "
         f"{data['stereo_pairs']} stereo pairs (generator {data.get('generator_version')}); "
-        f"{cfg.get('val_fraction', 0.03):.0%} of the frames held out for validation.",
+        f"{100 * cfg.get('val_fraction', 0.03):g}% of the frames held out for validation.",
         f"- Initial weights: {a.init_note}." if a.init_note else "- Trained from scratch.",
         f"- {summary['steps']} steps in {summary['wall_s'] / 60:.1f} min on "
         f"{summary['machine'].get('cpu', '?')} ({summary['machine'].get('cores', '?')} cores, "
