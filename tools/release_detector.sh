@@ -11,50 +11,60 @@
 # DETECTOR_INIT_NOTE: where the run's --init weights came from (the model card says it).
 # TEST: a fresh set made with `direg3d-synth --detector-frames` (frames with hands of a seed
 # never trained on, merged with empty frames: `--hands-p 1,0,0`).
+#
+#   KEEP_DETECTOR=1 tools/release_detector.sh
+#
+# after a release of the hand model alone: the shipped detector, its ONNX builds and its own
+# figures (export report, test set, Quest-3-like rig) stay as committed, and what depends on the
+# hand model (both benches, the three demos) and the model card are made again.
 set -euo pipefail
-: "${RUN:?detector training run}" "${CALIB:?calibration data set}" "${TEST:?test data set}"
-: "${VAL:?held-out data set for the threshold}"
+if [ -z "${KEEP_DETECTOR:-}" ]; then
+    : "${RUN:?detector training run}" "${CALIB:?calibration data set}" "${TEST:?test data set}"
+    : "${VAL:?held-out data set for the threshold}"
+fi
 BIN=${BIN:-.venv/bin}
 SEQ=${SEQ:-10}
 R=benchmarks/results
 A=direg3d/assets
 mkdir -p out "$R" docs/images
 
-cp "$RUN/detector.pt" "$A/detector_default.pt"
-cp "$RUN/summary.json" "$R/detector_train_summary.json"
-if [ -f "$RUN/detector_data_cards.json" ]; then  # a run made elsewhere (scripts/gpu_stage_detector.sh)
-    cp "$RUN/detector_data_cards.json" "$R/detector_data_cards.json"
-else
-    "$BIN/python" - "$RUN/summary.json" "$R/detector_data_cards.json" <<'PY'
+if [ -z "${KEEP_DETECTOR:-}" ]; then
+    cp "$RUN/detector.pt" "$A/detector_default.pt"
+    cp "$RUN/summary.json" "$R/detector_train_summary.json"
+    if [ -f "$RUN/detector_data_cards.json" ]; then  # a run made elsewhere (scripts/gpu_stage_detector.sh)
+        cp "$RUN/detector_data_cards.json" "$R/detector_data_cards.json"
+    else
+        "$BIN/python" - "$RUN/summary.json" "$R/detector_data_cards.json" <<'PY'
 import json, sys
 from pathlib import Path
 cfg = json.loads(Path(sys.argv[1]).read_text())["config"]
 cards = [json.loads((Path(p) / "card.json").read_text()) | {"path": p} for p in cfg["data"]]
 Path(sys.argv[2]).write_text(json.dumps(cards, indent=1))
 PY
-fi
-"$BIN/direg3d-export" --detector "$A/detector_default.pt" --int8 --calibration "$CALIB" \
-    --threshold-data "$VAL" --test-data "$TEST" --out out/export_detector > out/export_detector.log
-cp out/export_detector/detector_fp32.onnx out/export_detector/detector_int8.onnx "$A/"
-cp out/export_detector/detector_export_report.json "$R/detector_export_report.json"
+    fi
+    "$BIN/direg3d-export" --detector "$A/detector_default.pt" --int8 --calibration "$CALIB" \
+        --threshold-data "$VAL" --test-data "$TEST" --out out/export_detector > out/export_detector.log
+    cp out/export_detector/detector_fp32.onnx out/export_detector/detector_int8.onnx "$A/"
+    cp out/export_detector/detector_export_report.json "$R/detector_export_report.json"
 
-"$BIN/direg3d-eval" --model "$A/direg3d_int8.onnx" --data "$TEST" --detector \
-    --out out/eval_detector > out/eval_detector.log
-"$BIN/python" -c "
+    "$BIN/direg3d-eval" --model "$A/direg3d_int8.onnx" --data "$TEST" --detector \
+        --out out/eval_detector > out/eval_detector.log
+    "$BIN/python" -c "
 import json; r = json.load(open('out/eval_detector/eval.json'))
 json.dump(r['detector'], open('$R/eval_detector.json', 'w'), indent=1)"
-cp out/eval_detector/detections.png docs/images/detections.png
+    cp out/eval_detector/detections.png docs/images/detections.png
 
-# the same detector through a real Quest-3-like rig (1280x1024, cameras rolled 90 degrees)
-"$BIN/direg3d-synth" --out out/det_quest --frames 400 --seed 2597 --detector-frames \
-    --rig tests/fixtures/quest3-like-rig-1280x1024.json > /dev/null
-"$BIN/python" -c "
+    # the same detector through a real Quest-3-like rig (1280x1024, cameras rolled 90 degrees)
+    "$BIN/direg3d-synth" --out out/det_quest --frames 400 --seed 2597 --detector-frames \
+        --rig tests/fixtures/quest3-like-rig-1280x1024.json > /dev/null
+    "$BIN/python" -c "
 import json
 from direg3d.assets import shipped_detector
 from direg3d.detector.evaluate import evaluate_detector
 from direg3d.synth.dataset import SynthDataset
 r = evaluate_detector(shipped_detector(), SynthDataset('out/det_quest'))
 json.dump(r, open('$R/eval_detector_quest.json', 'w'), indent=1)"
+fi
 
 # both benches on this machine, one after the other: the figure without the detector is the
 # comparison for the one with it
