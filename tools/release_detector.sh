@@ -18,10 +18,6 @@
 # figures (export report, test set, Quest-3-like rig) stay as committed, and what depends on the
 # hand model (both benches, the three demos) and the model card are made again.
 set -euo pipefail
-if [ -z "${KEEP_DETECTOR:-}" ]; then
-    : "${RUN:?detector training run}" "${CALIB:?calibration data set}" "${TEST:?test data set}"
-    : "${VAL:?held-out data set for the threshold}"
-fi
 BIN=${BIN:-.venv/bin}
 SEQ=${SEQ:-10}
 R=benchmarks/results
@@ -29,6 +25,8 @@ A=direg3d/assets
 mkdir -p out "$R" docs/images
 
 if [ -z "${KEEP_DETECTOR:-}" ]; then
+    : "${RUN:?detector training run}" "${CALIB:?calibration data set}" "${TEST:?test data set}"
+    : "${VAL:?held-out data set for the threshold}"
     cp "$RUN/detector.pt" "$A/detector_default.pt"
     cp "$RUN/summary.json" "$R/detector_train_summary.json"
     if [ -f "$RUN/detector_data_cards.json" ]; then  # a run made elsewhere (scripts/gpu_stage_detector.sh)
