@@ -58,7 +58,7 @@ def test_model_card_is_built_from_the_release_files(tmp_path):
         "summary": {"config": cfg, "steps": 4321, "wall_s": 600.0, "best_val_mono_mkpe_mm": 30.0,
                     "machine": {"cpu": "Some CPU", "cores": 2, "isa": ["avx2"]}},
         "data-card": {"frames": 10, "crops": 30, "stereo_pairs": 9, "generator_version": "g2",
-                      "merged_from": [{"path": "/x/a", "frames": 4, "seed": 1},
+                      "merged_from": [{"path": "/x/a", "frames": 4, "seed": 1, "frames_per_shard": 200},
                                       {"path": "/x/b", "frames": 6, "seed": 2}]},
         "test-card": {"frames": 5, "seed": 999, "crops": 15, "stereo_pairs": 4},
         "eval": _fake_eval(21.5),
@@ -77,7 +77,7 @@ def test_model_card_is_built_from_the_release_files(tmp_path):
     r = _run_tool("model_card.py", *args, "--recipe", "recipes/r.json", "--out", str(out))
     assert r.returncode == 0, r.stderr
     text = out.read_text()
-    assert "direg3d-synth --out a --frames 4 --seed 1" in text
+    assert "direg3d-synth --out a --frames 4 --seed 1 --frames-per-shard 200" in text
     assert "direg3d-synth --out train_w2 --merge a --merge b" in text
     line = next(x for x in text.splitlines() if x.startswith("direg3d-train "))
     assert "--recipe recipes/r.json" in line and "--steps 5000" in line and "--seed 23" in line

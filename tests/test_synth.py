@@ -222,6 +222,8 @@ def test_merge_reads_like_the_union(dataset, tmp_path):
     m = SynthDataset(tmp_path / "m")
     assert m.num_crops == a.num_crops + b.num_crops
     assert m.card["frames"] == 30 and m.card["seed"] == [5, 6]
+    # each part says how it was made, shard size included (the shard seeds depend on it)
+    assert [p["frames_per_shard"] for p in m.card["merged_from"]] == [a.card["frames_per_shard"], 6]
     np.testing.assert_array_equal(m["crop_image"][a.num_crops :], b["crop_image"])
     # indices of the second data set are re-based past the first
     assert (m["hand_frame"][m["crop_hand"]] == m["crop_frame"]).all()

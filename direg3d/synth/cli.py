@@ -177,7 +177,10 @@ def merge(out: Path, sources: list[Path]) -> dict:
     merged = {
         "generator_version": GENERATOR_VERSION,
         "merged_from": [
-            {k: c.get(k) for k in ("path", "seed", "frames", "crops", "stereo_pairs")}
+            {
+                k: c.get(k)
+                for k in ("path", "seed", "frames", "frames_per_shard", "crops", "stereo_pairs")
+            }
             for c in cards
         ],
         "seed": [c.get("seed") for c in cards],
