@@ -59,8 +59,8 @@ def test_model_card_is_built_from_the_release_files(tmp_path):
                     "machine": {"cpu": "Some CPU", "cores": 2, "isa": ["avx2"]}},
         "data-card": {"frames": 10, "crops": 30, "stereo_pairs": 9, "generator_version": "g2",
                       "merged_from": [{"path": "/x/a", "frames": 4, "seed": 1, "frames_per_shard": 200},
-                                      {"path": "/x/b", "frames": 6, "seed": 2}]},
-        "test-card": {"frames": 5, "seed": 999, "crops": 15, "stereo_pairs": 4},
+                                      {"path": "/x/b", "frames": 6, "seed": 2, "frames_per_shard": 200}]},
+        "test-card": {"frames": 5, "seed": 999, "frames_per_shard": 250, "crops": 15, "stereo_pairs": 4},
         "eval": _fake_eval(21.5),
         "eval-int8": _fake_eval(22.25),
         "roll": {"frames": 60, "seed": 4242, "rigs": {
@@ -96,6 +96,14 @@ def test_model_card_is_built_from_the_release_files(tmp_path):
     assert "- Initial weights: W." in text
     bad = _run_tool("model_card.py", *args[:-2], "--eval", str(tmp_path / "missing.json"))
     assert bad.returncode != 0 and "missing.json" in bad.stderr
+    # a data set whose shard size is unknown is refused, not guessed (its shard seeds depend on it)
+    old = files["data-card"] | {"merged_from": [{"path": "/x/a", "frames": 4, "seed": 1}]}
+    (tmp_path / "old-card.json").write_text(json.dumps(old))
+    i = args.index("--data-card")
+    bad = _run_tool(
+        "model_card.py", *args[: i + 1], str(tmp_path / "old-card.json"), *args[i + 2 :]
+    )
+    assert bad.returncode != 0 and "frames_per_shard" in bad.stderr
     # the hand detector's section, from its own release files
     ev = {
         "images": 100,

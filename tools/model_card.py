@@ -31,13 +31,22 @@ def _load(path: Path | None) -> dict | None:
         raise SystemExit(f"model_card: {path}: {exc}") from None
 
 
+def _frames_per_shard(card: dict, name: str) -> int:
+    """A data set's shard size: its shards' seeds depend on it, so it is never guessed."""
+    if card.get("frames_per_shard") is None:
+        raise SystemExit(
+            f"model_card: data set {name}: its card does not say frames_per_shard (merged before "
+            "direg3d-synth recorded it); merge its parts again"
+        )
+    return int(card["frames_per_shard"])
+
+
 def synth_commands(card: dict, name: str) -> list[str]:
     """The ``direg3d-synth`` commands that made a (merged) data set."""
     parts = card.get("merged_from") or [card | {"path": name}]
-    fps = card.get("frames_per_shard", 250)
     lines = [
         f"direg3d-synth --out {Path(p['path']).name} --frames {p['frames']} --seed {p['seed']} "
-        f"--frames-per-shard {p.get('frames_per_shard', fps)}"
+        f"--frames-per-shard {_frames_per_shard(p, p['path'])}"
         for p in parts
     ]
     if card.get("merged_from"):
@@ -235,7 +244,7 @@ def write_card(a: argparse.Namespace) -> str:
         "## Test set",
         "",
         f"A fresh set of a seed never trained on: `direg3d-synth --frames {test['frames']} "
-        f"--seed {test['seed']} --frames-per-shard {test.get('frames_per_shard', 250)}` "
+        f"--seed {test['seed']} --frames-per-shard {_frames_per_shard(test, 'test')}` "
         f"({test['crops']} crops, {test['stereo_pairs']} stereo pairs).",
         "",
         "| head | MKPE mm | AUC 0-50 | root-rel. MPJPE mm | PA-MPJPE mm | n |",
