@@ -262,3 +262,34 @@ def test_the_repositorys_recipes_load():
     for path in recipes:
         cfg = config_from_args(["--data", "x", "--recipe", str(path)])
         assert cfg.weights.bone_length == 1.5, path.name
+
+
+def test_train_step_speed_benchmark_times_both_precisions(data_run, tmp_path):
+    """benchmarks/train_step_speed.py: alternating fp32 / bf16 blocks of whole training steps
+    (the loop's own ``train_step``), a median per precision and their ratio."""
+    from pathlib import Path
+
+    from direg3d.machine import has_bf16
+
+    script = Path(__file__).resolve().parents[1] / "benchmarks" / "train_step_speed.py"
+    out = tmp_path / "speed.json"
+    args = [sys.executable, str(script), "--data", str(data_run / "data")]
+    args += ["--model", str(data_run / "last.pt"), "--blocks", "1", "--block-steps", "3"]
+    args += [*recipe(tmp_path, batch=8, pairs=2), "--threads", "1", "--json", str(out)]
+    r = subprocess.run(args, capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-2000:]
+    rep = json.loads(out.read_text())
+    assert rep["bf16_native"] == has_bf16()
+    assert (rep["batch"], rep["pairs"], rep["threads"]) == (8, 2, 1)
+    for precision in ("fp32", "bf16"):
+        assert rep[precision]["steps"] == 2  # a block's first step is not timed
+        assert rep[precision]["median_s"] > 0
+    assert rep["speedup_median_block"] == pytest.approx(
+        rep["fp32"]["median_s"] / rep["bf16"]["median_s"]
+    )
+    bad = subprocess.run(
+        [*args[:2], "--data", str(tmp_path / "none"), "--model", str(data_run / "last.pt")],
+        capture_output=True,
+        text=True,
+    )
+    assert bad.returncode != 0 and "data: no such path" in bad.stderr

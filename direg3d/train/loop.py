@@ -221,26 +221,7 @@ def train(cfg: TrainConfig) -> dict:
         lr = _lr(step, cfg, elapsed)
         for g in opt.param_groups:
             g["lr"] = lr * g.get("lr_scale", 1.0)
-        b = next(batches)
-        crops = photometric_augment(b["crops"], gen) if cfg.augment else b["crops"]
-        if cfg.channels_last:
-            crops = crops.contiguous(memory_format=torch.channels_last)
-        meta = torch.zeros_like(b["meta"]) if cfg.no_metadata else b["meta"]
-        b = {k: v.to(device) for k, v in b.items()}
-        with torch.autocast(device.type, dtype=torch.bfloat16, enabled=use_bf16):
-            mono, pair = ddp_net(
-                crops.to(device),
-                meta.to(device),
-                b["pairs"],
-                b["stereo"],
-                with_decoder=cfg.decoder,
-                decoder_rows=cfg.decoder_rows,
-            )
-        loss, logs = step_losses(mono, pair, b, cfg, net.pose_mean)
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        torch.nn.utils.clip_grad_norm_(net.parameters(), 5.0)
-        opt.step()
+        loss, logs = train_step(net, ddp_net, opt, next(batches), cfg, gen, device, use_bf16)
         if rank == 0 and (step % cfg.log_every == 0 or step == cfg.steps - 1):
             wall = round(wall_before + time.perf_counter() - t0, 1)
             bar.set_postfix(**log.step(step, lr, loss, logs, wall))
@@ -277,6 +258,42 @@ def train(cfg: TrainConfig) -> dict:
         if log.close():
             plot_curves(log.path, cfg.out / "loss_curves.png")
     return summary
+
+
+def train_step(
+    net: Direg3dNet,
+    ddp_net: torch.nn.Module,
+    opt: torch.optim.Optimizer,
+    b: dict,
+    cfg: TrainConfig,
+    gen: torch.Generator,
+    device: torch.device,
+    use_bf16: bool,
+):
+    """One optimizer step on a :class:`Batcher` batch ``b``: augmentation, the forward pass
+    (the backbone under bf16 autocast with ``use_bf16``), :func:`step_losses`, backward,
+    gradient clipping at norm 5 and the update. ``ddp_net`` is ``net`` or its DDP wrapper.
+    Returns the loss (a scalar tensor) and its terms (detached tensors)."""
+    crops = photometric_augment(b["crops"], gen) if cfg.augment else b["crops"]
+    if cfg.channels_last:
+        crops = crops.contiguous(memory_format=torch.channels_last)
+    meta = torch.zeros_like(b["meta"]) if cfg.no_metadata else b["meta"]
+    b = {k: v.to(device) for k, v in b.items()}
+    with torch.autocast(device.type, dtype=torch.bfloat16, enabled=use_bf16):
+        mono, pair = ddp_net(
+            crops.to(device),
+            meta.to(device),
+            b["pairs"],
+            b["stereo"],
+            with_decoder=cfg.decoder,
+            decoder_rows=cfg.decoder_rows,
+        )
+    loss, logs = step_losses(mono, pair, b, cfg, net.pose_mean)
+    opt.zero_grad(set_to_none=True)
+    loss.backward()
+    torch.nn.utils.clip_grad_norm_(net.parameters(), 5.0)
+    opt.step()
+    return loss, logs
 
 
 def open_data(cfg: TrainConfig, rank: int = 0, world: int = 1) -> SynthDataset:
