@@ -404,3 +404,35 @@ def test_detector_frames_are_the_runtimes_canvases_of_the_stored_frames(dataset)
     assert np.isfinite(box[seen]).all() and np.isnan(box[~seen]).all()
     w, h = box[seen][:, 2] - box[seen][:, 0], box[seen][:, 3] - box[seen][:, 1]
     assert (w * h >= px[seen] - 1e-9).all()  # the box holds every visible pixel
+
+
+def test_baseline_range_is_drawn_recorded_and_reproduced(tmp_path):
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location(
+        "model_card", Path(__file__).resolve().parents[1] / "tools" / "model_card.py"
+    )
+    model_card = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(model_card)
+    synth_commands = model_card.synth_commands
+
+    run(
+        SynthCommand(
+            out=tmp_path / "w",
+            frames=8,
+            seed=3,
+            workers=1,
+            frames_per_shard=8,
+            baseline_mm=(45, 50),
+        )
+    )
+    d = SynthDataset(tmp_path / "w")
+    t = np.asarray(d["frame_T_rig_cam"])[:, :, :3, 3]
+    baseline = np.linalg.norm(t[:, 1] - t[:, 0], axis=-1)
+    assert ((baseline > 0.045 - 1e-9) & (baseline < 0.050 + 1e-9)).all(), baseline
+    assert d.card["baseline_mm"] == [45.0, 50.0]
+    assert synth_commands(d.card, "w")[0].endswith("--frames-per-shard 8 --baseline-mm 45,50")
+    run(SynthCommand(out=tmp_path / "v", frames=2, seed=3, workers=1, frames_per_shard=2))
+    assert "--baseline-mm" not in synth_commands(SynthDataset(tmp_path / "v").card, "v")[0]
+    with pytest.raises(ValueError, match="baseline_mm: expected LOW,HIGH"):
+        SynthCommand(out=tmp_path / "x", baseline_mm=(120, 60))

@@ -17,6 +17,7 @@ import json
 from pathlib import Path
 
 from direg3d.assets import MODEL_CARD
+from direg3d.synth.scene import RigDistribution
 from direg3d.train.loop import CLI_FIELDS, TrainConfig
 
 _HEADS = ("mono", "stereo")
@@ -41,12 +42,21 @@ def _frames_per_shard(card: dict, name: str) -> int:
     return int(card["frames_per_shard"])
 
 
+def _baseline_flag(card: dict) -> str:
+    """``--baseline-mm LOW,HIGH`` where a data set drew its baselines away from the default."""
+    b = card.get("baseline_mm")
+    default = [round(x * 1000, 3) for x in RigDistribution().baseline_m]
+    if b is None or [float(x) for x in b] == default:
+        return ""
+    return f" --baseline-mm {b[0]:g},{b[1]:g}"
+
+
 def synth_commands(card: dict, name: str) -> list[str]:
     """The ``direg3d-synth`` commands that made a (merged) data set."""
     parts = card.get("merged_from") or [card | {"path": name}]
     lines = [
         f"direg3d-synth --out {Path(p['path']).name} --frames {p['frames']} --seed {p['seed']} "
-        f"--frames-per-shard {_frames_per_shard(p, p['path'])}"
+        f"--frames-per-shard {_frames_per_shard(p, p['path'])}{_baseline_flag(p)}"
         for p in parts
     ]
     if card.get("merged_from"):

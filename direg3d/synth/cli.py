@@ -20,7 +20,7 @@ from tqdm import tqdm
 from direg3d.configfile import from_namespace
 from direg3d.geometry import Rig
 from direg3d.synth.dataset import GENERATOR_VERSION, SynthConfig, generate_shard
-from direg3d.synth.scene import SceneOptions
+from direg3d.synth.scene import RigDistribution, SceneOptions
 
 
 @dataclass(frozen=True)
@@ -36,6 +36,7 @@ class SynthCommand:
     store_frames: bool = False
     detector_frames: bool = False
     hands_p: tuple[float, float, float] = SceneOptions().hand_count_p
+    baseline_mm: tuple[float, float] | None = None
     preview: bool = False
 
     def __post_init__(self) -> None:
@@ -52,6 +53,12 @@ class SynthCommand:
             raise ValueError(
                 f"hands_p: expected P(0, 1, 2 hands), three numbers >= 0 summing to 1, got {p!r}"
             )
+        if self.baseline_mm is not None:
+            b = tuple(self.baseline_mm)
+            if len(b) != 2 or not 10 <= b[0] <= b[1] <= 400:
+                raise ValueError(
+                    f"baseline_mm: expected LOW,HIGH with 10 <= LOW <= HIGH <= 400 mm, got {b!r}"
+                )
         for rig in self.rigs:
             if not Path(rig).is_file():
                 raise ValueError(f"rig: no such file {rig}")
@@ -62,6 +69,13 @@ def _probabilities(text: str) -> tuple[float, ...]:
         return tuple(float(x) for x in text.split(","))
     except ValueError:
         raise argparse.ArgumentTypeError(f"expected three numbers P0,P1,P2, got {text!r}") from None
+
+
+def _range(text: str) -> tuple[float, ...]:
+    try:
+        return tuple(float(x) for x in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected two numbers LOW,HIGH, got {text!r}") from None
 
 
 def _load_rig(path: Path) -> Rig:
@@ -80,7 +94,13 @@ def _work(args) -> dict:
 
 def run(cmd: SynthCommand) -> dict:
     rigs = tuple(_load_rig(p) for p in cmd.rigs)
+    rig_distribution = RigDistribution()
+    if cmd.baseline_mm is not None:
+        rig_distribution = replace(
+            rig_distribution, baseline_m=tuple(float(b) / 1000 for b in cmd.baseline_mm)
+        )
     config = SynthConfig(
+        rig_distribution=rig_distribution,
         frames_per_shard=cmd.frames_per_shard,
         seed=cmd.seed,
         store_frames=cmd.store_frames,
@@ -133,6 +153,9 @@ def _card(cmd: SynthCommand, config: SynthConfig, stats: list[dict], wall: float
         "seed": cmd.seed,
         "shards": len(stats),
         "frames_per_shard": cmd.frames_per_shard,
+        "baseline_mm": None
+        if cmd.rigs
+        else [round(b * 1000, 3) for b in config.rig_distribution.baseline_m],
         **total,
         "wrist_depth_hist": {
             "bins_m": np.linspace(0.1, 0.8, 11).round(3).tolist(),
@@ -179,7 +202,15 @@ def merge(out: Path, sources: list[Path]) -> dict:
         "merged_from": [
             {
                 k: c.get(k)
-                for k in ("path", "seed", "frames", "frames_per_shard", "crops", "stereo_pairs")
+                for k in (
+                    "path",
+                    "seed",
+                    "frames",
+                    "frames_per_shard",
+                    "baseline_mm",
+                    "crops",
+                    "stereo_pairs",
+                )
             }
             for c in cards
         ],
@@ -210,6 +241,13 @@ def main(argv: list[str] | None = None) -> None:
         type=_probabilities,
         default=SceneOptions().hand_count_p,
         help="P(0, 1, 2 hands in a frame), e.g. 1,0,0 for empty frames",
+    )
+    parser.add_argument(
+        "--baseline-mm",
+        type=_range,
+        default=None,
+        help="draw each frame's stereo baseline from U(LOW,HIGH) mm, e.g. 45,130 "
+        "(default: the rig distribution's 60,120)",
     )
     parser.add_argument("--preview", action="store_true", help="write preview.png")
     parser.add_argument(
