@@ -293,3 +293,45 @@ def test_train_step_speed_benchmark_times_both_precisions(data_run, tmp_path):
         text=True,
     )
     assert bad.returncode != 0 and "data: no such path" in bad.stderr
+
+
+def test_weight_average_follows_its_recursion():
+    from direg3d.train.averaging import WeightAverage
+
+    net = torch.nn.Sequential(torch.nn.Linear(3, 2), torch.nn.BatchNorm1d(2))
+    avg = WeightAverage(net, 0.9)
+    expect = {k: v.clone() for k, v in net.state_dict().items()}
+    for n in range(30):
+        with torch.no_grad():
+            for p in net.parameters():
+                p.add_(0.1 * (n + 1))
+        net.train()(torch.randn(4, 3))  # moves the running statistics and the step count
+        d = avg.update()
+        assert d == pytest.approx(min(0.9, (1 + n) / (10 + n)))
+        for k, v in net.state_dict().items():
+            expect[k] = d * expect[k] + (1 - d) * v if v.is_floating_point() else v.clone()
+    got = avg.module.state_dict()
+    for k, v in expect.items():
+        torch.testing.assert_close(got[k], v, msg=k)
+    assert got["1.num_batches_tracked"] == 30  # integer buffers are copied, not averaged
+    assert not any(p.requires_grad for p in avg.module.parameters())
+    with pytest.raises(ValueError, match="decay"):
+        WeightAverage(net, 1.0)
+
+
+def test_weight_average_is_saved_validated_and_resumed(data_run, tmp_path):
+    run = tmp_path / "run"
+    shutil.copytree(data_run, run)
+    (run / "average_last.pt").unlink(missing_ok=True)
+    args = ["--data", str(run / "data"), "--out", str(run), "--val-every", "3", *TINY]
+    main(args + ["--steps", "9", "--resume"] + recipe(tmp_path, ema_decay=0.5))
+    summary = json.loads((run / "train_summary.json").read_text())
+    assert summary["weight_average"]["step"] == 9 and summary["weight_average"]["decay"] == 0.5
+    assert summary["weight_average"]["val_mono_mkpe_mm"] > 0
+    ck = torch.load(run / "average_last.pt", map_location="cpu", weights_only=True)
+    assert ck["average_updates"] == 3 and ck["step"] == 9  # steps 6..8 of this run
+    last = torch.load(run / "last.pt", map_location="cpu", weights_only=True)["state_dict"]
+    assert any(not torch.equal(v, last[k]) for k, v in ck["state_dict"].items())
+    main(args + ["--steps", "12", "--resume"] + recipe(tmp_path, ema_decay=0.5))
+    ck = torch.load(run / "average_last.pt", map_location="cpu", weights_only=True)
+    assert ck["average_updates"] == 6  # restored, then three more

@@ -27,7 +27,13 @@ from direg3d.machine import cpu_description
 from direg3d.model import Direg3dNet, NetworkConfig
 from direg3d.model.transfer import add_keypoints_2d_head, grow_network
 from direg3d.synth.dataset import SynthDataset
-from direg3d.train.checkpoint import TorchPredictor, load_checkpoint, save_checkpoint
+from direg3d.train.averaging import WeightAverage
+from direg3d.train.checkpoint import (
+    TorchPredictor,
+    load_checkpoint,
+    read_checkpoint,
+    save_checkpoint,
+)
 from direg3d.train.data import Batcher, Normalizers, photometric_augment
 from direg3d.train.evaluate import evaluate
 from direg3d.train.losses import LossWeights, cross_view_loss, direg3d_losses
@@ -87,6 +93,10 @@ class TrainConfig:
     # (direg3d.machine.has_bf16) or on a CUDA device that does; "on" / "off" force it. The
     # heads, the hand layer and the losses stay fp32 either way.
     bf16: str = "auto"
+    # > 0: also keep an exponential moving average of the weights (direg3d.train.averaging),
+    # saved as ``average_last.pt`` at each validation and validated at the end; its horizon is
+    # about 1 / (1 - ema_decay) steps
+    ema_decay: float = 0.0
     weights: LossWeights = field(default_factory=LossWeights)
 
 
@@ -160,6 +170,8 @@ def _check_config(cfg: TrainConfig) -> None:
         raise ValueError(f"pairs: expected 0 .. batch / 2 = {cfg.batch // 2}, got {cfg.pairs}")
     if not cfg.lr > 0:
         raise ValueError(f"lr: expected > 0, got {cfg.lr}")
+    if not 0 <= cfg.ema_decay < 1:
+        raise ValueError(f"ema_decay: expected in [0, 1) (0 = no average), got {cfg.ema_decay}")
     if not 0 <= cfg.val_fraction < 1:
         raise ValueError(f"val_fraction: expected in [0, 1), got {cfg.val_fraction}")
     if cfg.bf16 not in ("auto", "on", "off"):
@@ -198,6 +210,7 @@ def train(cfg: TrainConfig) -> dict:
     opt = make_optimizer(net, cfg)
     if cfg.resume and start_step:
         opt.load_state_dict(ck["optimizer"])
+    avg = _weight_average(net, cfg) if rank == 0 else None
     batcher = Batcher(data, norm, cfg.seed + start_step, train_idx, rank, world)
     batches = batcher.stream(cfg.batch, cfg.pairs)
     gen = torch.Generator().manual_seed(cfg.seed + start_step)
@@ -212,6 +225,7 @@ def train(cfg: TrainConfig) -> dict:
         desc="direg3d-train",
     )
     history = []
+    average_val = None  # the weight average's validation at the end
     use_bf16 = _use_bf16(cfg, device)
     if rank == 0:
         tqdm.write(f"bf16 autocast: {'on' if use_bf16 else 'off'} ({cfg.bf16})")
@@ -222,6 +236,8 @@ def train(cfg: TrainConfig) -> dict:
         for g in opt.param_groups:
             g["lr"] = lr * g.get("lr_scale", 1.0)
         loss, logs = train_step(net, ddp_net, opt, next(batches), cfg, gen, device, use_bf16)
+        if avg is not None:
+            avg.update()
         if rank == 0 and (step % cfg.log_every == 0 or step == cfg.steps - 1):
             wall = round(wall_before + time.perf_counter() - t0, 1)
             bar.set_postfix(**log.step(step, lr, loss, logs, wall))
@@ -242,6 +258,12 @@ def train(cfg: TrainConfig) -> dict:
             best = min(best, val["val_mono_mkpe_mm"])
             history.append({"step": step + 1, **val})
             log.validation(step, val)
+            if avg is not None:
+                extra = {**extra, "average_updates": avg.updates}
+                save_checkpoint(cfg.out / "average_last.pt", avg.module, norm, extra)
+                if last:
+                    average_val = {"step": step + 1, **_validate(avg.module, norm, data, val_idx)}
+                    tqdm.write(f"weight average (decay {cfg.ema_decay}): {average_val}")
         if timed_out:
             break
     batches.close()
@@ -253,6 +275,8 @@ def train(cfg: TrainConfig) -> dict:
         "history": history,
         "config": _jsonable(cfg),
     }
+    if average_val is not None:
+        summary["weight_average"] = {"decay": cfg.ema_decay, **average_val}
     if rank == 0:
         (cfg.out / "train_summary.json").write_text(json.dumps(summary, indent=1))
         if log.close():
@@ -411,13 +435,10 @@ def validate_and_save(net, norm, data, val_idx, cfg: TrainConfig, extra: dict, b
     """Validation MKPE and root-relative MPJPE (the ``_VAL_COLUMNS``); ``last.pt``, a step
     checkpoint and, when the mono MKPE beats ``best``, ``best.pt``."""
     net.eval()
-    rep = evaluate(TorchPredictor(net, norm, cfg.no_metadata), data, val_idx)
+    val = _validate(net, norm, data, val_idx, cfg.no_metadata)
     net.train()
     _freeze_modes(net, cfg)
-    val = {
-        col: rep.get(head, {}).get(key, float("nan")) for col, (head, key) in _VAL_COLUMNS.items()
-    }
-    extra = {**extra, "val": rep["mono"]["mkpe_mm"]}
+    extra = {**extra, "val": val["val_mono_mkpe_mm"]}
     save_checkpoint(cfg.out / "last.pt", net, norm, extra)
     save_checkpoint(cfg.out / f"step_{extra['step']:06d}.pt", net, norm, extra)
     if val["val_mono_mkpe_mm"] < best:
@@ -428,6 +449,27 @@ def validate_and_save(net, norm, data, val_idx, cfg: TrainConfig, extra: dict, b
         f"{val['val_stereo_rr_mm']:.2f} mm"
     )
     return val
+
+
+def _validate(net, norm, data, val_idx, no_metadata: bool = False) -> dict:
+    """The ``_VAL_COLUMNS`` of ``net`` (in eval mode) on the validation crops."""
+    rep = evaluate(TorchPredictor(net, norm, no_metadata), data, val_idx)
+    return {
+        col: rep.get(head, {}).get(key, float("nan")) for col, (head, key) in _VAL_COLUMNS.items()
+    }
+
+
+def _weight_average(net: Direg3dNet, cfg: TrainConfig) -> WeightAverage | None:
+    """The run's weight average (``ema_decay`` > 0), restored from ``average_last.pt`` when a
+    run resumes; made after every conversion of ``net``, whose tensors it holds."""
+    if cfg.ema_decay <= 0:
+        return None
+    avg = WeightAverage(net, cfg.ema_decay)
+    path = cfg.out / "average_last.pt"
+    if cfg.resume and path.is_file():
+        ck = read_checkpoint(path)
+        avg.load_state_dict(ck["state_dict"], ck.get("average_updates", 0))
+    return avg
 
 
 class _RunLog:
