@@ -94,6 +94,26 @@ def test_model_card_is_built_from_the_release_files(tmp_path):
     line = next(x for x in text.splitlines() if x.startswith("direg3d-train "))
     assert "--recipe recipes/h.json" in line and "--init w.pt" in line
     assert "- Initial weights: W." in text
+    assert "Weight average" not in text
+    # a run with a weight average: the card compares it with the last step's and says which shipped
+    summary = files["summary"] | {
+        "history": [{"step": 4321, "val_mono_mkpe_mm": 31.0, "val_stereo_mkpe_mm": 20.5}],
+        "weight_average": {"decay": 0.9995, "step": 4321, "val_mono_mkpe_mm": 30.75,
+                           "val_stereo_mkpe_mm": 20.25},
+    }  # fmt: skip
+    (tmp_path / "summary_avg.json").write_text(json.dumps(summary))
+    with_avg = [
+        x if not x.endswith("summary.json") else str(tmp_path / "summary_avg.json") for x in args
+    ]
+    rel.write_text(json.dumps({"recipe": "recipes/h.json", "weights": "average"}))
+    r = _run_tool("model_card.py", *with_avg, "--hand-release", str(rel), "--out", str(out))
+    assert r.returncode == 0, r.stderr
+    assert (
+        "- Weight average (ema_decay 0.9995) at step 4321: held-out MKPE 30.75 mono / 20.25 stereo "
+        "mm, the last step's weights 31.00 / 20.50; shipped: the average." in out.read_text()
+    )
+    r = _run_tool("model_card.py", *args, "--weights", "average", "--out", str(out))
+    assert r.returncode != 0 and "no weight_average" in r.stderr
     bad = _run_tool("model_card.py", *args[:-2], "--eval", str(tmp_path / "missing.json"))
     assert bad.returncode != 0 and "missing.json" in bad.stderr
     # a data set whose shard size is unknown is refused, not guessed (its shard seeds depend on it)

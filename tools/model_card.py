@@ -219,6 +219,26 @@ def detector_lines(a: argparse.Namespace) -> list[str]:
     return lines
 
 
+def _average_lines(summary: dict, weights: str | None) -> list[str]:
+    """The run's weight average against its last step's weights on the held-out frames, and
+    which of the two the release shipped (``weights``: "last" or "average")."""
+    avg = summary.get("weight_average")
+    if weights not in (None, "last", "average"):
+        raise SystemExit(f"model_card: weights: expected 'last' or 'average', got {weights!r}")
+    if weights == "average" and not avg:
+        raise SystemExit("model_card: weights 'average', but the summary has no weight_average")
+    if not avg:
+        return []
+    last = summary["history"][-1]
+    shipped = "the average" if weights == "average" else "the last step's weights"
+    return [
+        f"- Weight average (ema_decay {avg['decay']:g}) at step {avg['step']}: held-out MKPE "
+        f"{avg['val_mono_mkpe_mm']:.2f} mono / {avg['val_stereo_mkpe_mm']:.2f} stereo mm, the "
+        f"last step's weights {last['val_mono_mkpe_mm']:.2f} / {last['val_stereo_mkpe_mm']:.2f}; "
+        f"shipped: {shipped}."
+    ]
+
+
 def write_card(a: argparse.Namespace) -> str:
     summary, data, test = _load(a.summary), _load(a.data_card), _load(a.test_card)
     ev, roll, bench = _load(a.eval), _load(a.roll), _load(a.bench)
@@ -250,6 +270,7 @@ def write_card(a: argparse.Namespace) -> str:
         f"{', '.join(summary['machine'].get('isa', []))}), bf16 autocast "
         f"{cfg.get('bf16', 'auto')}; best validation mono MKPE "
         f"{summary['best_val_mono_mkpe_mm']:.2f} mm.",
+        *_average_lines(summary, a.weights),
         "",
         "## Test set",
         "",
@@ -372,14 +393,20 @@ def main(argv: list[str] | None = None) -> None:
         "--hand-release",
         type=Path,
         default=None,
-        help="JSON {recipe, init_name, init_note} that tools/release.sh wrote (the flags above "
+        help="JSON {recipe, init_name, init_note, weights} that tools/release.sh wrote (the flags above "
         "override it), so a later run of this tool tells the hand model's story alike",
+    )
+    p.add_argument(
+        "--weights",
+        choices=("last", "average"),
+        default=None,
+        help="which of the run's weights shipped: its last step's or its weight average",
     )
     p.add_argument("--template", default="direg3d-builtin-hand-v2")
     p.add_argument("--out", type=Path, default=MODEL_CARD)
     a = p.parse_args(argv)
     for key, value in (_load(a.hand_release) or {}).items():
-        if key in ("recipe", "init_name", "init_note") and value and not getattr(a, key):
+        if key in ("recipe", "init_name", "init_note", "weights") and value and not getattr(a, key):
             setattr(a, key, value)
     write_card(a)
 

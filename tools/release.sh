@@ -10,6 +10,8 @@
 #
 # KEYPOINTS_PARAM_WEIGHT (unset: the checkpoint's own) sets the reported keypoints' blend of the
 # keypoint head and the hand layer (NetworkConfig.keypoints_param_weight) without retraining.
+# CKPT (unset: $RUN/last.pt) ships another of the run's checkpoints, e.g. $RUN/average_last.pt
+# (the weight average of a run with ema_decay; the model card says which shipped).
 # The test set is `direg3d-synth --out TEST --frames 1500 --seed 999 --frames-per-shard 250`.
 set -euo pipefail
 : "${RUN:?training run directory}" "${TRAIN:?training data set}" "${TEST:?test data set}"
@@ -55,8 +57,9 @@ cp out/demo/demo.png docs/images/demo.png
 # (which writes the whole card again with the detector's section)
 "$BIN/python" -c "
 import json, sys
-json.dump(dict(zip(('recipe', 'init_name', 'init_note'), sys.argv[1:])),
-          open('$R/hand_release.json', 'w'), indent=1)" "${RECIPE:-}" "${INIT_NAME:-}" "${INIT_NOTE:-}"
+json.dump(dict(zip(('recipe', 'init_name', 'init_note', 'weights'), sys.argv[1:])),
+          open('$R/hand_release.json', 'w'), indent=1)" "${RECIPE:-}" "${INIT_NAME:-}" "${INIT_NOTE:-}" \
+    "$([ "$(basename "$CKPT")" = average_last.pt ] && echo average || echo last)"
 
 "$BIN/python" tools/model_card.py --summary "$R/train_summary.json" \
     --data-card "$R/data_card_train.json" --test-card "$R/data_card_test.json" \
