@@ -330,6 +330,7 @@ def test_weight_average_is_saved_validated_and_resumed(data_run, tmp_path):
     assert summary["weight_average"]["val_mono_mkpe_mm"] > 0
     ck = torch.load(run / "average_last.pt", map_location="cpu", weights_only=True)
     assert ck["average_updates"] == 3 and ck["step"] == 9  # steps 6..8 of this run
+    assert "optimizer" not in ck  # the trained network's state, not the average's
     last = torch.load(run / "last.pt", map_location="cpu", weights_only=True)["state_dict"]
     assert any(not torch.equal(v, last[k]) for k, v in ck["state_dict"].items())
     main(args + ["--steps", "12", "--resume"] + recipe(tmp_path, ema_decay=0.5))

@@ -393,8 +393,8 @@ def main(argv: list[str] | None = None) -> None:
         "--hand-release",
         type=Path,
         default=None,
-        help="JSON {recipe, init_name, init_note, weights} that tools/release.sh wrote (the flags above "
-        "override it), so a later run of this tool tells the hand model's story alike",
+        help="JSON {recipe, init_name, init_note, weights} that tools/release.sh wrote (the "
+        "flags above override it), so a later run of this tool tells the hand model's story alike",
     )
     p.add_argument(
         "--weights",
@@ -406,7 +406,8 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--out", type=Path, default=MODEL_CARD)
     a = p.parse_args(argv)
     for key, value in (_load(a.hand_release) or {}).items():
-        if key in ("recipe", "init_name", "init_note", "weights") and value and not getattr(a, key):
+        known = ("recipe", "init_name", "init_note", "weights")
+        if key in known and value and not getattr(a, key):
             setattr(a, key, value)
     write_card(a)
 

@@ -35,27 +35,23 @@ class WeightAverage:
         self.module = copy.deepcopy(net).eval()
         for p in self.module.parameters():
             p.requires_grad_(False)
-        self._pairs = self._match(net)
-
-    def _match(self, net: torch.nn.Module):
         mine, theirs = self.module.state_dict(), net.state_dict()
         if mine.keys() != theirs.keys():
             raise ValueError("WeightAverage: the network's state dict changed its entries")
-        floats = [(mine[k], theirs[k]) for k in mine if mine[k].is_floating_point()]
-        ints = [(mine[k], theirs[k]) for k in mine if not mine[k].is_floating_point()]
-        return floats, ints
+        # state-dict tensors share storage with the modules: updating them updates the average
+        floats = [k for k in mine if mine[k].is_floating_point()]
+        self._avg, self._src = [mine[k] for k in floats], [theirs[k] for k in floats]
+        self._ints = [(mine[k], theirs[k]) for k in mine if not mine[k].is_floating_point()]
 
     @torch.no_grad()
     def update(self) -> float:
         """Fold the network's current weights in; returns the decay used."""
         d = min(self.decay, (1.0 + self.updates) / (10.0 + self.updates))
         self.updates += 1
-        floats, ints = self._pairs
-        if floats:
-            avg = [a for a, _ in floats]
-            torch._foreach_mul_(avg, d)
-            torch._foreach_add_(avg, [w.detach() for _, w in floats], alpha=1.0 - d)
-        for a, w in ints:
+        if self._avg:
+            torch._foreach_mul_(self._avg, d)
+            torch._foreach_add_(self._avg, self._src, alpha=1.0 - d)
+        for a, w in self._ints:
             a.copy_(w)
         return d
 

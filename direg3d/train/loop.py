@@ -259,10 +259,13 @@ def train(cfg: TrainConfig) -> dict:
             history.append({"step": step + 1, **val})
             log.validation(step, val)
             if avg is not None:
-                extra = {**extra, "average_updates": avg.updates}
-                save_checkpoint(cfg.out / "average_last.pt", avg.module, norm, extra)
+                # the optimizer's state is the trained network's, not the average's
+                kept = {k: v for k, v in extra.items() if k != "optimizer"}
+                kept["average_updates"] = avg.updates
+                save_checkpoint(cfg.out / "average_last.pt", avg.module, norm, kept)
                 if last:
-                    average_val = {"step": step + 1, **_validate(avg.module, norm, data, val_idx)}
+                    val_avg = _validate(avg.module, norm, data, val_idx, cfg.no_metadata)
+                    average_val = {"step": step + 1, **val_avg}
                     tqdm.write(f"weight average (decay {cfg.ema_decay}): {average_val}")
         if timed_out:
             break
