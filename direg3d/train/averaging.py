@@ -35,9 +35,7 @@ class WeightAverage:
         self.module = copy.deepcopy(net).eval()
         for p in self.module.parameters():
             p.requires_grad_(False)
-        mine, theirs = self.module.state_dict(), net.state_dict()
-        if mine.keys() != theirs.keys():
-            raise ValueError("WeightAverage: the network's state dict changed its entries")
+        mine, theirs = self.module.state_dict(), net.state_dict()  # one key set: a deep copy
         # state-dict tensors share storage with the modules: updating them updates the average
         floats = [k for k in mine if mine[k].is_floating_point()]
         self._avg, self._src = [mine[k] for k in floats], [theirs[k] for k in floats]
