@@ -6,8 +6,10 @@ hands x two cameras for 4), per stage p50/p90/p99/max, the share of frames withi
 fp32 and int8 (and torch eager where torch is installed) side by side in one run, RSS and model
 size, and a latency histogram PNG. ``--soak N`` instead runs N frames and reports memory and p99
 over time. ``--detector`` times the worst case of detection: the built-in detector on both
-frames of every frame plus the crops (its own stage, ``stages_ms.detector``); without it the
-detector is off.
+frames of every frame plus the crops (its own stage, ``stages_ms.detector``); with a hand
+verifier, its worst case (four candidates in each camera, which the noise frames never give) is
+timed on every frame too and added to the detector stage and the end-to-end figure
+(``stages_ms.verifier_worst_case``); without ``--detector`` the detector is off.
 """
 
 from __future__ import annotations
@@ -22,6 +24,8 @@ from pathlib import Path
 import numpy as np
 
 from direg3d.configfile import from_namespace
+from direg3d.detector.decode import Candidates
+from direg3d.detector.frames import quarter_turns
 from direg3d.geometry import default_rig
 from direg3d.machine import cpu_description
 from direg3d.runtime.budget import BudgetSettings
@@ -113,6 +117,19 @@ def _inputs(crops: int, seed: int = 0):
     return rig, frames, dets
 
 
+def _worst_candidates(rig, dets) -> list[Candidates]:
+    """The verifier's worst case: ``VerifierOptions.max_per_view`` candidates in every camera
+    (the detector finds none on the bench's noise frames, so its verifier would never run):
+    the passed boxes and boxes beside them."""
+    out = []
+    for name in rig.names:
+        boxes = [np.array(d.box) for d in dets if d.camera == name] or [np.array(dets[0].box)]
+        while len(boxes) < 4:
+            boxes.append(boxes[0] + 15.0 * len(boxes))
+        out.append(Candidates(np.full(4, 0.6), np.full(4, 0.5), np.stack(boxes[:4])))
+    return out
+
+
 def _stats(ms: np.ndarray) -> dict:
     return {
         "p50": float(np.percentile(ms, 50)),
@@ -148,12 +165,22 @@ def bench_model(model: str, cfg: BenchConfig) -> dict:
     with HandTracker.create(opts) as tracker:
         for i in range(cfg.warmup):
             tracker.track(frames, dets, i / 30)
+        worst = _worst_candidates(rig, dets)
+        verifier = None if tracker.detector is None else tracker.detector.verifier
+        images = [frames[n] for n in rig.names]
+        turns = [quarter_turns(rc.T_rig_cam) for rc in rig]
         rows = []
         for i in range(cfg.frames):
             r = tracker.track(frames, dets, (cfg.warmup + i) / 30).timings
+            v = 0.0
+            if verifier is not None:  # its worst case, which noise frames never call for
+                t0 = time.perf_counter()
+                verifier.refine(images, turns, worst)
+                v = (time.perf_counter() - t0) * 1e3
             rows.append(
-                (r.total_ms, r.preprocess_ms, r.inference_ms, r.postprocess_ms, r.detector_ms)
-            )
+                (r.total_ms + v, r.preprocess_ms, r.inference_ms, r.postprocess_ms,
+                 r.detector_ms + v, v)
+            )  # fmt: skip
         rss = _rss_mb()
         detector = tracker.detector
     t = np.array(rows)
@@ -165,6 +192,8 @@ def bench_model(model: str, cfg: BenchConfig) -> dict:
     }
     if detector is not None:
         stages["detector"] = _stats(t[:, 4])
+    if detector is not None and detector.verifier is not None:
+        stages["verifier_worst_case"] = _stats(t[:, 5])
     return {
         "model": model,
         "path": str(path),
@@ -178,6 +207,13 @@ def bench_model(model: str, cfg: BenchConfig) -> dict:
             "size_bytes": detector.path.stat().st_size,
             "every_frame": True,
             "cameras": len(rig),
+            "verifier": None
+            if detector.verifier is None
+            else {
+                "path": str(detector.verifier.path),
+                "size_bytes": detector.verifier.path.stat().st_size,
+                "candidates_per_frame": sum(len(c) for c in _worst_candidates(rig, dets)),
+            },
         },
         "within_budget": float((t[:, 0] <= cfg.budget_ms).mean()),
         "rss_mb": rss,

@@ -215,3 +215,51 @@ class DetectorContract:
             raise ValueError(
                 f"{source}: outputs {[o.name for o in outs]}, the contract says ['maps']"
             )
+
+
+# --------------------------------------------------------------------------- the hand verifier
+VERIFIER_FORMAT_VERSION = "direg3d-verifier-1"
+
+
+@dataclass(frozen=True)
+class VerifierContract:
+    """What an exported hand verifier takes and gives (``detector/verifier_network.py``).
+
+    Input ``patches`` (N, 1, patch_size, patch_size) uint8: upright patches of ``context`` x a
+    candidate box (``detector/patches.py``). Output ``verdict`` (N, 5) float32: the logit of
+    "the box is on a hand" (IoU >= 0.5 with its box), the logit of "that hand is a left hand",
+    the hand box's centre x, y from the patch centre in candidate box sides (the patch's
+    upright frame), log(hand box side / candidate box side).
+    """
+
+    format_version: str = VERIFIER_FORMAT_VERSION
+    patch_size: int = 64
+    context: float = 1.6
+    outputs: int = 5
+
+    def to_json(self) -> str:
+        return json.dumps(asdict(self))
+
+    @classmethod
+    def from_json(cls, text: str, source: str = "verifier") -> VerifierContract:
+        return _from_json(cls, text, f"{source}: its verifier contract", ())
+
+    def check_session(self, session, source: str) -> None:
+        """Refuse another format, or a graph whose input or output differs (named)."""
+        if self != VerifierContract():
+            raise ValueError(f"{source}: verifier contract {self} is not this direg3d's")
+        ins, outs = session.get_inputs(), session.get_outputs()
+        if [i.name for i in ins] != ["patches"] or ins[0].type != "tensor(uint8)":
+            raise ValueError(
+                f"{source}: inputs {[(i.name, i.type) for i in ins]}, the verifier contract says "
+                "[('patches', 'tensor(uint8)')]"
+            )
+        if list(ins[0].shape[1:]) != [1, self.patch_size, self.patch_size]:
+            raise ValueError(
+                f"{source}: input 'patches' has shape {ins[0].shape}, the contract says "
+                f"[N, 1, {self.patch_size}, {self.patch_size}]"
+            )
+        if [o.name for o in outs] != ["verdict"]:
+            raise ValueError(
+                f"{source}: outputs {[o.name for o in outs]}, the contract says ['verdict']"
+            )

@@ -55,6 +55,8 @@ class DemoConfig:
     detector_threshold: float | None = None  # None: the detector's own (in its metadata)
     unconfirmed_frames: int | None = None  # None: DetectorOptions' default
     detector_stereo: bool = True  # the detector's cross-view confirmation (detector/stereo.py)
+    #: the hand verifier ONNX ("shipped": the shipped int8 build where one ships; "none": none)
+    verifier: str = "shipped"
     json: Path | None = None  # also write the summary here
 
     def __post_init__(self) -> None:
@@ -71,6 +73,10 @@ class DemoConfig:
         if self.unconfirmed_frames is not None and self.unconfirmed_frames < 0:
             raise ValueError(
                 f"unconfirmed_frames: expected a whole number >= 0, got {self.unconfirmed_frames}"
+            )
+        if self.verifier not in ("shipped", "none") and not Path(self.verifier).is_file():
+            raise ValueError(
+                f"verifier: expected 'shipped', 'none' or a file, got {self.verifier!r}"
             )
         if self.boxes not in ("detector", "simulated"):
             raise ValueError(f"boxes: expected 'detector' or 'simulated', got {self.boxes!r}")
@@ -256,6 +262,10 @@ def run(config: DemoConfig) -> dict:
         detector = replace(detector, unconfirmed_frames=config.unconfirmed_frames)
     if not config.detector_stereo:
         detector = replace(detector, stereo=None)
+    if config.verifier != "shipped":
+        detector = replace(
+            detector, verifier_path=None if config.verifier == "none" else Path(config.verifier)
+        )
     opts = HandTrackerOptions(
         rig=rig, mono_scale=MonoScaleSettings(enabled=config.mono_scale), detector=detector
     )
@@ -287,6 +297,9 @@ def run(config: DemoConfig) -> dict:
         "hands_tracked_mono": len(mono),
         "boxes": config.boxes,
         "detector_stereo": config.boxes == "detector" and config.detector_stereo,
+        "verifier": None
+        if tracker.detector is None or tracker.detector.verifier is None
+        else str(tracker.detector.verifier.path),
         "hand_frames_visible": sum(r["visible"] for r in runs),
         "hand_frames_missed": sum(r["lost"] for r in runs),
         "hand_frames_missed_share": round(
@@ -383,6 +396,11 @@ def main(argv: list[str] | None = None) -> None:
         "--no-detector-stereo",
         action="store_true",
         help="the detector looks at each camera alone (no cross-view confirmation)",
+    )
+    p.add_argument(
+        "--verifier",
+        default=d.verifier,
+        help="the hand verifier: 'shipped' (default, where one ships), 'none', or its ONNX file",
     )
     p.add_argument("--json", type=Path, default=None, help="also write the summary to this file")
     a = p.parse_args(argv)

@@ -434,7 +434,9 @@ def _tracker(scene, script, **detector):
         min_confidence=0.0,
         warmup_runs=0,
         filter=OneEuroSettings(enabled=False),
-        detector=DetectorOptions(**{"model_path": scene["fp32"], **detector}),
+        detector=DetectorOptions(
+            **{"model_path": scene["fp32"], "verifier_path": None, **detector}
+        ),
     )
     return HandTracker(opts, detector_session=session), session
 

@@ -12,9 +12,22 @@ from direg3d.runtime.detector import HandDetector
 pytestmark = pytest.mark.skipif(not shipped_detector().is_file(), reason="no shipped detector")
 
 
-@pytest.fixture(scope="module")
-def detector():
-    return HandDetector(shipped_detector(), default_rig())
+@pytest.fixture(scope="module", params=["alone", "with_verifier"])
+def detector(request):
+    """The shipped detector alone (each camera alone), and as the tracker runs it (cross-view
+    confirmation and the shipped verifier)."""
+    from direg3d.assets import shipped_verifier
+    from direg3d.detector.stereo import StereoOptions
+    from direg3d.detector.verify import HandVerifier
+
+    if request.param == "alone":
+        return HandDetector(shipped_detector(), default_rig())
+    if shipped_verifier() is None:
+        pytest.skip("no shipped verifier")
+    verifier = HandVerifier(shipped_verifier())
+    return HandDetector(
+        shipped_detector(), default_rig(), stereo=StereoOptions(), verifier=verifier
+    )
 
 
 def _frames(seed: int, count: int = 12, **scene):

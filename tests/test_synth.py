@@ -272,7 +272,9 @@ def test_big_arrays_are_read_on_demand(dataset):
 
     d = SynthDataset(dataset / "a")
     shards = sorted((dataset / "a").glob("shard_*"))
-    for name in SynthDataset.LAZY_ARRAYS:
+    # every lazy array this set has (patch_image: tests/test_verifier.py)
+    assert set(SynthDataset.LAZY_ARRAYS) - set(d.arrays) == {"patch_image"}
+    for name in set(SynthDataset.LAZY_ARRAYS) & set(d.arrays):
         assert isinstance(d[name], ShardedArray), name
         full = np.concatenate([np.load(s / f"{name}.npy") for s in shards])
         assert d[name].shape == full.shape

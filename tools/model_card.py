@@ -93,6 +93,61 @@ def _row(name: str, r: dict) -> str:
     )
 
 
+def verifier_lines(a: argparse.Namespace) -> list[str]:
+    """The hand verifier's paragraph, from its release files (none given: none)."""
+    summary, export = _load(a.verifier_summary), _load(a.verifier_export)
+    if summary is None or export is None:
+        return []
+    cfg = summary["config"]
+    cards = _load(a.verifier_data_cards) or []
+    lines = [
+        "",
+        f"The hand verifier: `HandVerifierNet` widths {cfg['widths']} on 64x64 patches of each "
+        f"candidate: {export['parameters']:,} parameters, {export['macs_per_patch'] / 1e6:.1f} M "
+        f"multiply-adds a patch; int8 {export['size_bytes']['int8'] / 1e3:.0f} kB; four patches "
+        f"p50 {export['latency_4_patches_ms']['int8']['p50']:.2f} ms (int8).",
+        "",
+        "```",
+    ]
+    for card, path in zip(cards, cfg["data"], strict=False):
+        hp = card.get("scene", {}).get("hand_count_p")
+        extra = f" --hands-p {','.join(f'{x:g}' for x in hp)}" if hp and hp[0] == 1 else ""
+        lines.append(
+            f"direg3d-synth --out {Path(path).name} --frames {card.get('frames')} --seed "
+            f"{card.get('seed')} --frames-per-shard {_frames_per_shard(card, path)} "
+            f"--verifier-patches{extra}"
+        )
+    data = " ".join(f"--data {Path(p).name}" for p in cfg["data"])
+    flags = f"--steps {cfg['steps']} --batch-size {cfg['batch_size']} --lr {cfg['lr']:g}"
+    flags += f" --side-weight {cfg['side_weight']:g} --box-weight {cfg['box_weight']:g}"
+    flags += " --widths " + " ".join(str(w) for w in cfg["widths"])
+    if cfg.get("max_minutes"):
+        flags += f" --max-minutes {cfg['max_minutes']:g}"
+    best = summary["best"]
+    lines += [
+        f"direg3d-train-verifier {data} {flags}",
+        "direg3d-export --verifier verifier.pt --int8 --calibration "
+        f"{Path(cfg['data'][0]).name} --threshold-data "
+        f"{Path(export.get('threshold_data', 'VAL')).name}",
+        "```",
+        "",
+        f"- {summary['train_patches']:,} training patches, {summary['steps_run']} steps in "
+        f"{summary['wall_s'] / 60:.1f} min; kept: step {best['step']} (held out, on the "
+        f"detector's own candidates: hand accuracy {best['hand_accuracy']:.3f} against the "
+        f"detector score's {best['detector_hand_accuracy']:.3f}, side accuracy "
+        f"{best['side_accuracy']:.3f} against the detector's {best['detector_side_accuracy']:.3f}, "
+        f"box IoU {best['box_iou_before']:.3f} -> {best['box_iou_after']:.3f}).",
+    ]
+    if export.get("options"):
+        o = export["options"]
+        lines.append(
+            f"- Chosen on `{Path(export['threshold_data']).name}`: score weight "
+            f"{o['score_weight']:g}, the detector's side weight {o['detector_side_weight']:g}, "
+            f"threshold {export['threshold']:g} on the combined score."
+        )
+    return lines
+
+
 def detector_lines(a: argparse.Namespace) -> list[str]:
     """The built-in hand detector's section, from its release files (none given: no section)."""
     summary, export = _load(a.detector_summary), _load(a.detector_export)
@@ -155,9 +210,17 @@ def detector_lines(a: argparse.Namespace) -> list[str]:
             "empty frames |",
             "| --- | --- | --- | --- | --- | --- |",
         ]
-        rows = [("cross-view confirmation (the runtime's)" if "stereo" in ev else "", ev)]
+        runtime = "cross-view confirmation" if "stereo" in ev else ""
+        if ev.get("verifier"):
+            runtime = "verifier and cross-view confirmation"
+        rows = [(f"{runtime} (the runtime's)", ev)]
         if "each_camera_alone" in ev:
-            rows.append(("each camera alone", ev["each_camera_alone"]))
+            rows.append(("each camera alone" + (", verifier" if ev.get("verifier") else ""),
+                         ev["each_camera_alone"]))  # fmt: skip
+        alone = _load(a.detector_eval_alone)
+        if alone and ev.get("verifier"):
+            rows.append(("without the verifier: cross-view confirmation", alone))
+            rows.append(("without the verifier: each camera alone", alone["each_camera_alone"]))
         lines += [
             f"| {name} | {r['recall_iou50']:.4f} | {r['precision_iou50']:.4f} | {r['ap50']:.4f} | "
             f"{r['side_accuracy']:.4f} | {r['false_hands_per_1000_empty_frames']:.2f} |"
@@ -173,6 +236,7 @@ def detector_lines(a: argparse.Namespace) -> list[str]:
             )
             + ".",
         ]
+    lines += verifier_lines(a)
     quest = _load(a.detector_quest)
     if quest:
         lines += [
@@ -379,6 +443,10 @@ def main(argv: list[str] | None = None) -> None:
         "detector-bench",
         "detector-quest",
         "detector-bench-without",
+        "detector-eval-alone",
+        "verifier-summary",
+        "verifier-export",
+        "verifier-data-cards",
     ):
         p.add_argument(f"--{name}", type=Path, default=None)
     p.add_argument("--detector-demo", type=Path, default=None, help="JSON {boxes: demo summary}")

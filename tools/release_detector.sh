@@ -17,6 +17,12 @@
 # after a release of the hand model alone: the shipped detector, its ONNX builds and its own
 # figures (export report, test set, Quest-3-like rig) stay as committed, and what depends on the
 # hand model (both benches, the three demos) and the model card are made again.
+#
+#   VERIFIER_RUN=runs/ver1 VERIFIER_CALIB=/work/data/ver_train VAL=... TEST=... \
+#       [KEEP_DETECTOR=1] tools/release_detector.sh
+#
+# also releases the hand verifier: its export with the options and threshold chosen on VAL,
+# and the test-set figures with it and without it (VAL and TEST then made with --store-frames).
 set -euo pipefail
 BIN=${BIN:-.venv/bin}
 SEQ=${SEQ:-10}
@@ -24,15 +30,15 @@ R=benchmarks/results
 A=direg3d/assets
 mkdir -p out "$R" docs/images
 
-if [ -z "${KEEP_DETECTOR:-}" ]; then
-    : "${RUN:?detector training run}" "${CALIB:?calibration data set}" "${TEST:?test data set}"
-    : "${VAL:?held-out data set for the threshold}"
-    cp "$RUN/detector.pt" "$A/detector_default.pt"
-    cp "$RUN/summary.json" "$R/detector_train_summary.json"
-    if [ -f "$RUN/detector_data_cards.json" ]; then  # a run made elsewhere (scripts/gpu_stage_detector.sh)
-        cp "$RUN/detector_data_cards.json" "$R/detector_data_cards.json"
+# "FLAG FILE" where FILE exists (a release before the verifier has none of its files)
+if_file() { if [ -f "$2" ]; then echo "$1 $2"; fi; }
+
+# the data sets of a training run, as their cards (a run made elsewhere brings its own file)
+data_cards() {  # RUN_DIR NAME OUT_JSON
+    if [ -f "$1/$2" ]; then
+        cp "$1/$2" "$3"
     else
-        "$BIN/python" - "$RUN/summary.json" "$R/detector_data_cards.json" <<'PY'
+        "$BIN/python" - "$1/summary.json" "$3" <<'PY'
 import json, sys
 from pathlib import Path
 cfg = json.loads(Path(sys.argv[1]).read_text())["config"]
@@ -40,27 +46,60 @@ cards = [json.loads((Path(p) / "card.json").read_text()) | {"path": p} for p in 
 Path(sys.argv[2]).write_text(json.dumps(cards, indent=1))
 PY
     fi
+}
+
+if [ -z "${KEEP_DETECTOR:-}" ]; then
+    : "${RUN:?detector training run}" "${CALIB:?calibration data set}" "${TEST:?test data set}"
+    : "${VAL:?held-out data set for the threshold}"
+    cp "$RUN/detector.pt" "$A/detector_default.pt"
+    cp "$RUN/summary.json" "$R/detector_train_summary.json"
+    data_cards "$RUN" detector_data_cards.json "$R/detector_data_cards.json"
     "$BIN/direg3d-export" --detector "$A/detector_default.pt" --int8 --calibration "$CALIB" \
         --threshold-data "$VAL" --test-data "$TEST" --out out/export_detector > out/export_detector.log
     cp out/export_detector/detector_fp32.onnx out/export_detector/detector_int8.onnx "$A/"
     cp out/export_detector/detector_export_report.json "$R/detector_export_report.json"
+fi
 
+if [ -n "${VERIFIER_RUN:-}" ]; then
+    : "${VERIFIER_CALIB:?verifier patch data set (direg3d-synth --verifier-patches)}"
+    : "${VAL:?held-out data set (--store-frames --detector-frames) for its options and threshold}"
+    : "${TEST:?test data set (--store-frames --detector-frames)}"
+    cp "$VERIFIER_RUN/verifier.pt" "$A/verifier_default.pt"
+    cp "$VERIFIER_RUN/summary.json" "$R/verifier_train_summary.json"
+    data_cards "$VERIFIER_RUN" verifier_data_cards.json "$R/verifier_data_cards.json"
+    "$BIN/direg3d-export" --verifier "$A/verifier_default.pt" --int8 \
+        --calibration "$VERIFIER_CALIB" --threshold-data "$VAL" --out out/export_verifier \
+        > out/export_verifier.log
+    cp out/export_verifier/verifier_fp32.onnx out/export_verifier/verifier_int8.onnx "$A/"
+    cp out/export_verifier/verifier_export_report.json "$R/verifier_export_report.json"
+fi
+
+if [ -z "${KEEP_DETECTOR:-}" ] || [ -n "${VERIFIER_RUN:-}" ]; then
+    # the test set decoded as the runtime decodes (with the shipped verifier where one ships and
+    # the set has its raw frames), and the detector without the verifier beside it
     "$BIN/direg3d-eval" --model "$A/direg3d_int8.onnx" --data "$TEST" --detector \
         --out out/eval_detector > out/eval_detector.log
-    "$BIN/python" -c "
-import json; r = json.load(open('out/eval_detector/eval.json'))
-json.dump(r['detector'], open('$R/eval_detector.json', 'w'), indent=1)"
-    cp out/eval_detector/detections.png docs/images/detections.png
-
-    # the same detector through a real Quest-3-like rig (1280x1024, cameras rolled 90 degrees)
-    "$BIN/direg3d-synth" --out out/det_quest --frames 400 --seed 2597 --detector-frames \
-        --rig tests/fixtures/quest3-like-rig-1280x1024.json > /dev/null
+    "$BIN/direg3d-eval" --model "$A/direg3d_int8.onnx" --data "$TEST" --detector --verifier none \
+        --out out/eval_detector_alone > out/eval_detector_alone.log
     "$BIN/python" -c "
 import json
-from direg3d.assets import shipped_detector
+for src, dst in (('eval_detector', 'eval_detector'), ('eval_detector_alone', 'eval_detector_alone')):
+    r = json.load(open(f'out/{src}/eval.json'))
+    json.dump(r['detector'], open(f'$R/{dst}.json', 'w'), indent=1)"
+    cp out/eval_detector/detections.png docs/images/detections.png
+
+    # the same through a real Quest-3-like rig (1280x1024, cameras rolled 90 degrees)
+    "$BIN/direg3d-synth" --out out/det_quest --frames 400 --seed 2597 --detector-frames \
+        --store-frames --rig tests/fixtures/quest3-like-rig-1280x1024.json > /dev/null
+    "$BIN/python" -c "
+import json
+from direg3d.assets import shipped_detector, shipped_verifier
 from direg3d.detector.evaluate import evaluate_detector
+from direg3d.detector.verify import HandVerifier
 from direg3d.synth.dataset import SynthDataset
-r = evaluate_detector(shipped_detector(), SynthDataset('out/det_quest'))
+v = shipped_verifier()
+r = evaluate_detector(shipped_detector(), SynthDataset('out/det_quest'),
+                      verifier=None if v is None else HandVerifier(v))
 json.dump(r, open('$R/eval_detector_quest.json', 'w'), indent=1)"
 fi
 
@@ -94,4 +133,8 @@ json.dump(out, open('$R/demo_detector_vs_simulated.json', 'w'), indent=1)"
     --detector-bench-without "$R/bench_4crops_this_machine.json" \
     --detector-demo "$R/demo_detector_vs_simulated.json" \
     --detector-data-cards "$R/detector_data_cards.json" \
+    $(if_file --detector-eval-alone "$R/eval_detector_alone.json") \
+    $(if_file --verifier-summary "$R/verifier_train_summary.json") \
+    $(if_file --verifier-export "$R/verifier_export_report.json") \
+    $(if_file --verifier-data-cards "$R/verifier_data_cards.json") \
     --detector-init-note "${DETECTOR_INIT_NOTE:-}"

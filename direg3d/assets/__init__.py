@@ -37,3 +37,15 @@ def shipped_detector() -> Path:
     """The shipped detector the tracker loads by default (``docs/ARCHITECTURE.md``, "The hand
     detector", says why this build)."""
     return DETECTOR_INT8
+
+
+#: the hand verifier (``direg3d-train-verifier``, exported by ``direg3d-export --verifier``):
+#: the detector's candidates looked at again at full resolution (``detector/verify.py``)
+VERIFIER_CHECKPOINT = ASSETS / "verifier_default.pt"
+VERIFIER_FP32 = ASSETS / "verifier_fp32.onnx"
+VERIFIER_INT8 = ASSETS / "verifier_int8.onnx"
+
+
+def shipped_verifier() -> Path | None:
+    """The shipped verifier the tracker's detector uses by default (None where none ships)."""
+    return VERIFIER_INT8 if VERIFIER_INT8.exists() else None

@@ -9,14 +9,16 @@ can be traced to far hands."""
 from __future__ import annotations
 
 from dataclasses import asdict
+from functools import partial
 from pathlib import Path
 
 import numpy as np
 
-from direg3d.detector.frames import invert_affine
+from direg3d.detector.frames import invert_affine, quarter_turns
 from direg3d.detector.metrics import detection_report, match
 from direg3d.detector.stereo import StereoOptions, decode_views
 from direg3d.detector.targets import image_labels
+from direg3d.detector.verify import HandVerifier
 
 #: wrist distance bins (m) of the recall table, as the hand model's eval
 DISTANCE_BINS_M = (0.0, 0.2, 0.35, 0.5, 0.7, 1.0, 10.0)
@@ -26,13 +28,33 @@ DISTANCE_BINS_M = (0.0, 0.2, 0.35, 0.5, 0.7, 1.0, 10.0)
 AP_FLOOR = 0.05
 
 
+def frame_views(data, f: int) -> tuple[list[np.ndarray], list[int]]:
+    """The raw images (h, w) uint8 of frame ``f``'s views (``direg3d-synth --store-frames``)
+    and their quarter turns: what the hand verifier cuts its patches from."""
+    if "frame_images" not in data.arrays:
+        raise ValueError(
+            f"data {data.root}: no raw frames, which the hand verifier needs; generate it with "
+            "direg3d-synth --store-frames --detector-frames"
+        )
+    cams = np.asarray(data["frame_cameras"][f])
+    frames = np.asarray(data["frame_images"][f])
+    images = [frames[k, : int(c[9]), : int(c[8])] for k, c in enumerate(cams)]
+    turns = [quarter_turns(t) for t in np.asarray(data["frame_T_rig_cam"][f])]
+    return images, turns
+
+
 def decode_dataset(
-    maps: np.ndarray, data, stereo: StereoOptions | None, floor: float = AP_FLOOR
+    maps: np.ndarray,
+    data,
+    stereo: StereoOptions | None,
+    floor: float = AP_FLOOR,
+    verifier: HandVerifier | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Maps (F x K, 5, G, G) of every canvas of a ``SynthDataset`` (frame-major) -> (scores
     (F x K, 2), boxes (F x K, 2, 4) raw pixels), decoded frame by frame as the runtime does
-    (``stereo.decode_views``, with each frame's stored cameras and T_rig_cam), every candidate
-    down to ``floor`` kept (threshold them after)."""
+    (``stereo.decode_views``, with each frame's stored cameras and T_rig_cam, and ``verifier``'s
+    refinement on the frame's raw images where given), every candidate down to ``floor`` kept
+    (threshold them after)."""
     affine = np.asarray(data["frame_detector_affine"])  # (F, K, 2, 3)
     f_n, k_n = affine.shape[:2]
     t_rig_cam = np.asarray(data["frame_T_rig_cam"])
@@ -42,7 +64,13 @@ def decode_dataset(
     for f in range(f_n):
         cams = [data.camera(f, k) for k in range(k_n)] if stereo is not None else [None] * k_n
         to_raw = np.stack([invert_affine(affine[f, k]) for k in range(k_n)])
-        scores[f], boxes[f] = decode_views(maps[f], to_raw, cams, t_rig_cam[f], floor, stereo)
+        refine = None
+        if verifier is not None:
+            images, turns = frame_views(data, f)
+            refine = partial(verifier.refine, images, turns)
+        scores[f], boxes[f] = decode_views(
+            maps[f], to_raw, cams, t_rig_cam[f], floor, stereo, refine=refine
+        )
     return scores.reshape(-1, 2), boxes.reshape(-1, 2, 4)
 
 
@@ -53,18 +81,22 @@ def evaluate_detector(
     threshold: float | None = None,
     picture: Path | None = None,
     stereo: StereoOptions | None = None,
+    verifier: HandVerifier | None = None,
 ) -> dict:
     """The detection figures (``detector/metrics.py``) of the detector file ``path`` on the
     ``SynthDataset`` ``data``, at ``threshold`` (None: the model's own), decoded with
     ``stereo`` (None: the runtime's default ``StereoOptions()``), and under ``each_camera_alone``
     the same without cross-view confirmation; ``picture``: also a PNG of the first frames with
-    hands (``detector/picture.py``)."""
+    hands (``detector/picture.py``); ``verifier``: the hand verifier's refinement too (the
+    data set then needs its raw frames), at its own threshold unless ``threshold`` is given."""
     from direg3d.runtime.detector import detector_session, model_threshold
 
     session, contract = detector_session(Path(path), threads)
     meta = session.get_modelmeta().custom_metadata_map
     if threshold is None:
         threshold = model_threshold(session)
+        if verifier is not None and verifier.threshold is not None:
+            threshold = verifier.threshold
     labels = image_labels(data)
     canvas = data["frame_detector"]
     size = contract.canvas_size
@@ -75,11 +107,15 @@ def evaluate_detector(
     affine = np.asarray(data["frame_detector_affine"]).reshape(-1, 2, 3)
     maps = np.concatenate(maps)
     stereo = stereo or StereoOptions()
-    scores, boxes = decode_dataset(maps, data, stereo)
+    scores, boxes = decode_dataset(maps, data, stereo, verifier=verifier)
     rep = {"model": str(path), **detection_report(scores, boxes, labels, threshold)}
+    if verifier is not None:
+        rep["verifier"] = {"model": str(verifier.path), "options": asdict(verifier.options)}
     rep["build"] = "fp32" if meta.get("quantization", "null") == "null" else "int8"
     rep["stereo"] = asdict(stereo)
-    alone = detection_report(*decode_dataset(maps, data, None), labels, threshold)
+    alone = detection_report(
+        *decode_dataset(maps, data, None, verifier=verifier), labels, threshold
+    )
     keep = ("recall_iou50", "precision_iou50", "ap50", "side_accuracy")
     rep["each_camera_alone"] = {k: alone[k] for k in keep + ("false_hands_per_1000_empty_frames",)}
     # recall by wrist distance: a labelled hand is found when a detection above the threshold

@@ -70,35 +70,41 @@ class CanvasReader:
         self.i = 0
 
 
-def export_fp32(net: torch.nn.Module, path: Path, extra: dict) -> Path:
-    c = DetectorContract()
+def export_graph(
+    net: torch.nn.Module, example: torch.Tensor, names: tuple[str, str], path: Path, meta: dict
+) -> Path:
+    """``net`` (eval mode) as an fp32 ONNX graph with a dynamic batch: one uint8 input and one
+    output (``names``), ``meta`` in its metadata, checked by onnx."""
     net = net.eval()
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         torch.onnx.export(
             net,
-            (torch.zeros(2, 1, c.canvas_size, c.canvas_size, dtype=torch.uint8),),
+            (example,),
             str(path),
-            input_names=["frames"],
-            output_names=["maps"],
-            dynamic_axes={"frames": {0: "N"}, "maps": {0: "N"}},
+            input_names=[names[0]],
+            output_names=[names[1]],
+            dynamic_axes={names[0]: {0: "N"}, names[1]: {0: "N"}},
             opset_version=OPSET,
             dynamo=False,
         )
     model = onnx.load(str(path))
-    set_metadata(
-        model,
-        {
-            "format_version": DETECTOR_FORMAT_VERSION,
-            "contract": c.to_json(),
-            "network": f"HandDetectorNet widths {list(net.widths)}",
-            "quantization": "null",
-            **extra,
-        },
-    )
+    set_metadata(model, {"quantization": "null", **meta})
     onnx.save(model, str(path))
     onnx.checker.check_model(str(path), full_check=True)
     return path
+
+
+def export_fp32(net: torch.nn.Module, path: Path, extra: dict) -> Path:
+    c = DetectorContract()
+    example = torch.zeros(2, 1, c.canvas_size, c.canvas_size, dtype=torch.uint8)
+    meta = {
+        "format_version": DETECTOR_FORMAT_VERSION,
+        "contract": c.to_json(),
+        "network": f"HandDetectorNet widths {list(net.widths)}",
+        **extra,
+    }
+    return export_graph(net, example, ("frames", "maps"), path, meta)
 
 
 def pair_latency_ms(path: Path, threads: int, canvases: np.ndarray, repeats: int = 300) -> dict:

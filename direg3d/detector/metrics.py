@@ -168,12 +168,17 @@ def choose_threshold(by_threshold: dict, max_false: float = MAX_FALSE_PER_1000_E
 THRESHOLDS = (0.3, 0.35, 0.4, 0.45, 0.5, 0.55, 0.6, 0.65, 0.7)
 
 
-def scores_by_threshold(scores: np.ndarray, boxes_raw: np.ndarray, labels: ImageLabels) -> dict:
+def scores_by_threshold(
+    scores: np.ndarray,
+    boxes_raw: np.ndarray,
+    labels: ImageLabels,
+    thresholds: tuple[float, ...] = THRESHOLDS,
+) -> dict:
     """:func:`detection_report`'s recall, precision, side accuracy and false hands per 1000
-    empty frames at each of ``THRESHOLDS``."""
+    empty frames at each of ``thresholds``."""
     keep = ("recall_iou50", "precision_iou50", "side_accuracy", "false_hands_per_1000_empty_frames")
     out = {}
-    for th in THRESHOLDS:
+    for th in thresholds:
         r = detection_report(scores, boxes_raw, labels, th)
         out[str(th)] = {k: r[k] for k in keep}
     return out

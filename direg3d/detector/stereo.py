@@ -35,7 +35,7 @@ cameras in an evaluation, so both take the same path (``decode_views``).
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, replace
 
 import numpy as np
@@ -270,12 +270,14 @@ def decode_views(
     options: StereoOptions | None,
     contract: DetectorContract | None = None,
     floor: float | None = None,
+    refine: Callable[[list[Candidates]], list[Candidates]] | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """One frame's hands: maps (K, 5, G, G) of its K views, ``to_raw`` (K, 2, 3) canvas -> raw
     affines, the views' cameras and T_rig_cam (4, 4); ``options`` None: each view alone.
 
     Candidates down to ``floor`` (default: the lower of ``threshold`` and ``options.floor``)
-    are mapped to raw pixels, fused across views, and each view's hands assigned
+    are mapped to raw pixels, refined (``refine``: the hand verifier's step,
+    ``detector/verify.py``; None: none), fused across views, and each view's hands assigned
     (``decode.assign_sides``) at ``threshold``. Returns (scores (K, 2), boxes (K, 2, 4) raw
     pixels, squared about their centres), slot = side.
     """
@@ -286,6 +288,8 @@ def decode_views(
         replace(c, box=square_boxes(transform_boxes(c.box, a))) if len(c) else c
         for c, a in zip(cands, to_raw, strict=True)
     ]
+    if refine is not None:
+        raw = refine(raw)
     if options is not None and len(raw) > 1:
         raw, _ = fuse_views(raw, cameras, transforms, options)
     return stack_hands([assign_sides(c, threshold) for c in raw])

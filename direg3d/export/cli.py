@@ -1,6 +1,8 @@
 """``direg3d-export [--int8] [--vnni-variant] [--fixed] [--checkpoint PATH] [--calibration DATA]
 [--test-data DATA] [--settings FILE] [--out DIR]``; ``direg3d-export --detector CKPT [--int8]
-...`` exports the hand detector instead (``detector/export.py``).
+...`` exports the hand detector instead (``detector/export.py``), ``direg3d-export --verifier
+CKPT --int8 --calibration DATA --threshold-data VAL`` the hand verifier
+(``detector/verifier_export.py``).
 
 Exports the fp32 inference graph (and with ``--fixed`` the static 4-crop/2-pair variant),
 verifies it (``onnx.checker`` full check; onnxruntime vs torch on the same inputs), quantizes it
@@ -298,13 +300,21 @@ def config_from_args(argv: list[str] | None = None) -> ExportConfig:
         help="export this hand-detector checkpoint (direg3d-train-detector) instead",
     )
     p.add_argument(
+        "--verifier",
+        type=Path,
+        default=None,
+        help="export this hand-verifier checkpoint (direg3d-train-verifier) instead",
+    )
+    p.add_argument(
         "--threshold-data",
         type=Path,
         default=None,
-        help="with --detector: held-out set (with empty frames) its threshold is chosen on",
+        help="with --detector or --verifier: held-out set (with empty frames) its threshold "
+        "is chosen on (--verifier: made with --store-frames --detector-frames)",
     )
     a = vars(p.parse_args(argv))
     a.pop("detector")
+    a.pop("verifier")
     a.pop("threshold_data")
     settings = a.pop("settings")
     try:
@@ -323,8 +333,26 @@ def _detector_flag(argv: list[str] | None, flag: str = "--detector") -> Path | N
 def main(argv: list[str] | None = None) -> None:
     cfg = config_from_args(argv)
     detector = _detector_flag(argv)
+    verifier = _detector_flag(argv, "--verifier")
     try:
-        if detector is not None:
+        if verifier is not None:
+            from direg3d.detector.verifier_export import export_verifier
+
+            if not verifier.is_file():
+                raise ValueError(f"verifier: no such file {verifier}")
+            if cfg.calibration is None:
+                raise ValueError("calibration: --verifier needs a data set with --verifier-patches")
+            report = export_verifier(
+                verifier,
+                cfg.out,
+                cfg.int8,
+                cfg.calibration,
+                _detector_flag(argv, "--threshold-data"),
+                cfg.test_data,
+                threads=cfg.threads,
+            )
+            (cfg.out / "verifier_export_report.json").write_text(json.dumps(report, indent=1))
+        elif detector is not None:
             from direg3d.detector.export import export_detector
 
             if not detector.is_file():

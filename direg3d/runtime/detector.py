@@ -4,7 +4,9 @@ One ``session.run`` per frame for all cameras: each frame is shrunk onto its upr
 (``detector/frames.py``; the quarter turns come from the rig, fixed per camera), the canvases go
 through the network as one batch, each canvas' maps are decoded to candidates
 (``detector/decode.py``) mapped back to raw pixels, candidates of two cameras that are one hand
-share their evidence (``detector/stereo.py``), and each camera keeps at most one box per side.
+share their evidence (``detector/stereo.py``), and each camera keeps at most one box per side;
+with a hand verifier, each candidate is looked at again at full resolution before the views are
+fused (``detector/verify.py``).
 NumPy, OpenCV and onnxruntime only.
 """
 
@@ -13,6 +15,7 @@ from __future__ import annotations
 import json
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from functools import partial
 from pathlib import Path
 
 import numpy as np
@@ -21,6 +24,7 @@ import onnxruntime as ort
 from direg3d.contract import DetectorContract, detector_format_problem
 from direg3d.detector.frames import canvas_affine, fill_canvas, invert_affine, quarter_turns
 from direg3d.detector.stereo import StereoOptions, decode_views
+from direg3d.detector.verify import HandVerifier, VerifierOptions
 from direg3d.geometry import Rig
 from direg3d.runtime.results import Detection
 from direg3d.runtime.session import session_options
@@ -30,6 +34,12 @@ def _default_detector() -> Path:
     from direg3d.assets import shipped_detector
 
     return shipped_detector()
+
+
+def _default_verifier() -> Path | None:
+    from direg3d.assets import shipped_verifier
+
+    return shipped_verifier()
 
 
 @dataclass(frozen=True)
@@ -48,6 +58,11 @@ class DetectorOptions:
     is dropped (a drifting track, or one born on a forearm; 0: never). stereo: how candidates
     of two cameras that are one hand confirm each other (``detector/stereo.py``; None: each
     camera alone). model_path: the detector ONNX file (default: the shipped int8 build).
+    verifier_path: the hand verifier ONNX file that looks at each candidate again at full
+    resolution (``detector/verify.py``; default: the shipped int8 build, None where none is
+    shipped; None: no verifier); its own threshold then replaces the detector's unless
+    ``threshold`` is set. verifier: how its verdict and the detector's combine (None: the
+    file's own, chosen on held-out frames at export).
     """
 
     mode: str = "auto"
@@ -56,6 +71,8 @@ class DetectorOptions:
     unconfirmed_frames: int = 5
     stereo: StereoOptions | None = field(default_factory=StereoOptions)
     model_path: Path = field(default_factory=_default_detector)
+    verifier_path: Path | None = field(default_factory=_default_verifier)
+    verifier: VerifierOptions | None = None
 
     def __post_init__(self) -> None:
         if self.mode not in ("auto", "always", "off"):
@@ -80,6 +97,11 @@ class DetectorOptions:
         if self.stereo is not None and not isinstance(self.stereo, StereoOptions):
             raise ValueError(
                 f"detector.stereo: expected a StereoOptions or None, got {type(self.stereo).__name__}"
+            )
+        if self.verifier is not None and not isinstance(self.verifier, VerifierOptions):
+            raise ValueError(
+                "detector.verifier: expected a VerifierOptions or None, got "
+                f"{type(self.verifier).__name__}"
             )
 
 
@@ -117,7 +139,8 @@ class HandDetector:
     """Detects each camera's hands in the rig's frames (``detect``), one batched pass.
 
     ``stereo``: cross-view confirmation (None: each camera alone); ``session``: an onnxruntime
-    session to use instead of loading ``path`` (tests).
+    session to use instead of loading ``path`` (tests); ``verifier``: the hand verifier that
+    refines the candidates (None: none); with it, ``threshold`` None is the verifier's own.
     """
 
     def __init__(
@@ -128,11 +151,15 @@ class HandDetector:
         threshold: float | None = None,
         session: ort.InferenceSession | None = None,
         stereo: StereoOptions | None = None,
+        verifier: HandVerifier | None = None,
     ) -> None:
         self.path = Path(path)
         self.session, self.contract = detector_session(self.path, threads, session)
         meta = self.session.get_modelmeta().custom_metadata_map
         self.quantization = json.loads(meta.get("quantization", "null"))
+        self.verifier = verifier
+        if threshold is None and verifier is not None and verifier.threshold is not None:
+            threshold = verifier.threshold
         self.threshold = model_threshold(self.session) if threshold is None else threshold
         self.rig = rig
         self.stereo = stereo
@@ -166,6 +193,15 @@ class HandDetector:
         for i, k in enumerate(ks):
             fill_canvas(images[k], self._turns[k], self.contract.canvas_size, self._batch[i, 0])
         maps = self.session.run(None, {"frames": self._batch[: len(ks)]})[0]
+        refine, floor = None, None
+        if self.verifier is not None:
+            refine = partial(
+                self.verifier.refine, [images[k] for k in ks], [self._turns[k] for k in ks]
+            )
+            # candidates down to the verifier's floor, which it may lift over the threshold
+            floor = min(self.threshold, self.verifier.options.floor)
+            if self.stereo is not None:
+                floor = min(floor, self.stereo.floor)
         scores, boxes = decode_views(
             maps,
             self._to_raw[ks],
@@ -174,6 +210,8 @@ class HandDetector:
             self.threshold,
             self.stereo,
             self.contract,
+            floor,
+            refine=refine,
         )
         out = []
         for i, k in enumerate(ks):
@@ -187,3 +225,6 @@ class HandDetector:
     def warm_up(self, runs: int = 10) -> None:
         for _ in range(runs):
             self.session.run(None, {"frames": self._batch})
+            if self.verifier is not None:
+                size = self.verifier.contract.patch_size
+                self.verifier.verdicts(np.zeros((4, size, size), np.uint8))

@@ -39,6 +39,7 @@ from pathlib import Path
 import numpy as np
 
 from direg3d.detector.decode import box_iou
+from direg3d.detector.verify import HandVerifier
 from direg3d.geometry import Rig, default_rig
 from direg3d.geometry.mirror import MIRROR_CAMERA, mirror_transform
 from direg3d.geometry.ray_fusion import RayFusionSettings, fuse_frame
@@ -173,6 +174,9 @@ class HandTracker:
         self.model = ModelSession(o.model_path, o.threads, session)
         self.detector: HandDetector | None = None
         if o.detector.mode != "off":
+            verifier = None
+            if o.detector.verifier_path is not None:
+                verifier = HandVerifier(o.detector.verifier_path, o.threads, o.detector.verifier)
             self.detector = HandDetector(
                 o.detector.model_path,
                 o.rig,
@@ -180,6 +184,7 @@ class HandTracker:
                 o.detector.threshold,
                 detector_session,
                 o.detector.stereo,
+                verifier,
             )
         self._since_detector = 0  # frames since the detector last ran
         self._unconfirmed = dict.fromkeys(SIDES, 0)  # detector runs in a row without its box

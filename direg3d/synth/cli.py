@@ -35,6 +35,8 @@ class SynthCommand:
     rigs: tuple[Path, ...] = field(default_factory=tuple)
     store_frames: bool = False
     detector_frames: bool = False
+    verifier_patches: bool = False
+    proposal_model: Path | None = None
     hands_p: tuple[float, float, float] = SceneOptions().hand_count_p
     baseline_mm: tuple[float, float] | None = None
     preview: bool = False
@@ -105,6 +107,8 @@ def run(cmd: SynthCommand) -> dict:
         seed=cmd.seed,
         store_frames=cmd.store_frames,
         store_detector_frames=cmd.detector_frames,
+        verifier_patches=cmd.verifier_patches,
+        proposal_model=None if cmd.proposal_model is None else str(cmd.proposal_model),
         scene=replace(SceneOptions(), hand_count_p=tuple(cmd.hands_p)),
         rigs=rigs,
     )
@@ -143,6 +147,7 @@ def _card(cmd: SynthCommand, config: SynthConfig, stats: list[dict], wall: float
         k: sum(s[k] for s in stats)
         for k in ("frames", "hands", "left_hands", "crops", "stereo_pairs")
     }
+    total["patches"] = sum(s.get("patches", 0) for s in stats)
     hist = {
         k: np.sum([s[k] for s in stats], axis=0).tolist()
         for k in ("wrist_depth_hist", "visible_share_hist")
@@ -169,6 +174,9 @@ def _card(cmd: SynthCommand, config: SynthConfig, stats: list[dict], wall: float
         if cmd.rigs
         else config.rig_distribution.to_dict(),
         "detector": asdict(config.detector),
+        "verifier_patches": {"proposal_model": config.proposal_model or "shipped"}
+        if config.verifier_patches
+        else None,
         "scene": asdict(config.scene),
         "wall_s": round(wall, 2),
         "frames_per_s": round(total["frames"] / wall, 2),
@@ -235,6 +243,17 @@ def main(argv: list[str] | None = None) -> None:
         "--detector-frames",
         action="store_true",
         help="also store each frame as the hand detector sees it (direg3d-train-detector's data)",
+    )
+    parser.add_argument(
+        "--verifier-patches",
+        action="store_true",
+        help="also store the hand verifier's patches (direg3d-train-verifier's data)",
+    )
+    parser.add_argument(
+        "--proposal-model",
+        type=Path,
+        default=None,
+        help="detector ONNX file whose candidates become patches (default: the shipped one)",
     )
     parser.add_argument(
         "--hands-p",

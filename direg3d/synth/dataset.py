@@ -13,6 +13,9 @@ frame_images (optional)     (F, K, Hm, Wm) u8 raw frames (``store_frames``), zer
 frame_detector (optional)   (F, K, 160, 160)  the detector's upright canvas of each frame
                             u8                (``store_detector_frames``, ``detector/frames.py``)
 frame_detector_affine (opt) (F, K, 2, 3) f64  raw pixels -> canvas pixels
+patch_* (optional)          (M, ...)          the verifier's patches (``verifier_patches``,
+                                              ``detector/patch_data.py``), ``patch_frame``
+                                              global like ``crop_frame``
 hand_frame                  (H,) i32
 hand_side                   (H,) i8           0 right, 1 left
 hand_global_orient          (H, 3) f32        right-hand model parameters, rig frame (for a
@@ -86,6 +89,10 @@ class SynthConfig:
     seed: int = 0
     store_frames: bool = False
     store_detector_frames: bool = False
+    #: also the verifier's patches (``detector/patch_data.py``), about the candidates of the
+    #: detector ONNX file ``proposal_model`` (None: the shipped one) among others
+    verifier_patches: bool = False
+    proposal_model: str | None = None
     rig_distribution: RigDistribution = field(default_factory=RigDistribution)
     detector: DetectorSimulation = field(default_factory=DetectorSimulation)
     scene: SceneOptions = field(default_factory=SceneOptions)
@@ -98,6 +105,7 @@ class FrameRecord:
     views: list[RenderedView]
     crops: list[dict]
     pairs: list[tuple[int, int, np.ndarray]]
+    patches: dict | None = None
 
 
 def render_scene(
@@ -242,10 +250,32 @@ def generate_shard(
     model = model or HandModel.default()
     rng = np.random.default_rng([config.seed, shard])
     texture = hand_texture(model)
-    frames = [
-        make_frame(rng, model, config, texture, np.random.default_rng([config.seed, shard, i, 1]))
-        for i in range(config.frames_per_shard)
-    ]
+    proposals = None
+    if config.verifier_patches:
+        from direg3d.detector.patch_data import ProposalModel
+
+        if config.proposal_model is None:
+            from direg3d.assets import shipped_detector
+
+            proposals = ProposalModel.load(shipped_detector())
+        else:
+            proposals = ProposalModel.load(config.proposal_model)
+    frames = []
+    for i in range(config.frames_per_shard):
+        fr = make_frame(
+            rng, model, config, texture, np.random.default_rng([config.seed, shard, i, 1])
+        )
+        if proposals is not None:
+            from direg3d.detector.patch_data import frame_patches
+
+            fr.patches = frame_patches(
+                np.random.default_rng([config.seed, shard, i, 2]),
+                fr.views,
+                fr.scene.rig,
+                [h.side for h in fr.scene.hands],
+                proposals,
+            )
+        frames.append(fr)
     arrays = _to_arrays(frames, config, model)
     path = Path(out_dir) / f"shard_{shard:05d}"
     path.mkdir(parents=True, exist_ok=True)
@@ -334,6 +364,14 @@ def _to_arrays(frames: list[FrameRecord], config: SynthConfig, model: HandModel)
                 _, affine[fi, k] = detector_view(vw.image, turns, out=canvas[fi, k])
         arrays["frame_detector"] = canvas
         arrays["frame_detector_affine"] = affine
+    if config.verifier_patches:
+        from direg3d.detector.patch_data import PATCH_ARRAYS
+
+        for name, (dtype, tail) in PATCH_ARRAYS.items():
+            parts = [fr.patches[name] for fr in frames]
+            if name == "patch_frame":
+                parts = [p + fi for fi, p in enumerate(parts)]
+            arrays[name] = np.concatenate(parts).astype(dtype).reshape((-1, *tail))
     return arrays
 
 
@@ -376,6 +414,7 @@ def _shard_stats(arrays: dict) -> dict:
         "left_hands": int((arrays["hand_side"] == 1).sum()),
         "crops": int(arrays["crop_frame"].shape[0]),
         "stereo_pairs": int(arrays["pair_crops"].shape[0]),
+        "patches": int(arrays["patch_frame"].shape[0]) if "patch_frame" in arrays else 0,
         "wrist_depth_hist": np.histogram(depth, bins=10, range=(0.1, 0.8))[0].tolist(),
         "visible_share_hist": np.histogram(vis, bins=10, range=(0, 1))[0].tolist(),
     }
@@ -394,7 +433,13 @@ class SynthDataset:
     """
 
     #: arrays read on demand (row-indexable, not NumPy arrays)
-    LAZY_ARRAYS = ("crop_image", "hand_vertices_rig", "frame_images", "frame_detector")
+    LAZY_ARRAYS = (
+        "crop_image",
+        "hand_vertices_rig",
+        "frame_images",
+        "frame_detector",
+        "patch_image",
+    )
 
     def __init__(self, root: str | Path) -> None:
         self.root = Path(root)
@@ -426,6 +471,7 @@ class SynthDataset:
             "hand_frame": "frames",
             "crop_hand": "hands",
             "pair_crops": "crops",
+            "patch_frame": "frames",
         }
         self.arrays: dict[str, np.ndarray | ShardedArray] = {}
         for name, paths in files.items():

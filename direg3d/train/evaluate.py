@@ -365,6 +365,13 @@ def main(argv: list[str] | None = None) -> None:
         help="also evaluate the hand detector (default: the shipped int8 build; or its ONNX "
         "file) on the data set's detector frames: the JSON's 'detector' section",
     )
+    p.add_argument(
+        "--verifier",
+        default="shipped",
+        help="with --detector: the hand verifier as the runtime uses it ('shipped', the "
+        "default, where one ships and the data set has raw frames; 'none'; or its ONNX file, "
+        "which needs a data set made with --store-frames)",
+    )
     a = p.parse_args(argv)
     try:
         detector = None
@@ -391,11 +398,17 @@ def main(argv: list[str] | None = None) -> None:
         report["first_frames"] = cfg.first_frames
     if detector is not None:
         from direg3d.detector.evaluate import evaluate_detector
+        from direg3d.detector.verify import HandVerifier
 
         try:
+            verifier = _verifier(a.verifier, data)
             report["detector"] = evaluate_detector(
-                detector, data, picture=cfg.out / "detections.png"
+                detector,
+                data,
+                picture=cfg.out / "detections.png",
+                verifier=None if verifier is None else HandVerifier(verifier),
             )
+            report["detector"].setdefault("verifier", None)
         except ValueError as exc:
             raise SystemExit(f"direg3d-eval: {exc}") from None
     cfg.out.mkdir(parents=True, exist_ok=True)
@@ -409,6 +422,24 @@ def main(argv: list[str] | None = None) -> None:
     if detector is not None:
         short["detector"] = report["detector"]
     print(json.dumps(short, indent=1))
+
+
+def _verifier(choice: str, data: SynthDataset) -> Path | None:
+    """The verifier file ``direg3d-eval --verifier`` names (module docstring of ``main``)."""
+    if choice == "none":
+        return None
+    if choice == "shipped":
+        from direg3d.assets import shipped_verifier
+
+        path = shipped_verifier()
+        if path is not None and "frame_images" not in data.arrays:
+            print("direg3d-eval: the data set has no raw frames: the detector without its verifier")
+            return None
+        return path
+    path = Path(choice)
+    if not path.is_file():
+        raise ValueError(f"verifier: no such file {path}")
+    return path
 
 
 if __name__ == "__main__":

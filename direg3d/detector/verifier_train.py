@@ -1,0 +1,396 @@
+"""``direg3d-train-verifier --data DIR [--data DIR ...] --out DIR [--steps N]``.
+
+Trains the hand verifier (``detector/verifier_network.py``) on the patches of ``direg3d-synth
+--verifier-patches`` data sets (``detector/patch_data.py``). Targets per patch, from its IoU with
+the best matching hand's box:
+
+* hand: 1 at IoU >= ``POSITIVE_IOU`` with a required hand, 0 under ``NEGATIVE_IOU``, not trained
+  between (or on a hand too small to be required);
+* side (binary cross-entropy) where the patch is on a hand (IoU >= ``SIDE_IOU``);
+* box (L1 on the centre offset and log side ratio) where IoU >= ``BOX_IOU``.
+
+Augmentation: a horizontal flip that swaps the side and the sign of the x offset (a mirrored
+right hand is a left hand), gain, gamma, sensor noise. bf16 autocast where the CPU has it. A
+share of the frames is held out; every ``val_every`` steps the held-out figures on the
+detector's own candidates (``SOURCE_DETECTOR``: what the runtime shows it) are logged and the
+checkpoint with the best hand accuracy + side accuracy is kept as ``verifier.pt``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from tqdm import tqdm
+
+from direg3d.configfile import from_namespace
+from direg3d.contract import VERIFIER_FORMAT_VERSION
+from direg3d.detector.decode import box_iou
+from direg3d.detector.patch_data import SOURCE_DETECTOR
+from direg3d.detector.patches import refined_boxes
+from direg3d.detector.train import _jsonable, _schedule_done
+from direg3d.detector.verifier_network import DEFAULT_VERIFIER_WIDTHS, HandVerifierNet
+from direg3d.machine import has_bf16
+
+CHECKPOINT_KIND = "direg3d-verifier"
+POSITIVE_IOU = 0.5
+NEGATIVE_IOU = 0.3
+SIDE_IOU = 0.3
+BOX_IOU = 0.15
+
+
+@dataclass(frozen=True)
+class VerifierTrainConfig:
+    """Options of ``direg3d-train-verifier``."""
+
+    data: tuple[Path, ...] = ()
+    out: Path = Path("runs/verifier")
+    steps: int = 6000
+    batch_size: int = 256
+    lr: float = 3e-3
+    weight_decay: float = 1e-4
+    warmup_steps: int = 200
+    side_weight: float = 1.0
+    box_weight: float = 2.0
+    widths: tuple[int, int, int, int] = DEFAULT_VERIFIER_WIDTHS
+    val_share: float = 0.03
+    val_every: int = 500
+    seed: int = 0
+    bf16: str = "auto"  # auto | on | off
+    threads: int = 0  # torch threads (0: torch's default)
+    init: Path | None = None  # start from this verifier checkpoint
+    # > 0: the cosine runs over this much wall time and training stops when it is spent
+    max_minutes: float = 0.0
+
+    def __post_init__(self) -> None:
+        if not self.data:
+            raise ValueError("data: expected at least one direg3d-synth data set, got none")
+        for d in self.data:
+            if not Path(d).is_dir():
+                raise ValueError(f"data: no such folder {d}")
+        for name in ("steps", "batch_size", "val_every"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+                raise ValueError(f"{name}: expected a whole number >= 1, got {v!r}")
+        if not 0 < self.val_share < 0.5:
+            raise ValueError(f"val_share: expected in (0, 0.5), got {self.val_share!r}")
+        w = self.widths
+        if len(w) != 4 or any(isinstance(x, bool) or not isinstance(x, int) or x < 1 for x in w):
+            raise ValueError(f"widths: expected 4 whole channel counts >= 1, got {w!r}")
+        if self.bf16 not in ("auto", "on", "off"):
+            raise ValueError(f"bf16: expected auto, on or off, got {self.bf16!r}")
+        if self.init is not None and not Path(self.init).is_file():
+            raise ValueError(f"init: no such file {self.init}")
+        if not (isinstance(self.max_minutes, (int, float)) and self.max_minutes >= 0):
+            raise ValueError(f"max_minutes: expected >= 0, got {self.max_minutes!r}")
+
+
+@dataclass
+class PatchData:
+    """Patches (N, 64, 64) uint8 in RAM and their labels (``patch_data.PATCH_ARRAYS``), with a
+    frame number distinct across the data sets (``frame``)."""
+
+    image: np.ndarray
+    frame: np.ndarray
+    source: np.ndarray
+    box: np.ndarray
+    affine: np.ndarray
+    iou: np.ndarray
+    side: np.ndarray
+    required: np.ndarray
+    target: np.ndarray
+    det_score: np.ndarray
+    det_p_left: np.ndarray
+
+    def take(self, idx) -> PatchData:
+        return PatchData(*(getattr(self, f)[idx] for f in self.__dataclass_fields__))
+
+    def hand_target(self) -> np.ndarray:
+        """(N,) float32: 1 hand, 0 not a hand, NaN not trained."""
+        t = np.full(len(self.iou), np.nan, np.float32)
+        t[(self.iou >= POSITIVE_IOU) & self.required] = 1.0
+        t[self.iou < NEGATIVE_IOU] = 0.0
+        return t
+
+
+def load_patches(paths: tuple[Path, ...]) -> PatchData:
+    """All verifier patches of the data sets, read into RAM (a patch is 4 kB)."""
+    from direg3d.synth.dataset import SynthDataset
+
+    parts, offset = [], 0
+    for p in paths:
+        d = SynthDataset(p)
+        if "patch_image" not in d.arrays:
+            raise ValueError(
+                f"data {p}: no verifier patches; generate it with direg3d-synth --verifier-patches"
+            )
+        parts.append(
+            PatchData(
+                np.asarray(d["patch_image"]),
+                np.asarray(d["patch_frame"]) + offset,
+                *(
+                    np.asarray(d[f"patch_{k}"])
+                    for k in (
+                        "source",
+                        "box",
+                        "affine",
+                        "iou",
+                        "side",
+                        "required",
+                        "target",
+                        "det_score",
+                        "det_p_left",
+                    )
+                ),
+            )
+        )
+        offset += int(d["frame_cameras"].shape[0])
+    return PatchData(
+        *(np.concatenate([getattr(q, f) for q in parts]) for f in PatchData.__dataclass_fields__)
+    )
+
+
+def augment(
+    rng: np.random.Generator, images: torch.Tensor, side: np.ndarray, target: np.ndarray,
+    gen: torch.Generator | None = None,
+) -> tuple[torch.Tensor, np.ndarray, np.ndarray]:  # fmt: skip
+    """Flip (side swapped, x offset negated), gain, gamma, noise: patches (B, S, S) uint8 (a
+    tensor on the training device) -> (B, 1, S, S) float32 0-255 and the flipped labels."""
+    b = images.shape[0]
+    flip = rng.random(b) < 0.5
+    side = np.where(flip & (side >= 0), 1 - side, side).astype(side.dtype)
+    target = target.copy()
+    target[flip, 0] *= -1
+    x = images.float()
+    f = torch.as_tensor(flip, device=x.device)[:, None, None]
+    x = torch.where(f, x.flip(-1), x)
+    dev = x.device
+    gain = torch.as_tensor(np.exp(rng.normal(0, 0.3, (b, 1, 1))), dtype=torch.float32, device=dev)
+    gamma = torch.as_tensor(np.exp(rng.normal(0, 0.2, (b, 1, 1))), dtype=torch.float32, device=dev)
+    sigma = torch.as_tensor(rng.uniform(0, 5, (b, 1, 1)), dtype=torch.float32, device=dev)
+    x = 255.0 * torch.clamp(x / 255.0 * gain, 0, 1) ** gamma
+    x = x + torch.randn(x.shape, generator=gen, device=dev) * sigma
+    return torch.clamp(x, 0, 255)[:, None], side, target
+
+
+def verifier_loss(
+    out: torch.Tensor,
+    hand: np.ndarray,
+    side: np.ndarray,
+    iou: np.ndarray,
+    target: np.ndarray,
+    side_weight: float = 1.0,
+    box_weight: float = 2.0,
+) -> tuple[torch.Tensor, dict]:
+    """The three terms (module docstring) on a batch's outputs (B, 5)."""
+    out = out.float()
+    dev = out.device
+    h_ok = torch.as_tensor(np.isfinite(hand), device=dev)
+    h_t = torch.as_tensor(np.nan_to_num(hand), device=dev)
+    zero = out.sum() * 0
+    hand_l = F.binary_cross_entropy_with_logits(out[:, 0][h_ok], h_t[h_ok]) if h_ok.any() else zero
+    s_ok = (side >= 0) & (iou >= SIDE_IOU)
+    s_m = torch.as_tensor(s_ok, device=dev)
+    s_t = torch.as_tensor(np.maximum(side, 0).astype(np.float32), device=dev)
+    side_l = (
+        F.binary_cross_entropy_with_logits(out[:, 1][s_m], s_t[s_m])
+        if s_ok.any()
+        else out.sum() * 0
+    )
+    b_ok = (iou >= BOX_IOU) & np.isfinite(target).all(1)
+    b_m = torch.as_tensor(b_ok, device=dev)
+    b_t = torch.as_tensor(np.nan_to_num(target), device=dev)
+    box_l = (out[:, 2:][b_m] - b_t[b_m]).abs().sum(1).mean() if b_ok.any() else zero
+    total = hand_l + side_weight * side_l + box_weight * box_l
+    parts = {"hand": hand_l.item(), "side": side_l.item(), "box": box_l.item()}
+    return total, parts
+
+
+def predict(net: HandVerifierNet, patches: np.ndarray, batch: int = 1024) -> np.ndarray:
+    """Outputs (N, 5) of patches (N, S, S) uint8 (eval mode, fp32)."""
+    net.eval()
+    device = next(net.parameters()).device
+    out = []
+    with torch.no_grad():
+        for s in range(0, len(patches), batch):
+            x = torch.from_numpy(np.ascontiguousarray(patches[s : s + batch, None])).to(device)
+            out.append(net(x).float().cpu())
+    net.train()
+    return torch.cat(out).numpy() if out else np.zeros((0, 5), np.float32)
+
+
+def held_out_figures(out: np.ndarray, data: PatchData) -> dict:
+    """Figures of outputs (N, 5) on patches ``data``, on the detector's own candidates: the
+    hand verdict's accuracy at 0.5 (and the detector score's, for comparison), the side's on
+    hands (and the detector's), and the candidate boxes' mean IoU with their hand before and
+    after refinement."""
+    det = data.source == SOURCE_DETECTOR
+    hand = data.hand_target()
+    ok = det & np.isfinite(hand)
+    rep: dict = {"patches": int(det.sum())}
+    if ok.any():
+        rep["hand_accuracy"] = float(((out[ok, 0] > 0) == (hand[ok] > 0.5)).mean())
+        rep["detector_hand_accuracy"] = float(
+            ((data.det_score[ok] > 0.5) == (hand[ok] > 0.5)).mean()
+        )
+    on = det & (data.side >= 0) & (data.iou >= POSITIVE_IOU) & data.required
+    if on.any():
+        rep["side_accuracy"] = float(((out[on, 1] > 0) == (data.side[on] == 1)).mean())
+        rep["detector_side_accuracy"] = float(
+            ((data.det_p_left[on] > 0.5) == (data.side[on] == 1)).mean()
+        )
+    near = det & (data.iou >= 0.3) & np.isfinite(data.target).all(1)
+    if near.any():
+        new = refined_boxes(data.box[near], out[near, 2:], data.affine[near])
+        # the hand's box from the candidate box and its target (exact inverse)
+        hand_box = refined_boxes(data.box[near], data.target[near], data.affine[near])
+        rep["box_iou_before"] = float(data.iou[near].mean())
+        rep["box_iou_after"] = float(
+            np.mean([box_iou(a, b) for a, b in zip(new, hand_box, strict=True)])
+        )
+    return rep
+
+
+def save_verifier(path: Path, net: HandVerifierNet, extra: dict) -> None:
+    state = {k: v.detach().cpu() for k, v in net.state_dict().items()}
+    torch.save({"kind": CHECKPOINT_KIND, "format_version": VERIFIER_FORMAT_VERSION,
+                "widths": list(net.widths), "state_dict": state, "extra": json.dumps(extra)},
+               path)  # fmt: skip
+
+
+def load_verifier(path: Path) -> tuple[HandVerifierNet, dict]:
+    """A verifier checkpoint (read with ``weights_only=True``: no code runs)."""
+    try:
+        ck = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as exc:  # torch raises several types for a foreign file
+        first = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
+        raise ValueError(
+            f"verifier checkpoint {path}: cannot read it ({type(exc).__name__}: {first})"
+        ) from None
+    if not isinstance(ck, dict) or ck.get("kind") != CHECKPOINT_KIND:
+        raise ValueError(f"verifier checkpoint {path}: not a direg3d verifier checkpoint")
+    if ck.get("format_version") != VERIFIER_FORMAT_VERSION:
+        raise ValueError(
+            f"verifier checkpoint {path}: format_version {ck.get('format_version')!r}, "
+            f"expected {VERIFIER_FORMAT_VERSION!r}"
+        )
+    net = HandVerifierNet(tuple(ck["widths"]))
+    net.load_state_dict(ck["state_dict"])
+    return net.eval(), json.loads(ck.get("extra", "{}"))
+
+
+def train(cfg: VerifierTrainConfig) -> dict:
+    torch.manual_seed(cfg.seed)
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
+    rng = np.random.default_rng(cfg.seed)
+    data = load_patches(cfg.data)
+    frames = np.unique(data.frame)
+    val_frames = rng.choice(frames, max(1, int(cfg.val_share * len(frames))), replace=False)
+    is_val = np.isin(data.frame, val_frames)
+    train_idx, val_idx = np.flatnonzero(~is_val), np.flatnonzero(is_val)
+    val = data.take(val_idx)
+    hand = data.hand_target()
+    net = HandVerifierNet(cfg.widths)
+    if cfg.init is not None:
+        init = load_verifier(cfg.init)[0]
+        if init.widths != net.widths:
+            raise ValueError(f"init: a verifier of widths {init.widths}, expected {net.widths}")
+        net.load_state_dict(init.state_dict())
+    device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    net.to(device)
+    gen = torch.Generator(device=device).manual_seed(cfg.seed)
+    opt = torch.optim.AdamW(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    fast_bf16 = torch.cuda.is_bf16_supported() if device.type == "cuda" else has_bf16()
+    bf16 = cfg.bf16 == "on" or (cfg.bf16 == "auto" and fast_bf16)
+    cfg.out.mkdir(parents=True, exist_ok=True)
+    log = (cfg.out / "log.jsonl").open("w")
+    best, best_val = -1.0, None
+    t0 = time.perf_counter()
+    summary = {"config": _jsonable(cfg), "patches": len(data.iou), "train_patches": len(train_idx),
+               "val_patches": len(val_idx), "bf16": bf16, "device": str(device)}  # fmt: skip
+    with tqdm(range(1, cfg.steps + 1), desc="direg3d-train-verifier") as bar:
+        for step in bar:
+            done = _schedule_done(cfg, step, time.perf_counter() - t0)
+            last = step == cfg.steps or done >= 1.0
+            lr = cfg.lr * min(1.0, step / cfg.warmup_steps)
+            lr *= 0.5 * (1 + math.cos(math.pi * min(done, 1.0)))
+            for group in opt.param_groups:
+                group["lr"] = lr
+            idx = rng.choice(train_idx, cfg.batch_size)
+            x, side, target = augment(
+                rng, torch.from_numpy(data.image[idx]).to(device), data.side[idx],
+                data.target[idx], gen,
+            )  # fmt: skip
+            with torch.autocast(device.type, dtype=torch.bfloat16, enabled=bf16):
+                out = net(x)
+            loss, parts = verifier_loss(
+                out, hand[idx], side, data.iou[idx], target, cfg.side_weight, cfg.box_weight
+            )
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            if step % 20 == 0:
+                bar.set_postfix(
+                    loss=f"{loss.item():.3f}", **{k: f"{v:.3f}" for k, v in parts.items()}
+                )
+                log.write(json.dumps({"step": step, "lr": lr, "loss": loss.item(), **parts,
+                                      "wall_s": time.perf_counter() - t0}) + "\n")  # fmt: skip
+            if step % cfg.val_every == 0 or last:
+                figures = held_out_figures(predict(net, val.image), val)
+                log.write(json.dumps({"step": step, "val": figures}) + "\n")
+                log.flush()
+                tqdm.write(f"step {step}: " + json.dumps(figures))
+                score = figures.get("hand_accuracy", 0) + figures.get("side_accuracy", 0)
+                if score > best:
+                    best, best_val = score, {"step": step, **figures}
+                    save_verifier(cfg.out / "verifier.pt", net, {**summary, "val": best_val})
+            if last:
+                break
+    log.close()
+    summary.update(wall_s=time.perf_counter() - t0, steps_run=step, best=best_val)
+    (cfg.out / "summary.json").write_text(json.dumps(summary, indent=1))
+    return summary
+
+
+def main(argv: list[str] | None = None) -> None:
+    d = VerifierTrainConfig.__dataclass_fields__
+    p = argparse.ArgumentParser(prog="direg3d-train-verifier", description=__doc__.splitlines()[0])
+    p.add_argument("--data", type=Path, action="append", required=True, help="repeatable")
+    p.add_argument("--out", type=Path, default=d["out"].default)
+    p.add_argument("--steps", type=int, default=d["steps"].default)
+    p.add_argument("--batch-size", type=int, default=d["batch_size"].default)
+    p.add_argument("--lr", type=float, default=d["lr"].default)
+    p.add_argument("--side-weight", type=float, default=d["side_weight"].default)
+    p.add_argument("--box-weight", type=float, default=d["box_weight"].default)
+    p.add_argument("--widths", type=int, nargs=4, default=list(d["widths"].default))
+    p.add_argument("--val-every", type=int, default=d["val_every"].default)
+    p.add_argument("--val-share", type=float, default=d["val_share"].default)
+    p.add_argument("--seed", type=int, default=d["seed"].default)
+    p.add_argument("--bf16", default=d["bf16"].default, choices=("auto", "on", "off"))
+    p.add_argument("--threads", type=int, default=d["threads"].default)
+    p.add_argument("--init", type=Path, default=None, help="start from a verifier checkpoint")
+    p.add_argument(
+        "--max-minutes",
+        type=float,
+        default=d["max_minutes"].default,
+        help="the schedule runs over this wall time, then training stops (--steps bounds it)",
+    )
+    a = p.parse_args(argv)
+    try:
+        cfg = from_namespace(VerifierTrainConfig, a, data=tuple(a.data), widths=tuple(a.widths))
+        summary = train(cfg)
+    except ValueError as exc:
+        raise SystemExit(f"direg3d-train-verifier: {exc}") from None
+    print(json.dumps(summary["best"], indent=1))
+
+
+if __name__ == "__main__":
+    main()

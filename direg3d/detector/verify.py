@@ -1,0 +1,169 @@
+"""The hand verifier at run time: the detector's candidates looked at again at full resolution.
+
+Between decoding and cross-view confirmation (``stereo.decode_views``' ``refine`` step), every
+candidate of a frame (raw-pixel boxes) gets its upright patch (``patches.cut_patch``); all of a
+frame's patches go through the verifier network in one ``session.run``, and each candidate's
+
+* score becomes ``sigmoid((1 - w) logit(s) + w v_hand)`` (``score_weight`` w: the detector's
+  and the verifier's evidence, as logits),
+* side logit becomes ``detector_side_weight x`` the detector's ``+ v_left``,
+* box moves to the verifier's hand box (``patches.refined_boxes``, ``refine_boxes``);
+
+then a candidate whose box now overlaps a better one's is that hand again and is dropped.
+
+NumPy, OpenCV and onnxruntime only.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Sequence
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+import numpy as np
+
+from direg3d.contract import VERIFIER_FORMAT_VERSION, VerifierContract
+from direg3d.detector.decode import SAME_HAND_IOU, Candidates, box_iou
+from direg3d.detector.patches import cut_patch, patch_affine, refined_boxes
+
+LOGIT_CLIP = 8.0
+
+
+def _logit(p) -> np.ndarray:
+    p = np.clip(np.asarray(p, np.float64), 1e-6, 1 - 1e-6)
+    return np.clip(np.log(p / (1 - p)), -LOGIT_CLIP, LOGIT_CLIP)
+
+
+def _sigmoid(x) -> np.ndarray:
+    return 1.0 / (1.0 + np.exp(-np.asarray(x, np.float64)))
+
+
+@dataclass(frozen=True)
+class VerifierOptions:
+    """How the verifier's verdict and the detector's evidence combine (module docstring).
+
+    score_weight: w in [0, 1] (0: the detector's score alone, 1: the verifier's alone).
+    detector_side_weight: the detector's side logit's weight beside the verifier's (>= 0).
+    refine_boxes: whether candidates move to the verifier's box. max_per_view: the most
+    candidates of a view that are looked at (best first; the rest keep the detector's figures).
+    floor: the least detector score of a candidate it looks at (the runtime decodes down to
+    it; an evaluation that decodes lower for its precision-recall curve leaves the rest as the
+    detector scored them, so both see the same detections).
+    """
+
+    score_weight: float = 0.5
+    detector_side_weight: float = 0.5
+    refine_boxes: bool = True
+    max_per_view: int = 4
+    floor: float = 0.2
+
+    def __post_init__(self) -> None:
+        if not 0 <= self.score_weight <= 1:
+            raise ValueError(f"score_weight: expected in [0, 1], got {self.score_weight!r}")
+        if not self.detector_side_weight >= 0:
+            raise ValueError(
+                f"detector_side_weight: expected >= 0, got {self.detector_side_weight!r}"
+            )
+        m = self.max_per_view
+        if isinstance(m, bool) or not isinstance(m, int) or m < 1:
+            raise ValueError(f"max_per_view: expected a whole number >= 1, got {m!r}")
+        if not 0 < self.floor < 1:
+            raise ValueError(f"floor: expected in (0, 1), got {self.floor!r}")
+
+
+def verifier_session(path: Path, threads: int = 2):
+    """The onnxruntime session of a verifier file and its contract, checked against the graph;
+    a foreign or broken file raises ``ValueError``."""
+    import onnxruntime as ort
+
+    from direg3d.runtime.session import session_options
+
+    source = f"verifier path {path}"
+    if not Path(path).is_file():
+        raise ValueError(f"{source}: no such file")
+    try:
+        session = ort.InferenceSession(
+            str(path), session_options(threads), providers=["CPUExecutionProvider"]
+        )
+    except Exception as exc:  # onnxruntime raises its own exception types
+        raise ValueError(f"{source}: onnxruntime cannot load it ({exc})") from None
+    meta = session.get_modelmeta().custom_metadata_map
+    if meta.get("format_version") != VERIFIER_FORMAT_VERSION:
+        raise ValueError(
+            f"{source}: not a direg3d hand verifier of this version (format_version "
+            f"{meta.get('format_version')!r}, expected {VERIFIER_FORMAT_VERSION!r})"
+        )
+    contract = VerifierContract.from_json(meta.get("contract", ""), source)
+    contract.check_session(session, source)
+    return session, contract
+
+
+class HandVerifier:
+    """Refines a frame's candidates with the verifier file ``path`` (``refine``)."""
+
+    def __init__(
+        self, path: str | Path, threads: int = 2, options: VerifierOptions | None = None
+    ) -> None:
+        self.path = Path(path)
+        self.session, self.contract = verifier_session(self.path, threads)
+        meta = self.session.get_modelmeta().custom_metadata_map
+        #: the combined score's operating threshold, chosen on held-out frames at export
+        self.threshold = float(meta["threshold"]) if "threshold" in meta else None
+        self.quantization = json.loads(meta.get("quantization", "null"))
+        if options is None and "options" in meta:  # the combination chosen at export
+            options = VerifierOptions(**json.loads(meta["options"]))
+        self.options = options or VerifierOptions()
+        self._batch = np.zeros((0, 1, self.contract.patch_size, self.contract.patch_size), np.uint8)
+
+    def verdicts(self, patches: np.ndarray) -> np.ndarray:
+        """(M, 5) float32 outputs of patches (M, S, S) uint8."""
+        if not len(patches):
+            return np.zeros((0, self.contract.outputs), np.float32)
+        return self.session.run(None, {"patches": patches[:, None]})[0]
+
+    def refine(
+        self, images: Sequence[np.ndarray], turns: Sequence[int], cands: Sequence[Candidates]
+    ) -> list[Candidates]:
+        """A frame's candidates per view (raw-pixel boxes, best first) -> the same refined;
+        ``images`` the views' raw frames (h, w) uint8, ``turns`` their quarter turns."""
+        o = self.options
+        size, context = self.contract.patch_size, self.contract.context
+        which = [
+            (v, int(i))
+            for v, c in enumerate(cands)
+            for i in np.flatnonzero(np.asarray(c.score) >= o.floor)[: o.max_per_view]
+        ]
+        if not which:
+            return list(cands)
+        patches = np.empty((len(which), size, size), np.uint8)
+        affines = np.empty((len(which), 2, 3))
+        for m, (v, i) in enumerate(which):
+            box = cands[v].box[i]
+            affines[m] = patch_affine(box, turns[v], size, context)
+            cut_patch(images[v], box, turns[v], size, context, out=patches[m])
+        out = self.verdicts(patches).astype(np.float64)
+        boxes = np.stack([cands[v].box[i] for v, i in which])
+        moved = refined_boxes(boxes, out[:, 2:], affines, size) if o.refine_boxes else boxes
+        score = [np.array(c.score, np.float64) for c in cands]
+        p_left = [np.array(c.p_left, np.float64) for c in cands]
+        box = [np.array(c.box, np.float64) for c in cands]
+        for m, (v, i) in enumerate(which):
+            w = o.score_weight
+            score[v][i] = _sigmoid((1 - w) * _logit(score[v][i]) + w * out[m, 0])
+            side = o.detector_side_weight * _logit(p_left[v][i]) + out[m, 1]
+            p_left[v][i] = _sigmoid(np.clip(side, -LOGIT_CLIP, LOGIT_CLIP))
+            box[v][i] = moved[m]
+        return [_suppress(replace(c, score=s, p_left=p, box=b))
+                for c, s, p, b in zip(cands, score, p_left, box, strict=True)]  # fmt: skip
+
+
+def _suppress(c: Candidates) -> Candidates:
+    """Best first again, and a candidate whose (refined) box overlaps a better one's at IoU >=
+    ``decode.SAME_HAND_IOU`` dropped: two boxes on one hand move to the same place."""
+    order = np.argsort(-c.score, kind="stable")
+    kept: list[int] = []
+    for k in order:
+        if all(box_iou(c.box[k], c.box[j]) < SAME_HAND_IOU for j in kept):
+            kept.append(int(k))
+    return Candidates(c.score[kept], c.p_left[kept], c.box[kept])
