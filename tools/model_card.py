@@ -255,6 +255,12 @@ def detector_lines(a: argparse.Namespace) -> list[str]:
             f"{e2e['p99']:.2f} ms, detector stage p50 {det['p50']:.2f} / p99 {det['p99']:.2f} "
             f"ms; on {bench.get('machine', {}).get('cpu', '?')}.",
         ]
+        worst = bench["stages_ms"].get("verifier_worst_case")
+        if worst:
+            lines[-1] += (
+                f" The detector stage and the end-to-end figure include the verifier's worst case "
+                f"(four candidates a camera), p50 {worst['p50']:.2f} / p99 {worst['p99']:.2f} ms."
+            )
         without = _load(a.detector_bench_without)
         if without:
             w = without["end_to_end_ms"]
