@@ -285,7 +285,8 @@ def test_augment_flips_the_frames_part_of_the_canvas_and_swaps_the_sides():
 
 
 def test_a_wall_time_schedule_stops_training_when_its_minutes_are_spent(small_detector, tmp_path):
-    from direg3d.detector.train import DetectorTrainConfig, _schedule_done, train
+    from direg3d.detector.train import DetectorTrainConfig, train
+    from direg3d.detector.trainer import schedule_done
 
     root = small_detector["root"]
     cfg = DetectorTrainConfig(
@@ -297,8 +298,8 @@ def test_a_wall_time_schedule_stops_training_when_its_minutes_are_spent(small_de
     assert s["best"]["step"] == s["steps_run"]  # the last step is validated and kept
     assert s["device"] in ("cpu", "cuda")
     # the cosine's progress: by steps, or by wall time
-    assert _schedule_done(replace(cfg, max_minutes=0.0), 50000, 1e9) == 0.5
-    assert _schedule_done(cfg, 1, 0.3) == pytest.approx(0.5)
+    assert schedule_done(replace(cfg, max_minutes=0.0), 50000, 1e9) == 0.5
+    assert schedule_done(cfg, 1, 0.3) == pytest.approx(0.5)
     with pytest.raises(ValueError, match="max_minutes"):
         replace(cfg, max_minutes=-1.0)
 

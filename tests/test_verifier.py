@@ -272,3 +272,51 @@ def test_verifier_options_and_files_refuse_bad_values(tmp_path, small_export):
         HandVerifier(tmp_path / "none.onnx")
     with pytest.raises(ValueError, match="not a direg3d hand verifier"):
         HandVerifier(small_export["fp32"])
+
+
+def test_the_runtime_detects_what_the_evaluation_decodes(small_verifier):
+    """``HandDetector.detect`` with a verifier on a frame's raw images gives the boxes and sides
+    that the evaluation's decoding of the same frame (stored canvases and frames) gives at the
+    runtime's threshold: one path, so the eval's figures are the runtime's."""
+    pytest.importorskip("numba")
+    from direg3d.assets import shipped_detector
+    from direg3d.detector.evaluate import decode_dataset, frame_views
+    from direg3d.detector.stereo import StereoOptions
+    from direg3d.detector.verify import HandVerifier
+    from direg3d.geometry import Rig, RigCamera
+    from direg3d.runtime.detector import HandDetector, detector_session
+    from direg3d.synth.dataset import SynthDataset
+
+    data = SynthDataset(small_verifier["data"])
+    verifier = HandVerifier(small_verifier.get("int8") or _fp32(small_verifier), 1)
+    session, _ = detector_session(shipped_detector(), 1)
+    canvas = np.asarray(data["frame_detector"])
+    maps = session.run(None, {"frames": canvas.reshape(-1, 1, *canvas.shape[2:])})[0]
+    threshold = 0.5
+    scores, boxes = decode_dataset(maps, data, StereoOptions(), floor=0.2, verifier=verifier)
+    t_rig_cam = np.asarray(data["frame_T_rig_cam"])
+    compared = 0
+    for f in range(canvas.shape[0]):
+        rig = Rig(tuple(RigCamera(f"c{k}", data.camera(f, k), t_rig_cam[f, k]) for k in range(2)))
+        det = HandDetector(shipped_detector(), rig, 1, threshold, stereo=StereoOptions(),
+                           verifier=verifier)  # fmt: skip
+        found, _ = det.detect(frame_views(data, f)[0])
+        got = {(rig.index(d.camera), ("right", "left").index(d.side)): d for d in found}
+        for k in range(2):
+            for s in range(2):
+                row = f * 2 + k
+                keep = scores[row, s] >= threshold
+                assert ((k, s) in got) == keep
+                if keep:
+                    compared += 1
+                    assert got[(k, s)].score == pytest.approx(scores[row, s])
+                    assert np.allclose(got[(k, s)].box, boxes[row, s])
+    assert compared > 0
+
+
+def _fp32(small_verifier):
+    from direg3d.detector.verifier_export import export_verifier
+
+    out = small_verifier["root"] / "export_fp32"
+    export_verifier(small_verifier["ckpt"], out, False, small_verifier["data"], threads=1)
+    return out / "verifier_fp32.onnx"

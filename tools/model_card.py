@@ -93,6 +93,22 @@ def _row(name: str, r: dict) -> str:
     )
 
 
+def _synth_commands(cards: list[dict], paths: list[str], flag: str) -> list[str]:
+    """The ``direg3d-synth`` command of each data set of a detector or verifier run (``flag``:
+    what it stored besides the crops), empty-frame sets with their ``--hands-p``."""
+    out = []
+    for card, path in zip(cards, paths, strict=False):
+        hp = card.get("scene", {}).get("hand_count_p")
+        extra = f" --hands-p {','.join(f'{x:g}' for x in hp)}" if hp and hp[0] == 1 else ""
+        shards = card.get("frames_per_shard")
+        extra = (f" --frames-per-shard {shards}" if shards else "") + f" {flag}{extra}"
+        out.append(
+            f"direg3d-synth --out {Path(path).name} --frames {card.get('frames')} --seed "
+            f"{card.get('seed')}{extra}"
+        )
+    return out
+
+
 def verifier_lines(a: argparse.Namespace) -> list[str]:
     """The hand verifier's paragraph, from its release files (none given: none)."""
     summary, export = _load(a.verifier_summary), _load(a.verifier_export)
@@ -109,14 +125,7 @@ def verifier_lines(a: argparse.Namespace) -> list[str]:
         "",
         "```",
     ]
-    for card, path in zip(cards, cfg["data"], strict=False):
-        hp = card.get("scene", {}).get("hand_count_p")
-        extra = f" --hands-p {','.join(f'{x:g}' for x in hp)}" if hp and hp[0] == 1 else ""
-        lines.append(
-            f"direg3d-synth --out {Path(path).name} --frames {card.get('frames')} --seed "
-            f"{card.get('seed')} --frames-per-shard {_frames_per_shard(card, path)} "
-            f"--verifier-patches{extra}"
-        )
+    lines += _synth_commands(cards, cfg["data"], "--verifier-patches")
     data = " ".join(f"--data {Path(p).name}" for p in cfg["data"])
     flags = f"--steps {cfg['steps']} --batch-size {cfg['batch_size']} --lr {cfg['lr']:g}"
     flags += f" --side-weight {cfg['side_weight']:g} --box-weight {cfg['box_weight']:g}"
@@ -165,13 +174,7 @@ def detector_lines(a: argparse.Namespace) -> list[str]:
         "",
         "```",
     ]
-    for card, path in zip(cards, cfg["data"], strict=False):
-        hp = card.get("scene", {}).get("hand_count_p")
-        extra = f" --hands-p {','.join(f'{x:g}' for x in hp)}" if hp and hp[0] == 1 else ""
-        lines.append(
-            f"direg3d-synth --out {Path(path).name} --frames {card.get('frames')} --seed "
-            f"{card.get('seed')} --detector-frames{extra}"
-        )
+    lines += _synth_commands(cards, cfg["data"], "--detector-frames")
     data = " ".join(f"--data {Path(p).name}" for p in cfg["data"])
     flags = f"--steps {cfg['steps']} --batch-size {cfg['batch_size']}"
     for key in ("lr", "offset_weight", "size_weight", "side_weight"):

@@ -14,9 +14,8 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -29,6 +28,15 @@ from direg3d.detector.frames import DETECTOR_SIZE, transform_boxes
 from direg3d.detector.metrics import choose_threshold, decode_raw, report_on, scores_by_threshold
 from direg3d.detector.network import DEFAULT_WIDTHS, HandDetectorNet
 from direg3d.detector.targets import ImageLabels, concat_labels, image_labels, target_maps
+from direg3d.detector.trainer import (
+    add_run_flags,
+    check_run_options,
+    check_widths,
+    jsonable,
+    learning_rate,
+    read_checkpoint,
+    save_network,
+)
 from direg3d.machine import has_bf16
 
 CHECKPOINT_KIND = "direg3d-detector"
@@ -61,26 +69,8 @@ class DetectorTrainConfig:
     max_minutes: float = 0.0
 
     def __post_init__(self) -> None:
-        if not self.data:
-            raise ValueError("data: expected at least one direg3d-synth data set, got none")
-        for d in self.data:
-            if not Path(d).is_dir():
-                raise ValueError(f"data: no such folder {d}")
-        for name in ("steps", "batch_size", "val_every"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
-                raise ValueError(f"{name}: expected a whole number >= 1, got {v!r}")
-        if not 0 < self.val_share < 0.5:
-            raise ValueError(f"val_share: expected in (0, 0.5), got {self.val_share!r}")
-        w = self.widths
-        if len(w) != 5 or any(isinstance(x, bool) or not isinstance(x, int) or x < 1 for x in w):
-            raise ValueError(f"widths: expected 5 whole channel counts >= 1, got {w!r}")
-        if self.bf16 not in ("auto", "on", "off"):
-            raise ValueError(f"bf16: expected auto, on or off, got {self.bf16!r}")
-        if self.init is not None and not Path(self.init).is_file():
-            raise ValueError(f"init: no such file {self.init}")
-        if not (isinstance(self.max_minutes, (int, float)) and self.max_minutes >= 0):
-            raise ValueError(f"max_minutes: expected >= 0, got {self.max_minutes!r}")
+        check_run_options(self)
+        check_widths(self.widths, 5)
 
 
 @dataclass
@@ -204,23 +194,12 @@ def predict(net: HandDetectorNet, canvas: np.ndarray, batch: int = 256) -> np.nd
 
 
 def save_detector(path: Path, net: HandDetectorNet, extra: dict) -> None:
-    state = {k: v.detach().cpu() for k, v in net.state_dict().items()}
-    torch.save({"kind": CHECKPOINT_KIND, "format_version": DETECTOR_FORMAT_VERSION,
-                "widths": list(net.widths), "state_dict": state, "extra": json.dumps(extra)},
-               path)  # fmt: skip
+    save_network(path, CHECKPOINT_KIND, DETECTOR_FORMAT_VERSION, net, extra)
 
 
 def load_detector(path: Path) -> tuple[HandDetectorNet, dict]:
     """A detector checkpoint (read with ``weights_only=True``: no code runs)."""
-    try:
-        ck = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as exc:  # torch raises several types for a foreign file
-        first = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
-        raise ValueError(
-            f"detector checkpoint {path}: cannot read it ({type(exc).__name__}: {first})"
-        ) from None
-    if not isinstance(ck, dict) or ck.get("kind") != CHECKPOINT_KIND:
-        raise ValueError(f"detector checkpoint {path}: not a direg3d detector checkpoint")
+    ck = read_checkpoint(path, CHECKPOINT_KIND, "detector checkpoint")
     # a checkpoint without a format is format 1's (saved before checkpoints carried it)
     why = detector_format_problem(ck.get("format_version", "direg3d-detector-1"))
     if why:
@@ -259,14 +238,11 @@ def train(cfg: DetectorTrainConfig) -> dict:
     log = (cfg.out / "log.jsonl").open("w")
     best, best_val = -1.0, None
     t0 = time.perf_counter()
-    summary = {"config": _jsonable(cfg), "images": n, "train_images": len(train_idx),
+    summary = {"config": jsonable(cfg), "images": n, "train_images": len(train_idx),
                "val_images": len(val_idx), "bf16": bf16, "device": str(device)}  # fmt: skip
     with tqdm(range(1, cfg.steps + 1), desc="direg3d-train-detector") as bar:
         for step in bar:
-            done = _schedule_done(cfg, step, time.perf_counter() - t0)
-            last = step == cfg.steps or done >= 1.0
-            lr = cfg.lr * min(1.0, step / cfg.warmup_steps)
-            lr *= 0.5 * (1 + math.cos(math.pi * min(done, 1.0)))
+            lr, last = learning_rate(cfg, step, time.perf_counter() - t0)
             for group in opt.param_groups:
                 group["lr"] = lr
             idx = rng.choice(train_idx, cfg.batch_size)
@@ -317,43 +293,14 @@ def train(cfg: DetectorTrainConfig) -> dict:
     return summary
 
 
-def _schedule_done(cfg: DetectorTrainConfig, step: int, elapsed_s: float) -> float:
-    """How far the cosine schedule has run (0-1): over ``steps``, or with ``max_minutes`` over
-    that wall time."""
-    if cfg.max_minutes > 0:
-        return elapsed_s / (60.0 * cfg.max_minutes)
-    return step / cfg.steps
-
-
-def _jsonable(cfg: DetectorTrainConfig) -> dict:
-    return {k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(cfg).items()} | {
-        "data": [str(p) for p in cfg.data]
-    }
-
-
 def main(argv: list[str] | None = None) -> None:
     d = DetectorTrainConfig.__dataclass_fields__
     p = argparse.ArgumentParser(prog="direg3d-train-detector", description=__doc__.splitlines()[0])
-    p.add_argument("--data", type=Path, action="append", required=True, help="repeatable")
-    p.add_argument("--out", type=Path, default=d["out"].default)
-    p.add_argument("--steps", type=int, default=d["steps"].default)
-    p.add_argument("--batch-size", type=int, default=d["batch_size"].default)
-    p.add_argument("--lr", type=float, default=d["lr"].default)
+    add_run_flags(p, d, "detector")
     p.add_argument("--offset-weight", type=float, default=d["offset_weight"].default)
     p.add_argument("--size-weight", type=float, default=d["size_weight"].default)
     p.add_argument("--side-weight", type=float, default=d["side_weight"].default)
     p.add_argument("--widths", type=int, nargs=5, default=list(d["widths"].default))
-    p.add_argument("--val-every", type=int, default=d["val_every"].default)
-    p.add_argument("--seed", type=int, default=d["seed"].default)
-    p.add_argument("--bf16", default=d["bf16"].default, choices=("auto", "on", "off"))
-    p.add_argument("--threads", type=int, default=d["threads"].default)
-    p.add_argument("--init", type=Path, default=None, help="start from a detector checkpoint")
-    p.add_argument(
-        "--max-minutes",
-        type=float,
-        default=d["max_minutes"].default,
-        help="the schedule runs over this wall time, then training stops (--steps bounds it)",
-    )
     a = p.parse_args(argv)
     try:
         cfg = from_namespace(DetectorTrainConfig, a, data=tuple(a.data), widths=tuple(a.widths))

@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -35,7 +34,15 @@ from direg3d.contract import VERIFIER_FORMAT_VERSION
 from direg3d.detector.decode import box_iou
 from direg3d.detector.patch_data import SOURCE_DETECTOR
 from direg3d.detector.patches import refined_boxes
-from direg3d.detector.train import _jsonable, _schedule_done
+from direg3d.detector.trainer import (
+    add_run_flags,
+    check_run_options,
+    check_widths,
+    jsonable,
+    learning_rate,
+    read_checkpoint,
+    save_network,
+)
 from direg3d.detector.verifier_network import DEFAULT_VERIFIER_WIDTHS, HandVerifierNet
 from direg3d.machine import has_bf16
 
@@ -70,26 +77,8 @@ class VerifierTrainConfig:
     max_minutes: float = 0.0
 
     def __post_init__(self) -> None:
-        if not self.data:
-            raise ValueError("data: expected at least one direg3d-synth data set, got none")
-        for d in self.data:
-            if not Path(d).is_dir():
-                raise ValueError(f"data: no such folder {d}")
-        for name in ("steps", "batch_size", "val_every"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
-                raise ValueError(f"{name}: expected a whole number >= 1, got {v!r}")
-        if not 0 < self.val_share < 0.5:
-            raise ValueError(f"val_share: expected in (0, 0.5), got {self.val_share!r}")
-        w = self.widths
-        if len(w) != 4 or any(isinstance(x, bool) or not isinstance(x, int) or x < 1 for x in w):
-            raise ValueError(f"widths: expected 4 whole channel counts >= 1, got {w!r}")
-        if self.bf16 not in ("auto", "on", "off"):
-            raise ValueError(f"bf16: expected auto, on or off, got {self.bf16!r}")
-        if self.init is not None and not Path(self.init).is_file():
-            raise ValueError(f"init: no such file {self.init}")
-        if not (isinstance(self.max_minutes, (int, float)) and self.max_minutes >= 0):
-            raise ValueError(f"max_minutes: expected >= 0, got {self.max_minutes!r}")
+        check_run_options(self)
+        check_widths(self.widths, 4)
 
 
 @dataclass
@@ -259,23 +248,12 @@ def held_out_figures(out: np.ndarray, data: PatchData) -> dict:
 
 
 def save_verifier(path: Path, net: HandVerifierNet, extra: dict) -> None:
-    state = {k: v.detach().cpu() for k, v in net.state_dict().items()}
-    torch.save({"kind": CHECKPOINT_KIND, "format_version": VERIFIER_FORMAT_VERSION,
-                "widths": list(net.widths), "state_dict": state, "extra": json.dumps(extra)},
-               path)  # fmt: skip
+    save_network(path, CHECKPOINT_KIND, VERIFIER_FORMAT_VERSION, net, extra)
 
 
 def load_verifier(path: Path) -> tuple[HandVerifierNet, dict]:
     """A verifier checkpoint (read with ``weights_only=True``: no code runs)."""
-    try:
-        ck = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as exc:  # torch raises several types for a foreign file
-        first = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
-        raise ValueError(
-            f"verifier checkpoint {path}: cannot read it ({type(exc).__name__}: {first})"
-        ) from None
-    if not isinstance(ck, dict) or ck.get("kind") != CHECKPOINT_KIND:
-        raise ValueError(f"verifier checkpoint {path}: not a direg3d verifier checkpoint")
+    ck = read_checkpoint(path, CHECKPOINT_KIND, "verifier checkpoint")
     if ck.get("format_version") != VERIFIER_FORMAT_VERSION:
         raise ValueError(
             f"verifier checkpoint {path}: format_version {ck.get('format_version')!r}, "
@@ -314,14 +292,11 @@ def train(cfg: VerifierTrainConfig) -> dict:
     log = (cfg.out / "log.jsonl").open("w")
     best, best_val = -1.0, None
     t0 = time.perf_counter()
-    summary = {"config": _jsonable(cfg), "patches": len(data.iou), "train_patches": len(train_idx),
+    summary = {"config": jsonable(cfg), "patches": len(data.iou), "train_patches": len(train_idx),
                "val_patches": len(val_idx), "bf16": bf16, "device": str(device)}  # fmt: skip
     with tqdm(range(1, cfg.steps + 1), desc="direg3d-train-verifier") as bar:
         for step in bar:
-            done = _schedule_done(cfg, step, time.perf_counter() - t0)
-            last = step == cfg.steps or done >= 1.0
-            lr = cfg.lr * min(1.0, step / cfg.warmup_steps)
-            lr *= 0.5 * (1 + math.cos(math.pi * min(done, 1.0)))
+            lr, last = learning_rate(cfg, step, time.perf_counter() - t0)
             for group in opt.param_groups:
                 group["lr"] = lr
             idx = rng.choice(train_idx, cfg.batch_size)
@@ -363,26 +338,11 @@ def train(cfg: VerifierTrainConfig) -> dict:
 def main(argv: list[str] | None = None) -> None:
     d = VerifierTrainConfig.__dataclass_fields__
     p = argparse.ArgumentParser(prog="direg3d-train-verifier", description=__doc__.splitlines()[0])
-    p.add_argument("--data", type=Path, action="append", required=True, help="repeatable")
-    p.add_argument("--out", type=Path, default=d["out"].default)
-    p.add_argument("--steps", type=int, default=d["steps"].default)
-    p.add_argument("--batch-size", type=int, default=d["batch_size"].default)
-    p.add_argument("--lr", type=float, default=d["lr"].default)
+    add_run_flags(p, d, "verifier")
     p.add_argument("--side-weight", type=float, default=d["side_weight"].default)
     p.add_argument("--box-weight", type=float, default=d["box_weight"].default)
     p.add_argument("--widths", type=int, nargs=4, default=list(d["widths"].default))
-    p.add_argument("--val-every", type=int, default=d["val_every"].default)
     p.add_argument("--val-share", type=float, default=d["val_share"].default)
-    p.add_argument("--seed", type=int, default=d["seed"].default)
-    p.add_argument("--bf16", default=d["bf16"].default, choices=("auto", "on", "off"))
-    p.add_argument("--threads", type=int, default=d["threads"].default)
-    p.add_argument("--init", type=Path, default=None, help="start from a verifier checkpoint")
-    p.add_argument(
-        "--max-minutes",
-        type=float,
-        default=d["max_minutes"].default,
-        help="the schedule runs over this wall time, then training stops (--steps bounds it)",
-    )
     a = p.parse_args(argv)
     try:
         cfg = from_namespace(VerifierTrainConfig, a, data=tuple(a.data), widths=tuple(a.widths))

@@ -75,19 +75,10 @@ class VerifierOptions:
 def verifier_session(path: Path, threads: int = 2):
     """The onnxruntime session of a verifier file and its contract, checked against the graph;
     a foreign or broken file raises ``ValueError``."""
-    import onnxruntime as ort
-
-    from direg3d.runtime.session import session_options
+    from direg3d.runtime.session import open_session
 
     source = f"verifier path {path}"
-    if not Path(path).is_file():
-        raise ValueError(f"{source}: no such file")
-    try:
-        session = ort.InferenceSession(
-            str(path), session_options(threads), providers=["CPUExecutionProvider"]
-        )
-    except Exception as exc:  # onnxruntime raises its own exception types
-        raise ValueError(f"{source}: onnxruntime cannot load it ({exc})") from None
+    session = open_session(path, threads, source)
     meta = session.get_modelmeta().custom_metadata_map
     if meta.get("format_version") != VERIFIER_FORMAT_VERSION:
         raise ValueError(

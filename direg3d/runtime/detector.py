@@ -27,7 +27,7 @@ from direg3d.detector.stereo import StereoOptions, decode_views
 from direg3d.detector.verify import HandVerifier, VerifierOptions
 from direg3d.geometry import Rig
 from direg3d.runtime.results import Detection
-from direg3d.runtime.session import session_options
+from direg3d.runtime.session import open_session
 
 
 def _default_detector() -> Path:
@@ -112,14 +112,7 @@ def detector_session(
     contract, checked against the graph; a foreign or broken file raises ``ValueError``."""
     source = f"detector model_path {path}"
     if session is None:
-        if not Path(path).is_file():
-            raise ValueError(f"{source}: no such file")
-        try:
-            session = ort.InferenceSession(
-                str(path), session_options(threads), providers=["CPUExecutionProvider"]
-            )
-        except Exception as exc:  # onnxruntime raises its own exception types
-            raise ValueError(f"{source}: onnxruntime cannot load it ({exc})") from None
+        session = open_session(path, threads, source)
     meta = session.get_modelmeta().custom_metadata_map
     why = detector_format_problem(meta.get("format_version"))
     if why:

@@ -34,6 +34,19 @@ def session_options(threads: int) -> ort.SessionOptions:
     return opts
 
 
+def open_session(path: Path, threads: int, source: str) -> ort.InferenceSession:
+    """An onnxruntime session of the file ``path`` with :func:`session_options`; a missing or
+    unloadable file raises ``ValueError`` naming ``source``."""
+    if not Path(path).is_file():
+        raise ValueError(f"{source}: no such file")
+    try:
+        return ort.InferenceSession(
+            str(path), session_options(threads), providers=["CPUExecutionProvider"]
+        )
+    except Exception as exc:  # onnxruntime raises its own exception types
+        raise ValueError(f"{source}: onnxruntime cannot load it ({exc})") from None
+
+
 def timed_runs(session, feed: dict, repeats: int, warmup: int = 20) -> np.ndarray:
     """Milliseconds of ``repeats`` ``session.run(None, feed)`` calls after ``warmup`` untimed
     ones (the export reports' latency)."""

@@ -1,0 +1,109 @@
+"""What the detector's and the verifier's training commands share (``direg3d-train-detector``,
+``direg3d-train-verifier``): the checks of their run options, the warm-up + cosine schedule
+(over steps or over wall time), checkpoints read with ``weights_only=True``, and the flags of
+the run."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+from dataclasses import asdict
+from pathlib import Path
+
+import torch
+
+#: the run options both configs have (name -> what the check expects)
+_WHOLE = ("steps", "batch_size", "val_every")
+
+
+def check_run_options(cfg) -> None:
+    """Refuse bad run options of a training config (``data``, ``steps``, ``batch_size``,
+    ``val_every``, ``val_share``, ``bf16``, ``init``, ``max_minutes``), naming the option."""
+    if not cfg.data:
+        raise ValueError("data: expected at least one direg3d-synth data set, got none")
+    for d in cfg.data:
+        if not Path(d).is_dir():
+            raise ValueError(f"data: no such folder {d}")
+    for name in _WHOLE:
+        v = getattr(cfg, name)
+        if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+            raise ValueError(f"{name}: expected a whole number >= 1, got {v!r}")
+    if not 0 < cfg.val_share < 0.5:
+        raise ValueError(f"val_share: expected in (0, 0.5), got {cfg.val_share!r}")
+    if cfg.bf16 not in ("auto", "on", "off"):
+        raise ValueError(f"bf16: expected auto, on or off, got {cfg.bf16!r}")
+    if cfg.init is not None and not Path(cfg.init).is_file():
+        raise ValueError(f"init: no such file {cfg.init}")
+    if not (isinstance(cfg.max_minutes, (int, float)) and cfg.max_minutes >= 0):
+        raise ValueError(f"max_minutes: expected >= 0, got {cfg.max_minutes!r}")
+
+
+def check_widths(widths, count: int) -> None:
+    if len(widths) != count or any(
+        isinstance(x, bool) or not isinstance(x, int) or x < 1 for x in widths
+    ):
+        raise ValueError(f"widths: expected {count} whole channel counts >= 1, got {widths!r}")
+
+
+def schedule_done(cfg, step: int, elapsed_s: float) -> float:
+    """How far the cosine schedule has run (0-1): over ``steps``, or with ``max_minutes`` over
+    that wall time."""
+    if cfg.max_minutes > 0:
+        return elapsed_s / (60.0 * cfg.max_minutes)
+    return step / cfg.steps
+
+
+def learning_rate(cfg, step: int, elapsed_s: float) -> tuple[float, bool]:
+    """The step's rate (linear warm-up over ``warmup_steps``, then the cosine of
+    :func:`schedule_done`) and whether it is the run's last step."""
+    done = schedule_done(cfg, step, elapsed_s)
+    lr = cfg.lr * min(1.0, step / cfg.warmup_steps)
+    lr *= 0.5 * (1 + math.cos(math.pi * min(done, 1.0)))
+    return lr, step == cfg.steps or done >= 1.0
+
+
+def jsonable(cfg) -> dict:
+    return {k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(cfg).items()} | {
+        "data": [str(p) for p in cfg.data]
+    }
+
+
+def save_network(path: Path, kind: str, format_version: str, net, extra: dict) -> None:
+    """A checkpoint of ``net`` (its ``widths`` and weights) with ``extra`` as JSON."""
+    state = {k: v.detach().cpu() for k, v in net.state_dict().items()}
+    torch.save({"kind": kind, "format_version": format_version, "widths": list(net.widths),
+                "state_dict": state, "extra": json.dumps(extra)}, path)  # fmt: skip
+
+
+def read_checkpoint(path: Path, kind: str, what: str) -> dict:
+    """A checkpoint of ``kind`` read with ``weights_only=True`` (no code runs); a foreign or
+    broken file raises ``ValueError`` naming ``what``."""
+    try:
+        ck = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as exc:  # torch raises several types for a foreign file
+        first = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
+        raise ValueError(f"{what} {path}: cannot read it ({type(exc).__name__}: {first})") from None
+    if not isinstance(ck, dict) or ck.get("kind") != kind:
+        raise ValueError(f"{what} {path}: not a direg3d {what.split()[0]} checkpoint")
+    return ck
+
+
+def add_run_flags(p: argparse.ArgumentParser, defaults: dict, what: str) -> None:
+    """The flags of a run both commands have (``defaults``: the config's dataclass fields)."""
+    p.add_argument("--data", type=Path, action="append", required=True, help="repeatable")
+    p.add_argument("--out", type=Path, default=defaults["out"].default)
+    p.add_argument("--steps", type=int, default=defaults["steps"].default)
+    p.add_argument("--batch-size", type=int, default=defaults["batch_size"].default)
+    p.add_argument("--lr", type=float, default=defaults["lr"].default)
+    p.add_argument("--val-every", type=int, default=defaults["val_every"].default)
+    p.add_argument("--seed", type=int, default=defaults["seed"].default)
+    p.add_argument("--bf16", default=defaults["bf16"].default, choices=("auto", "on", "off"))
+    p.add_argument("--threads", type=int, default=defaults["threads"].default)
+    p.add_argument("--init", type=Path, default=None, help=f"start from a {what} checkpoint")
+    p.add_argument(
+        "--max-minutes",
+        type=float,
+        default=defaults["max_minutes"].default,
+        help="the schedule runs over this wall time, then training stops (--steps bounds it)",
+    )
