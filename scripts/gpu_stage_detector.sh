@@ -11,6 +11,13 @@
 #   here (CPU smoke, about a minute): OUT=/tmp/gpu_det FRAMES=40 EMPTY=10 TRAIN_MINUTES=0.1 \
 #       BATCH=8 WIDTHS="4 8 8 8 8" WORKERS=2 scripts/gpu_stage_detector.sh
 #
+# NET=verifier trains the hand verifier instead (detector/verify.py): the frames are made with
+# --verifier-patches (about the shipped detector's candidates), direg3d-train-verifier trains,
+# and verifier.pt with verifier_data_cards.json come back (tools/release_detector.sh
+# VERIFIER_RUN=the fetched folder). Its defaults: WIDTHS "24 48 64 96", BATCH 1024, LR 3e-3,
+# seeds 2621/2622 (the shipped verifier trained on 2611/2612). CPU smoke: add NET=verifier
+# WIDTHS="4 8 8 8".
+#
 # Not yet run on a GPU (no session so far was lent one): the widths (about 2x the shipped
 # network's channels, 4x its multiply-adds), BATCH and LR below are a guess; the log's steps/s
 # and held-out figures say whether to change them. The seeds are new: the shipped detector
@@ -18,40 +25,53 @@
 # their defaults:
 set -euo pipefail
 : "${OUT:?the folder whose files come back (set by the device tool)}"
+NET=${NET:-detector}              # detector | verifier
 FRAMES=${FRAMES:-24000}           # frames with hands (--detector-frames)
 EMPTY=${EMPTY:-3000}              # frames without a hand (--hands-p 1,0,0)
-SEED=${SEED:-2511}
-EMPTY_SEED=${EMPTY_SEED:-2512}
 TRAIN_MINUTES=${TRAIN_MINUTES:-6}
 STEPS=${STEPS:-1000000}           # an upper bound: the schedule follows TRAIN_MINUTES
-BATCH=${BATCH:-256}
-LR=${LR:-6e-3}
-WIDTHS=${WIDTHS:-16 32 64 128 48}
-INIT=${INIT:-}                    # a detector checkpoint of these widths to start from
-WORK=${WORK:-/tmp/direg3d_gpu_detector}
+INIT=${INIT:-}                    # a checkpoint of these widths to start from
+if [ "$NET" = verifier ]; then
+    SEED=${SEED:-2621}
+    EMPTY_SEED=${EMPTY_SEED:-2622}
+    BATCH=${BATCH:-1024}
+    LR=${LR:-3e-3}
+    WIDTHS=${WIDTHS:-24 48 64 96}
+    STORE=--verifier-patches
+    TRAINER=direg3d.detector.verifier_train
+else
+    SEED=${SEED:-2511}
+    EMPTY_SEED=${EMPTY_SEED:-2512}
+    BATCH=${BATCH:-256}
+    LR=${LR:-6e-3}
+    WIDTHS=${WIDTHS:-16 32 64 128 48}
+    STORE=--detector-frames
+    TRAINER=direg3d.detector.train
+fi
+WORK=${WORK:-/tmp/direg3d_gpu_$NET}
 # shellcheck source=scripts/gpu_env.sh
 . "$(dirname "$0")/gpu_env.sh"  # WORKERS, PYTHONPATH, PY, gpu_device
 
 mkdir -p "$WORK" "$OUT"
-log=$OUT/gpu_stage_detector.log
+log=$OUT/gpu_stage_$NET.log
 {
     date -u
     gpu_device
     "$PY" -m direg3d.synth.cli --out "$WORK/train" --frames "$FRAMES" --seed "$SEED" \
-        --workers "$WORKERS" --detector-frames
+        --workers "$WORKERS" $STORE
     "$PY" -m direg3d.synth.cli --out "$WORK/empty" --frames "$EMPTY" --seed "$EMPTY_SEED" \
-        --workers "$WORKERS" --detector-frames --hands-p 1,0,0
+        --workers "$WORKERS" $STORE --hands-p 1,0,0
     date -u
-    # shellcheck disable=SC2086  # WIDTHS is five numbers
-    "$PY" -m direg3d.detector.train --data "$WORK/train" --data "$WORK/empty" --out "$WORK/run" \
+    # shellcheck disable=SC2086  # WIDTHS is four or five numbers
+    "$PY" -m "$TRAINER" --data "$WORK/train" --data "$WORK/empty" --out "$WORK/run" \
         --steps "$STEPS" --max-minutes "$TRAIN_MINUTES" --batch-size "$BATCH" --lr "$LR" \
         --widths $WIDTHS --val-every 1000 --seed "$SEED" ${INIT:+--init "$INIT"}
     date -u
 } 2>&1 | tr '\r' '\n' | tee "$log"
-cp "$WORK/run/detector.pt" "$WORK/run/summary.json" "$WORK/run/log.jsonl" "$OUT/"
+cp "$WORK/run/$NET.pt" "$WORK/run/summary.json" "$WORK/run/log.jsonl" "$OUT/"
 # the data sets' cards, as tools/release_detector.sh writes them (it takes this file when the
 # run's own data folders are not on the machine it runs on)
-"$PY" - "$WORK/train" "$WORK/empty" "$OUT/detector_data_cards.json" <<'PY'
+"$PY" - "$WORK/train" "$WORK/empty" "$OUT/${NET}_data_cards.json" <<'PY'
 import json, sys
 from pathlib import Path
 cards = [json.loads((Path(p) / "card.json").read_text()) | {"path": p} for p in sys.argv[1:3]]
