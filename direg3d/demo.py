@@ -57,6 +57,7 @@ class DemoConfig:
     detector_stereo: bool = True  # the detector's cross-view confirmation (detector/stereo.py)
     #: the hand verifier ONNX ("shipped": the shipped int8 build where one ships; "none": none)
     verifier: str = "shipped"
+    verify_tracks: bool = False  # DetectorOptions.verify_tracks
     json: Path | None = None  # also write the summary here
 
     def __post_init__(self) -> None:
@@ -262,6 +263,8 @@ def run(config: DemoConfig) -> dict:
         detector = replace(detector, unconfirmed_frames=config.unconfirmed_frames)
     if not config.detector_stereo:
         detector = replace(detector, stereo=None)
+    if config.verify_tracks:
+        detector = replace(detector, verify_tracks=True)
     if config.verifier != "shipped":
         detector = replace(
             detector, verifier_path=None if config.verifier == "none" else Path(config.verifier)
@@ -300,6 +303,7 @@ def run(config: DemoConfig) -> dict:
         "verifier": None
         if tracker.detector is None or tracker.detector.verifier is None
         else str(tracker.detector.verifier.path),
+        "verify_tracks": config.verify_tracks,
         "hand_frames_visible": sum(r["visible"] for r in runs),
         "hand_frames_missed": sum(r["lost"] for r in runs),
         "hand_frames_missed_share": round(
@@ -402,11 +406,21 @@ def main(argv: list[str] | None = None) -> None:
         default=d.verifier,
         help="the hand verifier: 'shipped' (default, where one ships), 'none', or its ONNX file",
     )
+    p.add_argument(
+        "--verify-tracks",
+        action="store_true",
+        help="the verifier looks at the predicted boxes of tracked hands the detector did not "
+        "box (DetectorOptions.verify_tracks)",
+    )
     p.add_argument("--json", type=Path, default=None, help="also write the summary to this file")
     a = p.parse_args(argv)
     try:
         cfg = from_namespace(
-            DemoConfig, a, mono_scale=not a.no_mono_scale, detector_stereo=not a.no_detector_stereo
+            DemoConfig,
+            a,
+            mono_scale=not a.no_mono_scale,
+            detector_stereo=not a.no_detector_stereo,
+            verify_tracks=a.verify_tracks,
         )
     except ValueError as exc:  # the config names the option; the CLI adds the dashes
         name, _, why = str(exc).partition(":")

@@ -549,3 +549,41 @@ def test_an_old_detector_format_is_refused_with_the_reason():
     assert detector_format_problem(DETECTOR_FORMAT_VERSION) is None
     assert "one centre heatmap per side" in detector_format_problem("direg3d-detector-1")
     assert "expected" in detector_format_problem(None)
+
+
+def test_verified_tracks_confirm_a_hand_the_detector_stopped_boxing(scene):
+    """``verify_tracks``: where the detector ran but did not box a tracked hand, the verifier
+    looks at its predicted box; a hand of its side there is its detection this frame, so the
+    track is confirmed (and not dropped after ``unconfirmed_frames``)."""
+    from direg3d.assets import shipped_verifier
+
+    if shipped_verifier() is None:
+        pytest.skip("no shipped verifier")
+
+    def script(i):  # the hands at the first call, then never again
+        return scene["boxes"] if i == 0 else {}
+
+    def run(verify_tracks):
+        # the shipped hand model: the predicted boxes must be on the hands
+        opts = HandTrackerOptions(
+            rig=scene["rig"], min_confidence=0.0, warmup_runs=0,
+            filter=OneEuroSettings(enabled=False),
+            detector=DetectorOptions(
+                model_path=scene["fp32"], unconfirmed_frames=2,
+                verifier_path=shipped_verifier(), verify_tracks=verify_tracks,
+            ),
+        )  # fmt: skip
+        tracker = HandTracker(opts, detector_session=_ScriptedSession(scene["rig"], script))
+        return [tracker.track(scene["frames"], timestamp=0.1 * t) for t in range(3)]
+
+    plain = run(False)
+    assert plain[1].detections == () and plain[2].hands == ()
+    verified = run(True)
+    later = [d for r in verified[1:] for d in r.detections]
+    assert later and all(d.side in ("right", "left") for d in later)
+    assert len(verified[2].hands) >= 1 and any(h.from_detector for h in verified[2].hands)
+    # a verified box is a hand's: it overlaps the hand's true box of its camera and side
+    for d in later:
+        truth = scene["boxes"].get((scene["rig"].index(d.camera), ("right", "left").index(d.side)))
+        if truth is not None:
+            assert box_iou(np.array(d.box), np.array(truth)) > 0.3

@@ -113,13 +113,29 @@ class HandVerifier:
             return np.zeros((0, self.contract.outputs), np.float32)
         return self.session.run(None, {"patches": patches[:, None]})[0]
 
+    def look(
+        self, images: Sequence[np.ndarray], turns: Sequence[int], boxes: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """The verdicts (M, 5) float64 of boxes (M, 4) raw px, box m in ``images[m]`` turned
+        ``turns[m]``, in one run, and the boxes moved to the verifier's (the boxes themselves
+        where ``refine_boxes`` is off)."""
+        size, context = self.contract.patch_size, self.contract.context
+        patches = np.empty((len(boxes), size, size), np.uint8)
+        affines = np.empty((len(boxes), 2, 3))
+        for m, box in enumerate(boxes):
+            affines[m] = patch_affine(box, turns[m], size, context)
+            cut_patch(images[m], box, turns[m], size, context, out=patches[m])
+        out = self.verdicts(patches).astype(np.float64)
+        if not self.options.refine_boxes:
+            return out, np.asarray(boxes, np.float64)
+        return out, refined_boxes(boxes, out[:, 2:], affines, size)
+
     def refine(
         self, images: Sequence[np.ndarray], turns: Sequence[int], cands: Sequence[Candidates]
     ) -> list[Candidates]:
         """A frame's candidates per view (raw-pixel boxes, best first) -> the same refined;
         ``images`` the views' raw frames (h, w) uint8, ``turns`` their quarter turns."""
         o = self.options
-        size, context = self.contract.patch_size, self.contract.context
         which = [
             (v, int(i))
             for v, c in enumerate(cands)
@@ -127,15 +143,8 @@ class HandVerifier:
         ]
         if not which:
             return list(cands)
-        patches = np.empty((len(which), size, size), np.uint8)
-        affines = np.empty((len(which), 2, 3))
-        for m, (v, i) in enumerate(which):
-            box = cands[v].box[i]
-            affines[m] = patch_affine(box, turns[v], size, context)
-            cut_patch(images[v], box, turns[v], size, context, out=patches[m])
-        out = self.verdicts(patches).astype(np.float64)
         boxes = np.stack([cands[v].box[i] for v, i in which])
-        moved = refined_boxes(boxes, out[:, 2:], affines, size) if o.refine_boxes else boxes
+        out, moved = self.look([images[v] for v, _ in which], [turns[v] for v, _ in which], boxes)
         score = [np.array(c.score, np.float64) for c in cands]
         p_left = [np.array(c.p_left, np.float64) for c in cands]
         box = [np.array(c.box, np.float64) for c in cands]

@@ -46,23 +46,26 @@ def _default_verifier() -> Path | None:
 class DetectorOptions:
     """How ``HandTracker`` uses the built-in detector.
 
-    mode: "auto" runs it on frames that ``track`` gets without detections (``detections=None``),
-    "always" also beside passed detections (which take precedence for their camera and side),
-    "off" never. While a side is not tracked the detector runs every frame; while both are, every
-    ``interval`` frames (0: not then). Its boxes take precedence over the boxes predicted from
-    the last frame's hands, so 1 (every frame) keeps re-anchoring the tracks: with the shipped
-    hand model, tracks left to detection-free tracking drift (``docs/ARCHITECTURE.md``).
-    threshold: the least score (0-1) that makes a detection (None: the model's own, chosen on
-    its held-out frames at export). unconfirmed_frames: a tracked hand that neither the detector
-    nor a passed detection has boxed in this many consecutive frames in which the detector ran
-    is dropped (a drifting track, or one born on a forearm; 0: never). stereo: how candidates
-    of two cameras that are one hand confirm each other (``detector/stereo.py``; None: each
-    camera alone). model_path: the detector ONNX file (default: the shipped int8 build).
-    verifier_path: the hand verifier ONNX file that looks at each candidate again at full
-    resolution (``detector/verify.py``; default: the shipped int8 build, None where none is
-    shipped; None: no verifier); its own threshold then replaces the detector's unless
-    ``threshold`` is set. verifier: how its verdict and the detector's combine (None: the
-    file's own, chosen on held-out frames at export).
+        mode: "auto" runs it on frames that ``track`` gets without detections (``detections=None``),
+        "always" also beside passed detections (which take precedence for their camera and side),
+        "off" never. While a side is not tracked the detector runs every frame; while both are, every
+        ``interval`` frames (0: not then). Its boxes take precedence over the boxes predicted from
+        the last frame's hands, so 1 (every frame) keeps re-anchoring the tracks: with the shipped
+        hand model, tracks left to detection-free tracking drift (``docs/ARCHITECTURE.md``).
+        threshold: the least score (0-1) that makes a detection (None: the model's own, chosen on
+        its held-out frames at export). unconfirmed_frames: a tracked hand that neither the detector
+        nor a passed detection has boxed in this many consecutive frames in which the detector ran
+        is dropped (a drifting track, or one born on a forearm; 0: never). stereo: how candidates
+        of two cameras that are one hand confirm each other (``detector/stereo.py``; None: each
+        camera alone). model_path: the detector ONNX file (default: the shipped int8 build).
+        verifier_path: the hand verifier ONNX file that looks at each candidate again at full
+        resolution (``detector/verify.py``; default: the shipped int8 build, None where none is
+        shipped; None: no verifier); its own threshold then replaces the detector's unless
+        ``threshold`` is set. verifier: how its verdict and the detector's combine (None: the
+        file's own, chosen on held-out frames at export). verify_tracks: where the detector ran but
+        did not box a tracked hand, the verifier looks at its predicted box, and a hand of its side
+        there is that hand's detection (``HandTracker._verified_tracks``): fewer missed hand-frames,
+    more hand-frames on the wrong hand (off by default; ``docs/experiments.md``).
     """
 
     mode: str = "auto"
@@ -73,6 +76,7 @@ class DetectorOptions:
     model_path: Path = field(default_factory=_default_detector)
     verifier_path: Path | None = field(default_factory=_default_verifier)
     verifier: VerifierOptions | None = None
+    verify_tracks: bool = False
 
     def __post_init__(self) -> None:
         if self.mode not in ("auto", "always", "off"):
@@ -214,6 +218,11 @@ class HandDetector:
                 box = tuple(map(float, boxes[i, s]))
                 out.append(Detection(self.rig.names[k], side, box, float(scores[i, s])))
         return out, maps
+
+    @property
+    def turns(self) -> list[int]:
+        """Each camera's quarter turns (``frames.quarter_turns``), in rig order."""
+        return list(self._turns)
 
     def warm_up(self, runs: int = 10) -> None:
         for _ in range(runs):

@@ -63,6 +63,9 @@ from direg3d.runtime.session import ModelSession
 
 #: keypoint confidence = exp(-sigma / CONFIDENCE_SCALE_M), sigma the predicted error scale
 CONFIDENCE_SCALE_M = 0.05
+#: a tracked hand's predicted (or verified) box overlapping another side's detector box this
+#: much is not verified: one hand over the other, whose patch shows the other hand
+TRACK_OVERLAP_IOU = 0.2
 #: a detector box overlapping another side's predicted box this much is that hand, not a new one
 IDENTITY_IOU = 0.5
 #: two wrists are never this close (m): a right and a left result this close are one hand
@@ -403,6 +406,47 @@ class HandTracker:
         found, _ = self.detector.detect(images, cams)
         return found, tuple(self.rig.names[k] for k in cams)
 
+    def _verified_tracks(self, images, found, ran: tuple[str, ...]) -> list[Detection]:
+        """Tracked hands the detector did not box in a camera it looked at, looked at by its
+        verifier at their predicted boxes (``DetectorOptions.verify_tracks``): where it sees a
+        hand (its own probability at least the detector's threshold) of the track's side, and
+        no other side's detector box lies over the predicted one, its refined box is the
+        hand's box this frame, as a detection, and confirms the track."""
+        det = self.detector
+        if det is None or det.verifier is None or not self._last:
+            return []
+        boxed = {(d.camera, d.side) for d in found}
+        wanted: list[tuple[int, str, np.ndarray]] = []
+        for side, hand in self._last.items():
+            for name in ran:
+                k = self.rig.index(name)
+                if images[k] is None or (name, side) in boxed:
+                    continue
+                box = self._predict_box(k, hand)
+                if box is None:
+                    continue
+                others = [np.asarray(d.box) for d in found if d.camera == name and d.side != side]
+                if any(box_iou(box, b) >= TRACK_OVERLAP_IOU for b in others):
+                    continue  # the other hand is over it: its patch would show that hand
+                wanted.append((k, side, box))
+        if not wanted:
+            return []
+        out, moved = det.verifier.look(
+            [images[k] for k, _, _ in wanted],
+            [det.turns[k] for k, _, _ in wanted],
+            np.stack([b for _, _, b in wanted]),
+        )
+        p_hand = 1.0 / (1.0 + np.exp(-out[:, 0]))
+        kept = []
+        for (k, side, _), p, o, b in zip(wanted, p_hand, out, moved, strict=True):
+            name = self.rig.names[k]
+            others = [np.asarray(d.box) for d in found if d.camera == name and d.side != side]
+            if any(box_iou(b, x) >= TRACK_OVERLAP_IOU for x in others):
+                continue  # it moved onto the other hand
+            if p >= det.threshold and (o[1] > 0) == (side == "left"):
+                kept.append(Detection(self.rig.names[k], side, tuple(map(float, b)), float(p)))
+        return kept
+
     def _expire_unconfirmed(self, found, ran, detections) -> None:
         """Drop a track that the detector has run past ``unconfirmed_frames`` times in a row
         without a box of its side (nor a passed detection of it): its predicted boxes have
@@ -494,6 +538,8 @@ class HandTracker:
         level = self.budget.level
         td = time.perf_counter()
         found, ran = self._detect(images, detections, level)
+        if ran and self.options.detector.verify_tracks:
+            found = found + self._verified_tracks(images, found, ran)
         detector_ms = (time.perf_counter() - td) * 1e3 if ran else 0.0
         self._expire_unconfirmed(found, ran, detections)
         crops = self._collect(images, list(detections or ()), skipped, found)
