@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -32,12 +31,12 @@ from direg3d.detector.trainer import (
     add_run_flags,
     check_run_options,
     check_widths,
+    fit,
     jsonable,
-    learning_rate,
     read_checkpoint,
     save_network,
+    training_device,
 )
-from direg3d.machine import has_bf16
 
 CHECKPOINT_KIND = "direg3d-detector"
 
@@ -228,69 +227,44 @@ def train(cfg: DetectorTrainConfig) -> dict:
         if init.widths != net.widths:
             raise ValueError(f"init: a detector of widths {init.widths}, expected {net.widths}")
         net.load_state_dict(init.state_dict())
-    device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    device, bf16 = training_device(cfg)
     net.to(device)
     gen = torch.Generator(device=device).manual_seed(cfg.seed)
-    opt = torch.optim.AdamW(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
-    fast_bf16 = torch.cuda.is_bf16_supported() if device.type == "cuda" else has_bf16()
-    bf16 = cfg.bf16 == "on" or (cfg.bf16 == "auto" and fast_bf16)
-    cfg.out.mkdir(parents=True, exist_ok=True)
-    log = (cfg.out / "log.jsonl").open("w")
-    best, best_val = -1.0, None
-    t0 = time.perf_counter()
     summary = {"config": jsonable(cfg), "images": n, "train_images": len(train_idx),
                "val_images": len(val_idx), "bf16": bf16, "device": str(device)}  # fmt: skip
-    with tqdm(range(1, cfg.steps + 1), desc="direg3d-train-detector") as bar:
-        for step in bar:
-            lr, last = learning_rate(cfg, step, time.perf_counter() - t0)
-            for group in opt.param_groups:
-                group["lr"] = lr
-            idx = rng.choice(train_idx, cfg.batch_size)
-            lab = data.labels
-            x, boxes, side, req = augment(
-                rng, torch.from_numpy(data.canvas[idx]).to(device), lab.boxes_canvas[idx],
-                lab.side[idx], lab.required[idx], data.content_width[idx], gen,
-            )  # fmt: skip
-            targets = target_maps(boxes, side, req)
-            with torch.autocast(device.type, dtype=torch.bfloat16, enabled=bf16):
-                maps = net(x)
-            loss, parts = detector_loss(
-                maps, targets, cfg.offset_weight, cfg.size_weight, cfg.side_weight
-            )
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            opt.step()
-            if step % 20 == 0:
-                bar.set_postfix(
-                    loss=f"{loss.item():.3f}", **{k: f"{v:.3f}" for k, v in parts.items()}
-                )
-                log.write(json.dumps({"step": step, "lr": lr, "loss": loss.item(), **parts,
-                                      "wall_s": time.perf_counter() - t0}) + "\n")  # fmt: skip
-            if step % cfg.val_every == 0 or last:
-                maps_v = predict(net, data.canvas[val_idx])
-                val = report_on(maps_v, data.affine[val_idx], val_labels, cfg.threshold)
-                # the operating threshold is chosen on held-out images, never on a test set
-                val["by_threshold"] = scores_by_threshold(
-                    *decode_raw(maps_v, data.affine[val_idx]), val_labels
-                )
-                val["threshold_chosen"] = choose_threshold(val["by_threshold"])
-                log.write(json.dumps({"step": step, "val": val}) + "\n")
-                log.flush()
-                tqdm.write(
-                    f"step {step}: recall {val['recall_iou50']:.4f} precision "
-                    f"{val['precision_iou50'] or 0:.4f} ap50 {val['ap50']:.4f} side "
-                    f"{val['side_accuracy'] or 0:.4f}"
-                )
-                score = val["ap50"] + (val["side_accuracy"] or 0)
-                if score > best:
-                    best, best_val = score, {"step": step, **val}
-                    save_detector(cfg.out / "detector.pt", net, {**summary, "val": best_val})
-            if last:
-                break
-    log.close()
-    summary.update(wall_s=time.perf_counter() - t0, steps_run=step, best=best_val)
-    (cfg.out / "summary.json").write_text(json.dumps(summary, indent=1))
-    return summary
+
+    def loss_of(_step):
+        idx = rng.choice(train_idx, cfg.batch_size)
+        lab = data.labels
+        x, boxes, side, req = augment(
+            rng, torch.from_numpy(data.canvas[idx]).to(device), lab.boxes_canvas[idx],
+            lab.side[idx], lab.required[idx], data.content_width[idx], gen,
+        )  # fmt: skip
+        targets = target_maps(boxes, side, req)
+        with torch.autocast(device.type, dtype=torch.bfloat16, enabled=bf16):
+            maps = net(x)
+        return detector_loss(maps, targets, cfg.offset_weight, cfg.size_weight, cfg.side_weight)
+
+    def validate(step):
+        maps_v = predict(net, data.canvas[val_idx])
+        val = report_on(maps_v, data.affine[val_idx], val_labels, cfg.threshold)
+        # the operating threshold is chosen on held-out images, never on a test set
+        val["by_threshold"] = scores_by_threshold(
+            *decode_raw(maps_v, data.affine[val_idx]), val_labels
+        )
+        val["threshold_chosen"] = choose_threshold(val["by_threshold"])
+        tqdm.write(
+            f"step {step}: recall {val['recall_iou50']:.4f} precision "
+            f"{val['precision_iou50'] or 0:.4f} ap50 {val['ap50']:.4f} side "
+            f"{val['side_accuracy'] or 0:.4f}"
+        )
+        return val, val["ap50"] + (val["side_accuracy"] or 0)
+
+    return fit(
+        cfg, net, summary, loss_of, validate,
+        lambda extra: save_detector(cfg.out / "detector.pt", net, extra),
+        "direg3d-train-detector",
+    )  # fmt: skip
 
 
 def main(argv: list[str] | None = None) -> None:

@@ -107,3 +107,55 @@ def add_run_flags(p: argparse.ArgumentParser, defaults: dict, what: str) -> None
         default=defaults["max_minutes"].default,
         help="the schedule runs over this wall time, then training stops (--steps bounds it)",
     )
+
+
+def training_device(cfg) -> tuple[torch.device, bool]:
+    """CUDA where there is one, else the CPU; and whether bf16 autocast is on (``cfg.bf16``:
+    auto where the device computes bf16 natively)."""
+    from direg3d.machine import has_bf16
+
+    device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    fast = torch.cuda.is_bf16_supported() if device.type == "cuda" else has_bf16()
+    return device, cfg.bf16 == "on" or (cfg.bf16 == "auto" and fast)
+
+
+def fit(cfg, net, summary: dict, loss_of, validate, save, desc: str) -> dict:
+    """The loop both commands run: AdamW at :func:`learning_rate`, ``loss_of(step)`` -> (loss
+    tensor, parts) of a batch, a log line every 20 steps, every ``val_every`` steps (and at the
+    last) ``validate(step)`` -> (figures, score), the best score's checkpoint by ``save(extra)``;
+    ``summary.json`` in ``cfg.out`` at the end, which it returns."""
+    import time
+
+    from tqdm import tqdm
+
+    opt = torch.optim.AdamW(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    cfg.out.mkdir(parents=True, exist_ok=True)
+    best, best_val = -1.0, None
+    t0 = time.perf_counter()
+    with (cfg.out / "log.jsonl").open("w") as log, tqdm(range(1, cfg.steps + 1), desc=desc) as bar:
+        for step in bar:
+            lr, last = learning_rate(cfg, step, time.perf_counter() - t0)
+            for group in opt.param_groups:
+                group["lr"] = lr
+            loss, parts = loss_of(step)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            if step % 20 == 0:
+                bar.set_postfix(
+                    loss=f"{loss.item():.3f}", **{k: f"{v:.3f}" for k, v in parts.items()}
+                )
+                log.write(json.dumps({"step": step, "lr": lr, "loss": loss.item(), **parts,
+                                      "wall_s": time.perf_counter() - t0}) + "\n")  # fmt: skip
+            if step % cfg.val_every == 0 or last:
+                figures, score = validate(step)
+                log.write(json.dumps({"step": step, "val": figures}) + "\n")
+                log.flush()
+                if score > best:
+                    best, best_val = score, {"step": step, **figures}
+                    save({**summary, "val": best_val})
+            if last:
+                break
+    summary.update(wall_s=time.perf_counter() - t0, steps_run=step, best=best_val)
+    (cfg.out / "summary.json").write_text(json.dumps(summary, indent=1))
+    return summary

@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import time
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -38,13 +37,13 @@ from direg3d.detector.trainer import (
     add_run_flags,
     check_run_options,
     check_widths,
+    fit,
     jsonable,
-    learning_rate,
     read_checkpoint,
     save_network,
+    training_device,
 )
 from direg3d.detector.verifier_network import DEFAULT_VERIFIER_WIDTHS, HandVerifierNet
-from direg3d.machine import has_bf16
 
 CHECKPOINT_KIND = "direg3d-verifier"
 POSITIVE_IOU = 0.5
@@ -282,57 +281,34 @@ def train(cfg: VerifierTrainConfig) -> dict:
         if init.widths != net.widths:
             raise ValueError(f"init: a verifier of widths {init.widths}, expected {net.widths}")
         net.load_state_dict(init.state_dict())
-    device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    device, bf16 = training_device(cfg)
     net.to(device)
     gen = torch.Generator(device=device).manual_seed(cfg.seed)
-    opt = torch.optim.AdamW(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
-    fast_bf16 = torch.cuda.is_bf16_supported() if device.type == "cuda" else has_bf16()
-    bf16 = cfg.bf16 == "on" or (cfg.bf16 == "auto" and fast_bf16)
-    cfg.out.mkdir(parents=True, exist_ok=True)
-    log = (cfg.out / "log.jsonl").open("w")
-    best, best_val = -1.0, None
-    t0 = time.perf_counter()
     summary = {"config": jsonable(cfg), "patches": len(data.iou), "train_patches": len(train_idx),
                "val_patches": len(val_idx), "bf16": bf16, "device": str(device)}  # fmt: skip
-    with tqdm(range(1, cfg.steps + 1), desc="direg3d-train-verifier") as bar:
-        for step in bar:
-            lr, last = learning_rate(cfg, step, time.perf_counter() - t0)
-            for group in opt.param_groups:
-                group["lr"] = lr
-            idx = rng.choice(train_idx, cfg.batch_size)
-            x, side, target = augment(
-                rng, torch.from_numpy(data.image[idx]).to(device), data.side[idx],
-                data.target[idx], gen,
-            )  # fmt: skip
-            with torch.autocast(device.type, dtype=torch.bfloat16, enabled=bf16):
-                out = net(x)
-            loss, parts = verifier_loss(
-                out, hand[idx], side, data.iou[idx], target, cfg.side_weight, cfg.box_weight
-            )
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            opt.step()
-            if step % 20 == 0:
-                bar.set_postfix(
-                    loss=f"{loss.item():.3f}", **{k: f"{v:.3f}" for k, v in parts.items()}
-                )
-                log.write(json.dumps({"step": step, "lr": lr, "loss": loss.item(), **parts,
-                                      "wall_s": time.perf_counter() - t0}) + "\n")  # fmt: skip
-            if step % cfg.val_every == 0 or last:
-                figures = held_out_figures(predict(net, val.image), val)
-                log.write(json.dumps({"step": step, "val": figures}) + "\n")
-                log.flush()
-                tqdm.write(f"step {step}: " + json.dumps(figures))
-                score = figures.get("hand_accuracy", 0) + figures.get("side_accuracy", 0)
-                if score > best:
-                    best, best_val = score, {"step": step, **figures}
-                    save_verifier(cfg.out / "verifier.pt", net, {**summary, "val": best_val})
-            if last:
-                break
-    log.close()
-    summary.update(wall_s=time.perf_counter() - t0, steps_run=step, best=best_val)
-    (cfg.out / "summary.json").write_text(json.dumps(summary, indent=1))
-    return summary
+
+    def loss_of(_step):
+        idx = rng.choice(train_idx, cfg.batch_size)
+        x, side, target = augment(
+            rng, torch.from_numpy(data.image[idx]).to(device), data.side[idx],
+            data.target[idx], gen,
+        )  # fmt: skip
+        with torch.autocast(device.type, dtype=torch.bfloat16, enabled=bf16):
+            out = net(x)
+        return verifier_loss(
+            out, hand[idx], side, data.iou[idx], target, cfg.side_weight, cfg.box_weight
+        )
+
+    def validate(step):
+        figures = held_out_figures(predict(net, val.image), val)
+        tqdm.write(f"step {step}: " + json.dumps(figures))
+        return figures, figures.get("hand_accuracy", 0) + figures.get("side_accuracy", 0)
+
+    return fit(
+        cfg, net, summary, loss_of, validate,
+        lambda extra: save_verifier(cfg.out / "verifier.pt", net, extra),
+        "direg3d-train-verifier",
+    )  # fmt: skip
 
 
 def main(argv: list[str] | None = None) -> None:
