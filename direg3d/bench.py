@@ -212,7 +212,7 @@ def bench_model(model: str, cfg: BenchConfig) -> dict:
             else {
                 "path": str(detector.verifier.path),
                 "size_bytes": detector.verifier.path.stat().st_size,
-                "candidates_per_frame": sum(len(c) for c in _worst_candidates(rig, dets)),
+                "candidates_per_frame": sum(len(c) for c in worst),
             },
         },
         "within_budget": float((t[:, 0] <= cfg.budget_ms).mean()),

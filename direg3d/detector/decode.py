@@ -36,8 +36,18 @@ def box_iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return inter / np.maximum(area_a + area_b - inter, 1e-12)
 
 
-def _sigmoid(x):
+def sigmoid(x) -> np.ndarray:
     return 1.0 / (1.0 + np.exp(-np.asarray(x, np.float64)))
+
+
+def distinct(boxes: np.ndarray, order) -> list[int]:
+    """The boxes (K, 4), taken in ``order`` (best first), that are not the same hand again: a
+    box overlapping an already kept one at IoU >= ``SAME_HAND_IOU`` is dropped."""
+    kept: list[int] = []
+    for k in order:
+        if all(box_iou(boxes[k], boxes[j]) < SAME_HAND_IOU for j in kept):
+            kept.append(int(k))
+    return kept
 
 
 def _log_p(p: float) -> float:
@@ -93,11 +103,8 @@ def candidates(
         cy = (iy + 0.5 + m[:, 3]) * c.stride - 0.5
         half = 0.5 * size
         cb = np.stack([cx - half, cy - half, cx + half, cy + half], -1).astype(np.float64)
-        kept: list[int] = []
-        for k in range(len(flat)):
-            if all(box_iou(cb[k], cb[j]) < SAME_HAND_IOU for j in kept):
-                kept.append(k)
-        out[i] = Candidates(_sigmoid(m[kept, 0]), _sigmoid(m[kept, 1]), cb[kept])
+        kept = distinct(cb, range(len(flat)))
+        out[i] = Candidates(sigmoid(m[kept, 0]), sigmoid(m[kept, 1]), cb[kept])
     return out
 
 

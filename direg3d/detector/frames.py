@@ -48,17 +48,28 @@ def _shrunk_size(width: int, height: int, size: int) -> tuple[int, int]:
     return min(size, round(width * s)), min(size, round(height * s))
 
 
+def turned_affine(a: np.ndarray, width: int, height: int, turns: int) -> np.ndarray:
+    """(2, 3): the affine ``a`` (3, 3) onto a ``width`` x ``height`` image, followed by that
+    image turned ``turns`` quarters clockwise (:func:`turn_image`)."""
+    w, h = width, height
+    for _ in range(turns % 4):  # clockwise: (x, y) -> (h - 1 - y, x)
+        a = np.array([[0.0, -1.0, h - 1.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]]) @ a
+        w, h = h, w
+    return a[:2]
+
+
+def turn_image(image: np.ndarray, turns: int) -> np.ndarray:
+    """``image`` turned ``turns`` quarters clockwise (itself for 0)."""
+    return cv2.rotate(image, _ROTATE[turns % 4]) if turns % 4 else image
+
+
 def canvas_affine(width: int, height: int, turns: int, size: int = DETECTOR_SIZE) -> np.ndarray:
     """(2, 3) raw pixels -> canvas pixels for a ``width`` x ``height`` frame turned ``turns``
     quarters clockwise (pixel centres at integers)."""
     nw, nh = _shrunk_size(width, height, size)
     sx, sy = nw / width, nh / height  # the resize's exact factors
     a = np.array([[sx, 0.0, 0.5 * sx - 0.5], [0.0, sy, 0.5 * sy - 0.5], [0.0, 0.0, 1.0]])
-    w, h = nw, nh
-    for _ in range(turns % 4):  # clockwise: (x, y) -> (h - 1 - y, x)
-        a = np.array([[0.0, -1.0, h - 1.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]]) @ a
-        w, h = h, w
-    return a[:2]
+    return turned_affine(a, nw, nh, turns)
 
 
 def detector_view(
@@ -83,9 +94,7 @@ def fill_canvas(
             f"of shape {getattr(image, 'shape', None)}"
         )
     nw, nh = _shrunk_size(image.shape[1], image.shape[0], size)
-    small = cv2.resize(image, (nw, nh), interpolation=cv2.INTER_AREA)
-    if turns % 4:
-        small = cv2.rotate(small, _ROTATE[turns % 4])
+    small = turn_image(cv2.resize(image, (nw, nh), interpolation=cv2.INTER_AREA), turns)
     if out is None:
         out = np.zeros((size, size), np.uint8)
     else:

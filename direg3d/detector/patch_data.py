@@ -20,13 +20,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from direg3d.detector.decode import candidates
 from direg3d.detector.frames import (
     canvas_affine,
     fill_canvas,
     invert_affine,
     quarter_turns,
-    transform_boxes,
 )
 from direg3d.detector.patches import (
     PATCH_SIZE,
@@ -37,7 +35,8 @@ from direg3d.detector.patches import (
     patch_affine,
     random_boxes,
 )
-from direg3d.detector.targets import labels_from_views, square_boxes
+from direg3d.detector.stereo import raw_candidates
+from direg3d.detector.targets import labels_from_views
 
 SOURCE_DETECTOR, SOURCE_JITTER, SOURCE_RANDOM = 0, 1, 2
 #: the least detector score whose candidate becomes a patch
@@ -83,13 +82,14 @@ class ProposalModel:
         for k, img in enumerate(images):
             fill_canvas(img, turns[k], size, batch[k, 0])
         maps = self.session.run(None, {"frames": batch})[0]
-        out = []
-        for k, c in enumerate(candidates(maps, PROPOSAL_FLOOR, self.contract)):
-            rc = rig.cameras[k]
-            to_raw = invert_affine(canvas_affine(rc.camera.width, rc.camera.height, turns[k], size))
-            box = square_boxes(transform_boxes(c.box, to_raw)) if len(c) else np.zeros((0, 4))
-            out.append((np.asarray(c.score), np.asarray(c.p_left), box))
-        return out
+        to_raw = np.stack([
+            invert_affine(canvas_affine(rc.camera.width, rc.camera.height, t, size))
+            for rc, t in zip(rig, turns, strict=True)
+        ])  # fmt: skip
+        return [
+            (np.asarray(c.score), np.asarray(c.p_left), np.asarray(c.box).reshape(-1, 4))
+            for c in raw_candidates(maps, to_raw, PROPOSAL_FLOOR, self.contract)
+        ]
 
 
 def frame_patches(

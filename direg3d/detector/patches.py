@@ -23,11 +23,11 @@ import cv2
 import numpy as np
 
 from direg3d.detector.decode import box_iou
+from direg3d.detector.frames import turn_image, turned_affine
 
 PATCH_SIZE = 64
 #: patch side / candidate box side: the box and some of what surrounds it (forearm, other hand)
 PATCH_CONTEXT = 1.6
-_ROTATE = {1: cv2.ROTATE_90_CLOCKWISE, 2: cv2.ROTATE_180, 3: cv2.ROTATE_90_COUNTERCLOCKWISE}
 #: smallest raw window cut (pixels): a patch never magnifies a box of fewer pixels than this
 MIN_WINDOW_PX = 8
 
@@ -49,9 +49,7 @@ def patch_affine(
     x0, y0, n = _window(np.asarray(box, np.float64), context)
     s = size / n
     a = np.array([[s, 0.0, (0.5 - x0) * s - 0.5], [0.0, s, (0.5 - y0) * s - 0.5], [0, 0, 1.0]])
-    for _ in range(turns % 4):  # clockwise: (x, y) -> (size - 1 - y, x)
-        a = np.array([[0.0, -1.0, size - 1.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]]) @ a
-    return a[:2]
+    return turned_affine(a, size, size, turns)
 
 
 def cut_patch(
@@ -72,9 +70,7 @@ def cut_patch(
     if bx > ax and by > ay:
         win[ay - y0 : by - y0, ax - x0 : bx - x0] = image[ay:by, ax:bx]
     interp = cv2.INTER_AREA if n > size else cv2.INTER_LINEAR
-    patch = cv2.resize(win, (size, size), interpolation=interp)
-    if turns % 4:
-        patch = cv2.rotate(patch, _ROTATE[turns % 4])
+    patch = turn_image(cv2.resize(win, (size, size), interpolation=interp), turns)
     if out is None:
         return patch
     out[...] = patch

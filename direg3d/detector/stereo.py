@@ -261,6 +261,17 @@ def fuse_views(
     return out, pairs
 
 
+def raw_candidates(
+    maps: np.ndarray, to_raw: np.ndarray, floor: float, contract: DetectorContract | None = None
+) -> list[Candidates]:
+    """Each view's candidates (``decode.candidates`` down to ``floor``) with their boxes mapped
+    to raw pixels through ``to_raw`` (K, 2, 3) and squared about their centres."""
+    return [
+        replace(c, box=square_boxes(transform_boxes(c.box, a))) if len(c) else c
+        for c, a in zip(candidates(maps, floor, contract), to_raw, strict=True)
+    ]
+
+
 def decode_views(
     maps: np.ndarray,
     to_raw: np.ndarray,
@@ -283,11 +294,7 @@ def decode_views(
     """
     if floor is None:
         floor = threshold if options is None else min(threshold, options.floor)
-    cands = candidates(maps, floor, contract)
-    raw = [
-        replace(c, box=square_boxes(transform_boxes(c.box, a))) if len(c) else c
-        for c, a in zip(cands, to_raw, strict=True)
-    ]
+    raw = raw_candidates(maps, to_raw, floor, contract)
     if refine is not None:
         raw = refine(raw)
     if options is not None and len(raw) > 1:

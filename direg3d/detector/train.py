@@ -32,7 +32,9 @@ from direg3d.detector.trainer import (
     check_run_options,
     check_widths,
     fit,
+    held_out_split,
     jsonable,
+    predict_batches,
     read_checkpoint,
     save_network,
     training_device,
@@ -181,15 +183,7 @@ def detector_loss(
 
 def predict(net: HandDetectorNet, canvas: np.ndarray, batch: int = 256) -> np.ndarray:
     """Maps (N, 5, G, G) of canvases (N, S, S) uint8 (eval mode, fp32)."""
-    net.eval()
-    device = next(net.parameters()).device
-    out = []
-    with torch.no_grad():
-        for s in range(0, len(canvas), batch):
-            x = torch.from_numpy(np.ascontiguousarray(canvas[s : s + batch, None])).to(device)
-            out.append(net(x).float().cpu())
-    net.train()
-    return torch.cat(out).numpy()
+    return predict_batches(net, canvas, batch)
 
 
 def save_detector(path: Path, net: HandDetectorNet, extra: dict) -> None:
@@ -216,11 +210,7 @@ def train(cfg: DetectorTrainConfig) -> dict:
     init = load_detector(cfg.init)[0] if cfg.init is not None else None
     data = load_images(cfg.data)
     n = len(data.labels)
-    # hold out whole frames (both cameras of a frame see the same hands)
-    frames = np.unique(data.labels.frame)
-    val_frames = rng.choice(frames, max(1, int(cfg.val_share * len(frames))), replace=False)
-    is_val = np.isin(data.labels.frame, val_frames)
-    train_idx, val_idx = np.flatnonzero(~is_val), np.flatnonzero(is_val)
+    train_idx, val_idx = held_out_split(rng, data.labels.frame, cfg.val_share)
     val_labels = data.labels.take(val_idx)
     net = HandDetectorNet(cfg.widths)
     if init is not None:

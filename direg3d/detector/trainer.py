@@ -11,6 +11,7 @@ import math
 from dataclasses import asdict
 from pathlib import Path
 
+import numpy as np
 import torch
 
 #: the run options both configs have (name -> what the check expects)
@@ -107,6 +108,29 @@ def add_run_flags(p: argparse.ArgumentParser, defaults: dict, what: str) -> None
         default=defaults["max_minutes"].default,
         help="the schedule runs over this wall time, then training stops (--steps bounds it)",
     )
+
+
+def held_out_split(rng, frame_of_row: np.ndarray, share: float) -> tuple[np.ndarray, np.ndarray]:
+    """(training rows, held-out rows): whole frames held out (both cameras of a frame see the
+    same hands), ``share`` of them."""
+    frames = np.unique(frame_of_row)
+    val_frames = rng.choice(frames, max(1, int(share * len(frames))), replace=False)
+    is_val = np.isin(frame_of_row, val_frames)
+    return np.flatnonzero(~is_val), np.flatnonzero(is_val)
+
+
+def predict_batches(net, images: np.ndarray, batch: int) -> np.ndarray:
+    """The outputs of ``net`` (eval mode, fp32) for uint8 images (N, S, S), in batches, as a
+    NumPy array (N, ...)."""
+    net.eval()
+    device = next(net.parameters()).device
+    out = []
+    with torch.no_grad():
+        for s in range(0, len(images), batch):
+            x = torch.from_numpy(np.ascontiguousarray(images[s : s + batch, None])).to(device)
+            out.append(net(x).float().cpu())
+    net.train()
+    return torch.cat(out).numpy()
 
 
 def training_device(cfg) -> tuple[torch.device, bool]:

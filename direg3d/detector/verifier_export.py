@@ -90,9 +90,10 @@ def choose_options(
     maps = _detector_maps(detector, data, threads)
     labels = image_labels(data)
     grid, best = [], None
+    verifier = HandVerifier(path, threads)  # one session, each combination in turn
     for score_w, side_w in OPTION_GRID:
         opts = VerifierOptions(score_weight=score_w, detector_side_weight=side_w)
-        verifier = HandVerifier(path, threads, opts)
+        verifier.options = opts
         by = scores_by_threshold(
             *decode_dataset(maps, data, StereoOptions(), verifier=verifier),
             labels,

@@ -38,7 +38,9 @@ from direg3d.detector.trainer import (
     check_run_options,
     check_widths,
     fit,
+    held_out_split,
     jsonable,
+    predict_batches,
     read_checkpoint,
     save_network,
     training_device,
@@ -203,15 +205,9 @@ def verifier_loss(
 
 def predict(net: HandVerifierNet, patches: np.ndarray, batch: int = 1024) -> np.ndarray:
     """Outputs (N, 5) of patches (N, S, S) uint8 (eval mode, fp32)."""
-    net.eval()
-    device = next(net.parameters()).device
-    out = []
-    with torch.no_grad():
-        for s in range(0, len(patches), batch):
-            x = torch.from_numpy(np.ascontiguousarray(patches[s : s + batch, None])).to(device)
-            out.append(net(x).float().cpu())
-    net.train()
-    return torch.cat(out).numpy() if out else np.zeros((0, 5), np.float32)
+    if not len(patches):
+        return np.zeros((0, 5), np.float32)
+    return predict_batches(net, patches, batch)
 
 
 def held_out_figures(out: np.ndarray, data: PatchData) -> dict:
@@ -269,10 +265,7 @@ def train(cfg: VerifierTrainConfig) -> dict:
         torch.set_num_threads(cfg.threads)
     rng = np.random.default_rng(cfg.seed)
     data = load_patches(cfg.data)
-    frames = np.unique(data.frame)
-    val_frames = rng.choice(frames, max(1, int(cfg.val_share * len(frames))), replace=False)
-    is_val = np.isin(data.frame, val_frames)
-    train_idx, val_idx = np.flatnonzero(~is_val), np.flatnonzero(is_val)
+    train_idx, val_idx = held_out_split(rng, data.frame, cfg.val_share)
     val = data.take(val_idx)
     hand = data.hand_target()
     net = HandVerifierNet(cfg.widths)

@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from direg3d.contract import VERIFIER_FORMAT_VERSION, VerifierContract
-from direg3d.detector.decode import SAME_HAND_IOU, Candidates, box_iou
+from direg3d.detector.decode import Candidates, distinct, sigmoid
 from direg3d.detector.patches import cut_patch, patch_affine, refined_boxes
 
 LOGIT_CLIP = 8.0
@@ -33,10 +33,6 @@ LOGIT_CLIP = 8.0
 def _logit(p) -> np.ndarray:
     p = np.clip(np.asarray(p, np.float64), 1e-6, 1 - 1e-6)
     return np.clip(np.log(p / (1 - p)), -LOGIT_CLIP, LOGIT_CLIP)
-
-
-def _sigmoid(x) -> np.ndarray:
-    return 1.0 / (1.0 + np.exp(-np.asarray(x, np.float64)))
 
 
 @dataclass(frozen=True)
@@ -105,7 +101,6 @@ class HandVerifier:
         if options is None and "options" in meta:  # the combination chosen at export
             options = VerifierOptions(**json.loads(meta["options"]))
         self.options = options or VerifierOptions()
-        self._batch = np.zeros((0, 1, self.contract.patch_size, self.contract.patch_size), np.uint8)
 
     def verdicts(self, patches: np.ndarray) -> np.ndarray:
         """(M, 5) float32 outputs of patches (M, S, S) uint8."""
@@ -150,9 +145,9 @@ class HandVerifier:
         box = [np.array(c.box, np.float64) for c in cands]
         for m, (v, i) in enumerate(which):
             w = o.score_weight
-            score[v][i] = _sigmoid((1 - w) * _logit(score[v][i]) + w * out[m, 0])
+            score[v][i] = sigmoid((1 - w) * _logit(score[v][i]) + w * out[m, 0])
             side = o.detector_side_weight * _logit(p_left[v][i]) + out[m, 1]
-            p_left[v][i] = _sigmoid(np.clip(side, -LOGIT_CLIP, LOGIT_CLIP))
+            p_left[v][i] = sigmoid(np.clip(side, -LOGIT_CLIP, LOGIT_CLIP))
             box[v][i] = moved[m]
         return [_suppress(replace(c, score=s, p_left=p, box=b))
                 for c, s, p, b in zip(cands, score, p_left, box, strict=True)]  # fmt: skip
@@ -161,9 +156,5 @@ class HandVerifier:
 def _suppress(c: Candidates) -> Candidates:
     """Best first again, and a candidate whose (refined) box overlaps a better one's at IoU >=
     ``decode.SAME_HAND_IOU`` dropped: two boxes on one hand move to the same place."""
-    order = np.argsort(-c.score, kind="stable")
-    kept: list[int] = []
-    for k in order:
-        if all(box_iou(c.box[k], c.box[j]) < SAME_HAND_IOU for j in kept):
-            kept.append(int(k))
+    kept = distinct(c.box, np.argsort(-c.score, kind="stable"))
     return Candidates(c.score[kept], c.p_left[kept], c.box[kept])

@@ -46,25 +46,25 @@ def _default_verifier() -> Path | None:
 class DetectorOptions:
     """How ``HandTracker`` uses the built-in detector.
 
-        mode: "auto" runs it on frames that ``track`` gets without detections (``detections=None``),
-        "always" also beside passed detections (which take precedence for their camera and side),
-        "off" never. While a side is not tracked the detector runs every frame; while both are, every
-        ``interval`` frames (0: not then). Its boxes take precedence over the boxes predicted from
-        the last frame's hands, so 1 (every frame) keeps re-anchoring the tracks: with the shipped
-        hand model, tracks left to detection-free tracking drift (``docs/ARCHITECTURE.md``).
-        threshold: the least score (0-1) that makes a detection (None: the model's own, chosen on
-        its held-out frames at export). unconfirmed_frames: a tracked hand that neither the detector
-        nor a passed detection has boxed in this many consecutive frames in which the detector ran
-        is dropped (a drifting track, or one born on a forearm; 0: never). stereo: how candidates
-        of two cameras that are one hand confirm each other (``detector/stereo.py``; None: each
-        camera alone). model_path: the detector ONNX file (default: the shipped int8 build).
-        verifier_path: the hand verifier ONNX file that looks at each candidate again at full
-        resolution (``detector/verify.py``; default: the shipped int8 build, None where none is
-        shipped; None: no verifier); its own threshold then replaces the detector's unless
-        ``threshold`` is set. verifier: how its verdict and the detector's combine (None: the
-        file's own, chosen on held-out frames at export). verify_tracks: where the detector ran but
-        did not box a tracked hand, the verifier looks at its predicted box, and a hand of its side
-        there is that hand's detection (``HandTracker._verified_tracks``): fewer missed hand-frames,
+    mode: "auto" runs it on frames that ``track`` gets without detections (``detections=None``),
+    "always" also beside passed detections (which take precedence for their camera and side),
+    "off" never. While a side is not tracked the detector runs every frame; while both are, every
+    ``interval`` frames (0: not then). Its boxes take precedence over the boxes predicted from
+    the last frame's hands, so 1 (every frame) keeps re-anchoring the tracks: with the shipped
+    hand model, tracks left to detection-free tracking drift (``docs/ARCHITECTURE.md``).
+    threshold: the least score (0-1) that makes a detection (None: the model's own, chosen on
+    its held-out frames at export). unconfirmed_frames: a tracked hand that neither the detector
+    nor a passed detection has boxed in this many consecutive frames in which the detector ran
+    is dropped (a drifting track, or one born on a forearm; 0: never). stereo: how candidates
+    of two cameras that are one hand confirm each other (``detector/stereo.py``; None: each
+    camera alone). model_path: the detector ONNX file (default: the shipped int8 build).
+    verifier_path: the hand verifier ONNX file that looks at each candidate again at full
+    resolution (``detector/verify.py``; default: the shipped int8 build, None where none is
+    shipped; None: no verifier); its own threshold then replaces the detector's unless
+    ``threshold`` is set. verifier: how its verdict and the detector's combine (None: the
+    file's own, chosen on held-out frames at export). verify_tracks: where the detector ran but
+    did not box a tracked hand, the verifier looks at its predicted box, and a hand of its side
+    there is that hand's detection (``HandTracker._verified_tracks``): fewer missed hand-frames,
     more hand-frames on the wrong hand (off by default; ``docs/experiments.md``).
     """
 
@@ -160,6 +160,13 @@ class HandDetector:
         self.threshold = model_threshold(self.session) if threshold is None else threshold
         self.rig = rig
         self.stereo = stereo
+        # decoded down to the floor of what may still become a detection: the verifier may
+        # lift a candidate over the threshold, cross-view confirmation may too
+        self._floor = None
+        if verifier is not None:
+            self._floor = min(self.threshold, verifier.options.floor)
+            if stereo is not None:
+                self._floor = min(self._floor, stereo.floor)
         self._cameras = [rc.camera for rc in rig]
         self._t_rig_cam = [rc.T_rig_cam for rc in rig]
         size = self.contract.canvas_size
@@ -190,15 +197,11 @@ class HandDetector:
         for i, k in enumerate(ks):
             fill_canvas(images[k], self._turns[k], self.contract.canvas_size, self._batch[i, 0])
         maps = self.session.run(None, {"frames": self._batch[: len(ks)]})[0]
-        refine, floor = None, None
+        refine = None
         if self.verifier is not None:
             refine = partial(
                 self.verifier.refine, [images[k] for k in ks], [self._turns[k] for k in ks]
             )
-            # candidates down to the verifier's floor, which it may lift over the threshold
-            floor = min(self.threshold, self.verifier.options.floor)
-            if self.stereo is not None:
-                floor = min(floor, self.stereo.floor)
         scores, boxes = decode_views(
             maps,
             self._to_raw[ks],
@@ -207,7 +210,7 @@ class HandDetector:
             self.threshold,
             self.stereo,
             self.contract,
-            floor,
+            self._floor,
             refine=refine,
         )
         out = []

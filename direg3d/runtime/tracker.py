@@ -38,7 +38,7 @@ from pathlib import Path
 
 import numpy as np
 
-from direg3d.detector.decode import box_iou
+from direg3d.detector.decode import box_iou, sigmoid
 from direg3d.detector.verify import HandVerifier
 from direg3d.geometry import Rig, default_rig
 from direg3d.geometry.mirror import MIRROR_CAMERA, mirror_transform
@@ -416,6 +416,15 @@ class HandTracker:
         if det is None or det.verifier is None or not self._last:
             return []
         boxed = {(d.camera, d.side) for d in found}
+
+        def over_other(box, name: str, side: str) -> bool:
+            """One hand over the other: its patch would show (or it moved onto) that hand."""
+            return any(
+                box_iou(box, np.asarray(d.box)) >= TRACK_OVERLAP_IOU
+                for d in found
+                if d.camera == name and d.side != side
+            )
+
         wanted: list[tuple[int, str, np.ndarray]] = []
         for side, hand in self._last.items():
             for name in ran:
@@ -423,12 +432,8 @@ class HandTracker:
                 if images[k] is None or (name, side) in boxed:
                     continue
                 box = self._predict_box(k, hand)
-                if box is None:
-                    continue
-                others = [np.asarray(d.box) for d in found if d.camera == name and d.side != side]
-                if any(box_iou(box, b) >= TRACK_OVERLAP_IOU for b in others):
-                    continue  # the other hand is over it: its patch would show that hand
-                wanted.append((k, side, box))
+                if box is not None and not over_other(box, name, side):
+                    wanted.append((k, side, box))
         if not wanted:
             return []
         out, moved = det.verifier.look(
@@ -436,15 +441,12 @@ class HandTracker:
             [det.turns[k] for k, _, _ in wanted],
             np.stack([b for _, _, b in wanted]),
         )
-        p_hand = 1.0 / (1.0 + np.exp(-out[:, 0]))
         kept = []
-        for (k, side, _), p, o, b in zip(wanted, p_hand, out, moved, strict=True):
+        for (k, side, _), p, o, b in zip(wanted, sigmoid(out[:, 0]), out, moved, strict=True):
             name = self.rig.names[k]
-            others = [np.asarray(d.box) for d in found if d.camera == name and d.side != side]
-            if any(box_iou(b, x) >= TRACK_OVERLAP_IOU for x in others):
-                continue  # it moved onto the other hand
             if p >= det.threshold and (o[1] > 0) == (side == "left"):
-                kept.append(Detection(self.rig.names[k], side, tuple(map(float, b)), float(p)))
+                if not over_other(b, name, side):
+                    kept.append(Detection(name, side, tuple(map(float, b)), float(p)))
         return kept
 
     def _expire_unconfirmed(self, found, ran, detections) -> None:

@@ -252,22 +252,16 @@ def generate_shard(
     texture = hand_texture(model)
     proposals = None
     if config.verifier_patches:
-        from direg3d.detector.patch_data import ProposalModel
+        from direg3d.assets import shipped_detector
+        from direg3d.detector.patch_data import ProposalModel, frame_patches
 
-        if config.proposal_model is None:
-            from direg3d.assets import shipped_detector
-
-            proposals = ProposalModel.load(shipped_detector())
-        else:
-            proposals = ProposalModel.load(config.proposal_model)
+        proposals = ProposalModel.load(config.proposal_model or shipped_detector())
     frames = []
     for i in range(config.frames_per_shard):
         fr = make_frame(
             rng, model, config, texture, np.random.default_rng([config.seed, shard, i, 1])
         )
         if proposals is not None:
-            from direg3d.detector.patch_data import frame_patches
-
             fr.patches = frame_patches(
                 np.random.default_rng([config.seed, shard, i, 2]),
                 fr.views,
