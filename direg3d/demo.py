@@ -9,7 +9,9 @@ with predicted (red) and true (green) skeletons and the detector's boxes (magent
 misses 30 % of them), for comparison; ``--json F`` writes the summary to F.
 
 A hand-frame is missed when at least one camera sees the hand (as much as the detector must
-find, ``detector/targets.py``) and the tracker gives no result for its side.
+find, ``detector/targets.py``) and the tracker gives no result for its side; a tracked
+hand-frame is on the other hand when its keypoints lie nearer the other side's true hand than
+its own (a side swapped, or both tracks on one hand): its error counts in MKPE as it is.
 
 One sequence's MKPE swings by several millimetres with its two hands' sizes and poses; with
 ``--sequences N`` the demo tracks N sequences (seeds ``seed`` .. ``seed + N - 1``, a fresh
@@ -131,6 +133,7 @@ def _track_sequence(config: DemoConfig, tracker, model, seed: int, picture: bool
     # a detector that misses 30 % of the time: detection-free tracking fills those frames
     detector = DetectorSimulation(miss_p=0.3, truncate_p=0.0)
     out = {"mono": [], "stereo": [], "latency": [], "pre_post": [], "lost": 0, "tracking": 0}
+    out["other_hand"] = 0
     out.update(visible=0, from_detector=0, labels=[], scores=[], boxes=[], detector_ms=[])
     shots = []
     keep = set(np.linspace(0, config.frames - 1, config.strip).round().astype(int))
@@ -191,6 +194,8 @@ def _track_sequence(config: DemoConfig, tracker, model, seed: int, picture: bool
             gt = next(h for h in hands if h.side == hr.side).keypoints
             e = 1000 * np.linalg.norm(hr.keypoints - gt, axis=1).mean()
             out["stereo" if hr.stereo else "mono"].append(float(e))
+            other = next(h for h in hands if h.side != hr.side).keypoints
+            out["other_hand"] += int(1000 * np.linalg.norm(hr.keypoints - other, axis=1).mean() < e)
         if picture and f in keep:
             panels = []
             for rc, view in zip(rig, views, strict=True):
@@ -243,7 +248,8 @@ def run(config: DemoConfig) -> dict:
     -------
     dict
         ``mkpe_mm``, ``mkpe_mono_mm``, ``mkpe_stereo_mm`` (mm, rig frame, mean over every tracked
-        hand-frame of every sequence; None where no hand-frame of that kind), hand-frame counts,
+        hand-frame of every sequence; None where no hand-frame of that kind), hand-frame counts
+        (visible, missed, on the other hand: module docstring),
         4-crop frame latency percentiles (ms, the first 5 frames of each sequence left out as
         warm-up), ``per_sequence`` (seed and MKPE of each) and the picture's path.
     """
@@ -309,6 +315,7 @@ def run(config: DemoConfig) -> dict:
         "hand_frames_missed_share": round(
             sum(r["lost"] for r in runs) / max(1, sum(r["visible"] for r in runs)), 4
         ),
+        "hand_frames_on_other_hand": sum(r["other_hand"] for r in runs),
         "hand_frames_from_detector": sum(r["from_detector"] for r in runs),
         "hand_frames_from_tracking_only": sum(r["tracking"] for r in runs),
         "mkpe_mm": _mean(mono + stereo),

@@ -24,6 +24,8 @@ def test_summary_counts_and_picture(two_sequences):
     assert s["boxes"] == "detector" and s["hands_tracked"] <= 2 * 2 * 6
     assert s["detector_stereo"] is True
     assert 0 <= s["hand_frames_missed"] <= s["hand_frames_visible"] <= 2 * 2 * 6
+    # nearer the other true hand than its own: at most every tracked hand-frame, and not most
+    assert 0 <= s["hand_frames_on_other_hand"] <= s["hands_tracked"] // 2
     assert s["hands_tracked"] > 0 and s["hand_frames_from_detector"] > 0
     det = s["detector"]
     assert det["frames_run"] >= 2 and 0 <= det["recall_iou50"] <= 1

@@ -134,7 +134,7 @@ def small_verifier(tmp_path_factory):
     summary = train(
         VerifierTrainConfig(
             data=(root / "data",), out=root / "run", steps=12, batch_size=32, val_every=6,
-            widths=(4, 8, 8, 8), val_share=0.2, warmup_steps=2,
+            widths=(4, 8, 8, 8), head="flat", val_share=0.2, warmup_steps=2,
         )
     )  # fmt: skip
     return {"root": root, "data": root / "data", "ckpt": root / "run" / "verifier.pt",
@@ -145,12 +145,42 @@ def test_training_writes_a_loadable_checkpoint_with_held_out_figures(small_verif
     from direg3d.detector.verifier_train import load_verifier
 
     net, extra = load_verifier(small_verifier["ckpt"])
-    assert net.widths == (4, 8, 8, 8)
+    assert net.widths == (4, 8, 8, 8) and net.head_kind == "flat"
     best = small_verifier["summary"]["best"]
     for k in ("hand_accuracy", "detector_hand_accuracy", "side_accuracy", "box_iou_before"):
         assert k in best and 0 <= best[k] <= 1
     log = (small_verifier["root"] / "run" / "log.jsonl").read_text().splitlines()
     assert any("val" in json.loads(line) for line in log)
+
+
+@pytest.mark.parametrize("head", ["mean", "flat"])
+def test_a_checkpoint_builds_the_same_network_again(head, tmp_path, rng):
+    torch = pytest.importorskip("torch")
+    from direg3d.detector.verifier_network import HandVerifierNet
+    from direg3d.detector.verifier_train import load_verifier, save_verifier
+
+    net = HandVerifierNet((4, 8, 8, 8), head).eval()
+    with torch.no_grad():
+        net.head.bias.normal_() if head == "mean" else net.head[-1].bias.normal_()
+    save_verifier(tmp_path / "v.pt", net, {})
+    again, _ = load_verifier(tmp_path / "v.pt")
+    x = torch.as_tensor(rng.integers(0, 256, (3, 1, PATCH_SIZE, PATCH_SIZE), dtype=np.uint8))
+    assert again.arch() == {"widths": [4, 8, 8, 8], "head": head}
+    with torch.no_grad():
+        assert torch.allclose(again(x), net(x))
+    if head == "mean":  # a checkpoint from before the head was a choice has the global average
+        ck = torch.load(tmp_path / "v.pt", weights_only=True)
+        del ck["head"]
+        torch.save(ck, tmp_path / "old.pt")
+        assert load_verifier(tmp_path / "old.pt")[0].head_kind == "mean"
+
+
+def test_an_unknown_head_is_refused():
+    pytest.importorskip("torch")
+    from direg3d.detector.verifier_network import HandVerifierNet
+
+    with pytest.raises(ValueError, match="head: expected one of"):
+        HandVerifierNet(head="max")
 
 
 def test_a_foreign_checkpoint_is_refused(tmp_path):
@@ -203,7 +233,7 @@ def _verifier_file(tmp_path, hand_logit: float, left_logit: float, box=(0.0, 0.0
     from direg3d.detector.export import export_graph
     from direg3d.detector.verifier_network import HandVerifierNet
 
-    net = HandVerifierNet((4, 4, 4, 4)).eval()
+    net = HandVerifierNet((4, 4, 4, 4), "mean").eval()  # one linear layer: a constant is easy
     with torch.no_grad():
         net.head.weight.zero_()
         net.head.bias.copy_(torch.tensor([hand_logit, left_logit, *box]))

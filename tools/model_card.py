@@ -118,7 +118,8 @@ def verifier_lines(a: argparse.Namespace) -> list[str]:
     cards = _load(a.verifier_data_cards) or []
     lines = [
         "",
-        f"The hand verifier: `HandVerifierNet` widths {cfg['widths']} on 64x64 patches of each "
+        f"The hand verifier: `HandVerifierNet` widths {cfg['widths']}, head "
+        f"{cfg.get('head', 'mean')}, on 64x64 patches of each "
         f"candidate: {export['parameters']:,} parameters, {export['macs_per_patch'] / 1e6:.1f} M "
         f"multiply-adds a patch; int8 {export['size_bytes']['int8'] / 1e3:.0f} kB; four patches "
         f"p50 {export['latency_4_patches_ms']['int8']['p50']:.2f} ms (int8).",
@@ -130,6 +131,7 @@ def verifier_lines(a: argparse.Namespace) -> list[str]:
     flags = f"--steps {cfg['steps']} --batch-size {cfg['batch_size']} --lr {cfg['lr']:g}"
     flags += f" --side-weight {cfg['side_weight']:g} --box-weight {cfg['box_weight']:g}"
     flags += " --widths " + " ".join(str(w) for w in cfg["widths"])
+    flags += f" --head {cfg.get('head', 'mean')}"  # runs from before the choice: the average
     if cfg.get("max_minutes"):
         flags += f" --max-minutes {cfg['max_minutes']:g}"
     best = summary["best"]
@@ -281,13 +283,16 @@ def detector_lines(a: argparse.Namespace) -> list[str]:
     if demo:
         lines += ["", "`direg3d-demo --sequences N`:", ""]
         lines += [
-            "| boxes | MKPE mm | mono | stereo | hand-frames missed |",
-            "| --- | --- | --- | --- | --- |",
+            "| boxes | MKPE mm | mono | stereo | hand-frames missed | tracked on the other hand |",
+            "| --- | --- | --- | --- | --- | --- |",
         ]
         for name, d in demo.items():
+            other = d.get("hand_frames_on_other_hand")  # demos from before it was counted: none
+            other = "-" if other is None else f"{other} of {d['hands_tracked']}"
             lines.append(
                 f"| {name} | {d['mkpe_mm']} | {d['mkpe_mono_mm']} | {d['mkpe_stereo_mm']} | "
-                f"{d['hand_frames_missed']} of {d['hand_frames_visible']} |"
+                f"{d['hand_frames_missed']} of {d['hand_frames_visible']} | "
+                f"{other} |"
             )
     return lines
 

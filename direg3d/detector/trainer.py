@@ -71,9 +71,11 @@ def jsonable(cfg) -> dict:
 
 
 def save_network(path: Path, kind: str, format_version: str, net, extra: dict) -> None:
-    """A checkpoint of ``net`` (its ``widths`` and weights) with ``extra`` as JSON."""
+    """A checkpoint of ``net`` (its ``widths``, or its ``arch()`` where it has one, and its
+    weights) with ``extra`` as JSON."""
     state = {k: v.detach().cpu() for k, v in net.state_dict().items()}
-    torch.save({"kind": kind, "format_version": format_version, "widths": list(net.widths),
+    arch = net.arch() if hasattr(net, "arch") else {"widths": list(net.widths)}
+    torch.save({"kind": kind, "format_version": format_version, **arch,
                 "state_dict": state, "extra": json.dumps(extra)}, path)  # fmt: skip
 
 

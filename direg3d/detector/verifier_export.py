@@ -136,7 +136,7 @@ def export_verifier(
     meta = {
         "format_version": VERIFIER_FORMAT_VERSION,
         "contract": c.to_json(),
-        "network": f"HandVerifierNet widths {list(net.widths)}",
+        "network": f"HandVerifierNet widths {list(net.widths)} head {net.head_kind}",
         "training": json.dumps(extra.get("val", {})),
     }
     files = {

@@ -45,7 +45,12 @@ from direg3d.detector.trainer import (
     save_network,
     training_device,
 )
-from direg3d.detector.verifier_network import DEFAULT_VERIFIER_WIDTHS, HandVerifierNet
+from direg3d.detector.verifier_network import (
+    DEFAULT_VERIFIER_HEAD,
+    DEFAULT_VERIFIER_WIDTHS,
+    VERIFIER_HEADS,
+    HandVerifierNet,
+)
 
 CHECKPOINT_KIND = "direg3d-verifier"
 POSITIVE_IOU = 0.5
@@ -68,6 +73,7 @@ class VerifierTrainConfig:
     side_weight: float = 1.0
     box_weight: float = 2.0
     widths: tuple[int, int, int, int] = DEFAULT_VERIFIER_WIDTHS
+    head: str = DEFAULT_VERIFIER_HEAD
     val_share: float = 0.03
     val_every: int = 500
     seed: int = 0
@@ -80,6 +86,8 @@ class VerifierTrainConfig:
     def __post_init__(self) -> None:
         check_run_options(self)
         check_widths(self.widths, 4)
+        if self.head not in VERIFIER_HEADS:
+            raise ValueError(f"head: expected one of {VERIFIER_HEADS}, got {self.head!r}")
 
 
 @dataclass
@@ -254,7 +262,8 @@ def load_verifier(path: Path) -> tuple[HandVerifierNet, dict]:
             f"verifier checkpoint {path}: format_version {ck.get('format_version')!r}, "
             f"expected {VERIFIER_FORMAT_VERSION!r}"
         )
-    net = HandVerifierNet(tuple(ck["widths"]))
+    # checkpoints from before the head was a choice have the global average
+    net = HandVerifierNet(tuple(ck["widths"]), ck.get("head", "mean"))
     net.load_state_dict(ck["state_dict"])
     return net.eval(), json.loads(ck.get("extra", "{}"))
 
@@ -268,11 +277,11 @@ def train(cfg: VerifierTrainConfig) -> dict:
     train_idx, val_idx = held_out_split(rng, data.frame, cfg.val_share)
     val = data.take(val_idx)
     hand = data.hand_target()
-    net = HandVerifierNet(cfg.widths)
+    net = HandVerifierNet(cfg.widths, cfg.head)
     if cfg.init is not None:
         init = load_verifier(cfg.init)[0]
-        if init.widths != net.widths:
-            raise ValueError(f"init: a verifier of widths {init.widths}, expected {net.widths}")
+        if init.arch() != net.arch():
+            raise ValueError(f"init: a verifier of {init.arch()}, expected {net.arch()}")
         net.load_state_dict(init.state_dict())
     device, bf16 = training_device(cfg)
     net.to(device)
@@ -311,6 +320,7 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--side-weight", type=float, default=d["side_weight"].default)
     p.add_argument("--box-weight", type=float, default=d["box_weight"].default)
     p.add_argument("--widths", type=int, nargs=4, default=list(d["widths"].default))
+    p.add_argument("--head", default=d["head"].default, choices=VERIFIER_HEADS)
     p.add_argument("--val-share", type=float, default=d["val_share"].default)
     a = p.parse_args(argv)
     try:
