@@ -14,9 +14,9 @@
 # NET=verifier trains the hand verifier instead (detector/verify.py): the frames are made with
 # --verifier-patches (about the shipped detector's candidates), direg3d-train-verifier trains,
 # and verifier.pt with verifier_data_cards.json come back (tools/release_detector.sh
-# VERIFIER_RUN=the fetched folder). Its defaults: WIDTHS "24 48 64 96", BATCH 1024, LR 3e-3,
-# seeds 2621/2622 (the shipped verifier trained on 2611/2612). CPU smoke: add NET=verifier
-# WIDTHS="4 8 8 8".
+# VERIFIER_RUN=the fetched folder). Its defaults: WIDTHS "24 48 64 96", HEAD flat, BATCH 1024,
+# LR 3e-3, seeds 2641/2642 (the shipped verifier trained on 2631/2632; the one before on 2611/2612). CPU smoke: add
+# NET=verifier WIDTHS="4 8 8 8".
 #
 # Not yet run on a GPU (no session so far was lent one): the widths (about 2x the shipped
 # network's channels, 4x its multiply-adds), BATCH and LR below are a guess; the log's steps/s
@@ -32,11 +32,12 @@ TRAIN_MINUTES=${TRAIN_MINUTES:-6}
 STEPS=${STEPS:-1000000}           # an upper bound: the schedule follows TRAIN_MINUTES
 INIT=${INIT:-}                    # a checkpoint of these widths to start from
 if [ "$NET" = verifier ]; then
-    SEED=${SEED:-2621}
-    EMPTY_SEED=${EMPTY_SEED:-2622}
+    SEED=${SEED:-2641}
+    EMPTY_SEED=${EMPTY_SEED:-2642}
     BATCH=${BATCH:-1024}
     LR=${LR:-3e-3}
     WIDTHS=${WIDTHS:-24 48 64 96}
+    NET_FLAGS="--head ${HEAD:-flat}"
     STORE=--verifier-patches
     TRAINER=direg3d.detector.verifier_train
 else
@@ -45,6 +46,7 @@ else
     BATCH=${BATCH:-256}
     LR=${LR:-6e-3}
     WIDTHS=${WIDTHS:-16 32 64 128 48}
+    NET_FLAGS=
     STORE=--detector-frames
     TRAINER=direg3d.detector.train
 fi
@@ -62,10 +64,10 @@ log=$OUT/gpu_stage_$NET.log
     "$PY" -m direg3d.synth.cli --out "$WORK/empty" --frames "$EMPTY" --seed "$EMPTY_SEED" \
         --workers "$WORKERS" $STORE --hands-p 1,0,0
     date -u
-    # shellcheck disable=SC2086  # WIDTHS is four or five numbers
+    # shellcheck disable=SC2086  # WIDTHS is four or five numbers, NET_FLAGS a flag and value
     "$PY" -m "$TRAINER" --data "$WORK/train" --data "$WORK/empty" --out "$WORK/run" \
         --steps "$STEPS" --max-minutes "$TRAIN_MINUTES" --batch-size "$BATCH" --lr "$LR" \
-        --widths $WIDTHS --val-every 1000 --seed "$SEED" ${INIT:+--init "$INIT"}
+        --widths $WIDTHS $NET_FLAGS --val-every 1000 --seed "$SEED" ${INIT:+--init "$INIT"}
     date -u
 } 2>&1 | tr '\r' '\n' | tee "$log"
 cp "$WORK/run/$NET.pt" "$WORK/run/summary.json" "$WORK/run/log.jsonl" "$OUT/"
