@@ -106,3 +106,25 @@ def small_detector(tmp_path_factory):
         "fp32": root / "onnx" / "detector_fp32.onnx",
         "int8": root / "onnx" / "detector_int8.onnx",
     }
+
+
+@pytest.fixture
+def constant_verifier():
+    """A function (folder, hand_logit, left_logit, box=(0, 0, 0)) -> the path of a hand-verifier
+    ONNX file whose verdict is that constant for any patch (``contract.VerifierContract``)."""
+    torch = pytest.importorskip("torch")
+    from direg3d.contract import VERIFIER_FORMAT_VERSION, VerifierContract
+    from direg3d.detector.export import export_graph
+    from direg3d.detector.verifier_network import HandVerifierNet
+
+    def make(folder: Path, hand_logit: float, left_logit: float, box=(0.0, 0.0, 0.0)) -> Path:
+        net = HandVerifierNet((4, 4, 4, 4), "mean").eval()  # one linear layer: a constant is easy
+        with torch.no_grad():
+            net.head.weight.zero_()
+            net.head.bias.copy_(torch.tensor([hand_logit, left_logit, *box]))
+        c = VerifierContract()
+        meta = {"format_version": VERIFIER_FORMAT_VERSION, "contract": c.to_json()}
+        example = torch.zeros(2, 1, c.patch_size, c.patch_size, dtype=torch.uint8)
+        return export_graph(net, example, ("patches", "verdict"), folder / "v.onnx", meta)
+
+    return make

@@ -551,17 +551,19 @@ def test_an_old_detector_format_is_refused_with_the_reason():
     assert "expected" in detector_format_problem(None)
 
 
-def test_verified_tracks_confirm_a_hand_the_detector_stopped_boxing(scene):
+def test_verified_tracks_confirm_a_hand_the_detector_stopped_boxing(
+    scene, tmp_path, constant_verifier
+):
     """``verify_tracks``: where the detector ran but did not box a tracked hand, the verifier
     looks at its predicted box; a hand of its side there is its detection this frame, so the
-    track is confirmed (and not dropped after ``unconfirmed_frames``)."""
-    from direg3d.assets import shipped_verifier
-
-    if shipped_verifier() is None:
-        pytest.skip("no shipped verifier")
-
-    def script(i):  # the hands at the first call, then never again
-        return scene["boxes"] if i == 0 else {}
+    track is confirmed (and not dropped after ``unconfirmed_frames``); a hand of the other side
+    there confirms nothing. The verifier here sees a left hand in every patch."""
+    left_everywhere = constant_verifier(tmp_path, 6.0, 6.0)
+    sides = ("right", "left")
+    given = [
+        Detection(scene["rig"].names[k], sides[s], box, 0.9)
+        for (k, s), box in scene["boxes"].items()
+    ]
 
     def run(verify_tracks):
         # the shipped hand model: the predicted boxes must be on the hands
@@ -570,20 +572,25 @@ def test_verified_tracks_confirm_a_hand_the_detector_stopped_boxing(scene):
             filter=OneEuroSettings(enabled=False),
             detector=DetectorOptions(
                 model_path=scene["fp32"], unconfirmed_frames=2,
-                verifier_path=shipped_verifier(), verify_tracks=verify_tracks,
+                verifier_path=left_everywhere, verify_tracks=verify_tracks,
             ),
         )  # fmt: skip
-        tracker = HandTracker(opts, detector_session=_ScriptedSession(scene["rig"], script))
-        return [tracker.track(scene["frames"], timestamp=0.1 * t) for t in range(3)]
+        # the hands passed at the first frame; then frames alone, where the detector boxes none
+        tracker = HandTracker(opts, detector_session=_ScriptedSession(scene["rig"], lambda i: {}))
+        first = tracker.track(scene["frames"], given, timestamp=0.0)
+        return [first] + [tracker.track(scene["frames"], timestamp=0.1 * t) for t in (1, 2)]
 
     plain = run(False)
-    assert plain[1].detections == () and plain[2].hands == ()
+    assert {h.side for h in plain[0].hands} == {"right", "left"}
+    assert plain[1].detector_ran and plain[1].detections == () and plain[2].hands == ()
     verified = run(True)
     later = [d for r in verified[1:] for d in r.detections]
-    assert later and all(d.side in ("right", "left") for d in later)
-    assert len(verified[2].hands) >= 1 and any(h.from_detector for h in verified[2].hands)
+    assert later and all(d.side == "left" for d in later)
+    # the left track is confirmed and its boxes are the verifier's; the right one is dropped
+    assert [h.side for h in verified[2].hands] == ["left"]
+    assert verified[2].hands[0].from_detector
     # a verified box is a hand's: it overlaps the hand's true box of its camera and side
     for d in later:
-        truth = scene["boxes"].get((scene["rig"].index(d.camera), ("right", "left").index(d.side)))
+        truth = scene["boxes"].get((scene["rig"].index(d.camera), sides.index(d.side)))
         if truth is not None:
             assert box_iou(np.array(d.box), np.array(truth)) > 0.3

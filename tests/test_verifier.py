@@ -226,27 +226,12 @@ def test_export_matches_torch_int8_stays_close_and_carries_its_choices(small_ver
     small_verifier["int8"] = out / "verifier_int8.onnx"
 
 
-def _verifier_file(tmp_path, hand_logit: float, left_logit: float, box=(0.0, 0.0, 0.0)):
-    """A verifier ONNX file whose verdict is the constant (hand, left, box) for any patch."""
-    torch = pytest.importorskip("torch")
-    from direg3d.contract import VERIFIER_FORMAT_VERSION, VerifierContract
-    from direg3d.detector.export import export_graph
-    from direg3d.detector.verifier_network import HandVerifierNet
-
-    net = HandVerifierNet((4, 4, 4, 4), "mean").eval()  # one linear layer: a constant is easy
-    with torch.no_grad():
-        net.head.weight.zero_()
-        net.head.bias.copy_(torch.tensor([hand_logit, left_logit, *box]))
-    c = VerifierContract()
-    meta = {"format_version": VERIFIER_FORMAT_VERSION, "contract": c.to_json()}
-    example = torch.zeros(2, 1, c.patch_size, c.patch_size, dtype=torch.uint8)
-    return export_graph(net, example, ("patches", "verdict"), tmp_path / "v.onnx", meta)
-
-
-def test_refine_combines_scores_and_sides_moves_boxes_and_drops_duplicates(tmp_path):
+def test_refine_combines_scores_and_sides_moves_boxes_and_drops_duplicates(
+    tmp_path, constant_verifier
+):
     from direg3d.detector.verify import HandVerifier, VerifierOptions
 
-    path = _verifier_file(tmp_path, 4.0, 6.0, (0.1, 0.0, 0.0))
+    path = constant_verifier(tmp_path, 4.0, 6.0, (0.1, 0.0, 0.0))
     image = np.zeros((480, 640), np.uint8)
     boxes = np.array([[100.0, 100.0, 150.0, 150.0], [103.0, 100.0, 153.0, 150.0]])
     cand = Candidates(np.array([0.6, 0.5]), np.array([0.1, 0.2]), boxes)
@@ -271,7 +256,9 @@ def test_refine_combines_scores_and_sides_moves_boxes_and_drops_duplicates(tmp_p
     assert len(HandVerifier(path, 1).refine([image], [0], [empty])[0]) == 0
 
 
-def test_a_verifier_that_says_no_hand_silences_the_detector(tmp_path, small_verifier):
+def test_a_verifier_that_says_no_hand_silences_the_detector(
+    tmp_path, small_verifier, constant_verifier
+):
     from direg3d.detector.evaluate import evaluate_detector
     from direg3d.detector.verify import HandVerifier, VerifierOptions
     from direg3d.synth.dataset import SynthDataset
@@ -280,7 +267,7 @@ def test_a_verifier_that_says_no_hand_silences_the_detector(tmp_path, small_veri
     from direg3d.assets import shipped_detector
 
     data = SynthDataset(small_verifier["data"])
-    no = HandVerifier(_verifier_file(tmp_path, -30.0, 0.0), 1, VerifierOptions(score_weight=1.0))
+    no = HandVerifier(constant_verifier(tmp_path, -30.0, 0.0), 1, VerifierOptions(score_weight=1.0))
     rep = evaluate_detector(shipped_detector(), data, threads=1, verifier=no, threshold=0.3)
     assert rep["true_positives"] == 0 and rep["false_hands"] == 0
     assert rep["verifier"]["options"]["score_weight"] == 1.0
