@@ -337,3 +337,30 @@ def _fp32(small_verifier):
     out = small_verifier["root"] / "export_fp32"
     export_verifier(small_verifier["ckpt"], out, False, small_verifier["data"], threads=1)
     return out / "verifier_fp32.onnx"
+
+
+def test_flip_averages_a_patch_and_its_mirror_read_as_the_other_side(tmp_path, rng):
+    torch = pytest.importorskip("torch")
+    from direg3d.contract import VERIFIER_FORMAT_VERSION, VerifierContract
+    from direg3d.detector.export import export_graph
+    from direg3d.detector.verifier_network import HandVerifierNet
+    from direg3d.detector.verify import HandVerifier, VerifierOptions
+
+    torch.manual_seed(0)
+    net = HandVerifierNet((4, 8, 8, 8), "flat").eval()
+    with torch.no_grad():
+        net.head[-1].weight.normal_()  # verdicts that differ from patch to patch
+    c = VerifierContract()
+    meta = {"format_version": VERIFIER_FORMAT_VERSION, "contract": c.to_json()}
+    example = torch.zeros(2, 1, c.patch_size, c.patch_size, dtype=torch.uint8)
+    path = export_graph(net, example, ("patches", "verdict"), tmp_path / "v.onnx", meta)
+    patches = rng.integers(0, 256, (3, PATCH_SIZE, PATCH_SIZE), dtype=np.uint8)
+    mirrored = np.ascontiguousarray(patches[:, :, ::-1])
+    sign = np.float32([1, -1, -1, 1, 1])  # hand, left, x offset, y offset, log size
+    plain = HandVerifier(path, 1)
+    flip = HandVerifier(path, 1, VerifierOptions(flip=True))
+    got = flip.verdicts(patches)
+    expect = 0.5 * (plain.verdicts(patches) + sign * plain.verdicts(mirrored))
+    assert np.allclose(got, expect, atol=1e-5) and not np.allclose(got, plain.verdicts(patches))
+    # so a mirrored patch gets the other side and the mirrored offset, the same hand score
+    assert np.allclose(flip.verdicts(mirrored), sign * got, atol=1e-5)

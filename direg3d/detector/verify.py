@@ -43,6 +43,8 @@ class VerifierOptions:
     detector_side_weight: the detector's side logit's weight beside the verifier's (>= 0).
     refine_boxes: whether candidates move to the verifier's box. max_per_view: the most
     candidates of a view that are looked at (best first; the rest keep the detector's figures).
+    flip: each patch is looked at as it is and mirrored (a mirrored right hand is a left hand),
+    in the same run, and the two verdicts averaged (twice the patches).
     floor: the least detector score of a candidate it looks at (the runtime decodes down to
     it; an evaluation that decodes lower for its precision-recall curve leaves the rest as the
     detector scored them, so both see the same detections).
@@ -53,6 +55,7 @@ class VerifierOptions:
     refine_boxes: bool = True
     max_per_view: int = 4
     floor: float = 0.2
+    flip: bool = False
 
     def __post_init__(self) -> None:
         if not 0 <= self.score_weight <= 1:
@@ -103,10 +106,17 @@ class HandVerifier:
         self.options = options or VerifierOptions()
 
     def verdicts(self, patches: np.ndarray) -> np.ndarray:
-        """(M, 5) float32 outputs of patches (M, S, S) uint8."""
+        """(M, 5) float32 outputs of patches (M, S, S) uint8 (with ``options.flip``, each the
+        mean of the patch's verdict and its mirror's, read back unmirrored)."""
         if not len(patches):
             return np.zeros((0, self.contract.outputs), np.float32)
-        return self.session.run(None, {"patches": patches[:, None]})[0]
+        if not self.options.flip:
+            return self.session.run(None, {"patches": patches[:, None]})[0]
+        both = np.concatenate([patches, patches[:, :, ::-1]])[:, None]
+        out = self.session.run(None, {"patches": both})[0]
+        a, b = out[: len(patches)], out[len(patches) :]
+        # the mirror's left logit and x offset change sign; hand, y offset and size do not
+        return 0.5 * (a + b * np.float32([1, -1, -1, 1, 1]))
 
     def look(
         self, images: Sequence[np.ndarray], turns: Sequence[int], boxes: np.ndarray
