@@ -109,6 +109,25 @@ def _synth_commands(cards: list[dict], paths: list[str], flag: str) -> list[str]
     return out
 
 
+def _run_command(
+    prog: str, cfg: dict, numbers: tuple[str, ...], words: tuple[str, ...] = ()
+) -> str:
+    """A detector or verifier training command from its run's config: ``numbers`` and
+    ``words`` (its other options) all spelt out, so that the command stays right when the
+    defaults move; the widths, the initial weights and the wall-time budget where set."""
+    flags = [f"--data {Path(p).name}" for p in cfg["data"]]
+    flags += [f"--steps {cfg['steps']}", f"--batch-size {cfg['batch_size']}"]
+    flags += [f"--{k.replace('_', '-')} {cfg[k]:g}" for k in numbers if k in cfg]
+    if "widths" in cfg:
+        flags.append("--widths " + " ".join(str(w) for w in cfg["widths"]))
+    flags += [f"--{k.replace('_', '-')} {cfg[k]}" for k in words if k in cfg]
+    if cfg.get("init"):
+        flags.append(f"--init {Path(cfg['init']).name}")
+    if cfg.get("max_minutes"):
+        flags.append(f"--max-minutes {cfg['max_minutes']:g}")
+    return f"{prog} " + " ".join(flags)
+
+
 def verifier_lines(a: argparse.Namespace) -> list[str]:
     """The hand verifier's paragraph, from its release files (none given: none)."""
     summary, export = _load(a.verifier_summary), _load(a.verifier_export)
@@ -127,16 +146,10 @@ def verifier_lines(a: argparse.Namespace) -> list[str]:
         "```",
     ]
     lines += _synth_commands(cards, cfg["data"], "--verifier-patches")
-    data = " ".join(f"--data {Path(p).name}" for p in cfg["data"])
-    flags = f"--steps {cfg['steps']} --batch-size {cfg['batch_size']} --lr {cfg['lr']:g}"
-    flags += f" --side-weight {cfg['side_weight']:g} --box-weight {cfg['box_weight']:g}"
-    flags += " --widths " + " ".join(str(w) for w in cfg["widths"])
-    flags += f" --head {cfg.get('head', 'mean')}"  # runs from before the choice: the average
-    if cfg.get("max_minutes"):
-        flags += f" --max-minutes {cfg['max_minutes']:g}"
+    run = {"head": "mean"} | cfg  # runs from before the head was a choice: the average
     best = summary["best"]
     lines += [
-        f"direg3d-train-verifier {data} {flags}",
+        _run_command("direg3d-train-verifier", run, ("lr", "side_weight", "box_weight"), ("head",)),
         "direg3d-export --verifier verifier.pt --int8 --calibration "
         f"{Path(cfg['data'][0]).name} --threshold-data "
         f"{Path(export.get('threshold_data', 'VAL')).name}",
@@ -177,17 +190,9 @@ def detector_lines(a: argparse.Namespace) -> list[str]:
         "```",
     ]
     lines += _synth_commands(cards, cfg["data"], "--detector-frames")
-    data = " ".join(f"--data {Path(p).name}" for p in cfg["data"])
-    flags = f"--steps {cfg['steps']} --batch-size {cfg['batch_size']}"
-    for key in ("lr", "offset_weight", "size_weight", "side_weight"):
-        if key in cfg:  # every weight spelt out: the command stays right when defaults move
-            flags += f" --{key.replace('_', '-')} {cfg[key]:g}"
-    if "widths" in cfg:
-        flags += " --widths " + " ".join(str(w) for w in cfg["widths"])
-    if cfg.get("init"):
-        flags += f" --init {Path(cfg['init']).name}"
+    numbers = ("lr", "offset_weight", "size_weight", "side_weight")
     lines += [
-        f"direg3d-train-detector {data} {flags}",
+        _run_command("direg3d-train-detector", cfg, numbers),
         "direg3d-export --detector detector.pt --int8",
         "```",
         "",

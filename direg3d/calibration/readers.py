@@ -47,7 +47,24 @@ def stratified_crops(data: SynthDataset, count: int, seed: int = 0) -> np.ndarra
     return np.array(out, dtype=np.int64)
 
 
-class SynthCalibrationReader:
+class FeedReader:
+    """onnxruntime's calibration protocol over a list of feed dicts (input name -> array)."""
+
+    def __init__(self, feeds: list[dict[str, np.ndarray]]) -> None:
+        self.feeds = feeds
+        self._it = iter(self.feeds)
+
+    def get_next(self) -> dict[str, np.ndarray] | None:
+        return next(self._it, None)
+
+    def rewind(self) -> None:
+        self._it = iter(self.feeds)
+
+    def __len__(self) -> int:
+        return len(self.feeds)
+
+
+class SynthCalibrationReader(FeedReader):
     """Batches of 4 crops (2 stereo pairs where the data have them) from a synth data set."""
 
     def __init__(
@@ -64,7 +81,7 @@ class SynthCalibrationReader:
         pairs = np.asarray(self.data["pair_crops"])
         pair_rows = [r for r, (a, b) in enumerate(pairs) if a in chosen or b in chosen]
         singles = [c for c in chosen if not any(c in pairs[r] for r in pair_rows)]
-        self.feeds = []
+        feeds = []
         for s in range(0, len(pair_rows), 2):
             rows = pair_rows[s : s + 2]
             if len(rows) < 2:
@@ -72,12 +89,12 @@ class SynthCalibrationReader:
             idx = np.array(
                 [pairs[rows[0], 0], pairs[rows[0], 1], pairs[rows[1], 0], pairs[rows[1], 1]]
             )
-            self.feeds.append(self._feed(idx, np.array([[0, 1], [2, 3]]), np.array(rows)))
+            feeds.append(self._feed(idx, np.array([[0, 1], [2, 3]]), np.array(rows)))
         for s in range(0, 0 if stereo_only else len(singles) - 3, 4):
-            self.feeds.append(
+            feeds.append(
                 self._feed(np.array(singles[s : s + 4]), np.zeros((0, 2), int), np.zeros(0, int))
             )
-        self._it = iter(self.feeds)
+        super().__init__(feeds)
 
     def _feed(self, idx, local, rows) -> dict[str, np.ndarray]:
         d = self.data
@@ -89,17 +106,8 @@ class SynthCalibrationReader:
             "stereo": stereo.astype(np.float32),
         }
 
-    def get_next(self) -> dict[str, np.ndarray] | None:
-        return next(self._it, None)
 
-    def rewind(self) -> None:
-        self._it = iter(self.feeds)
-
-    def __len__(self) -> int:
-        return len(self.feeds)
-
-
-class RecordedCropsReader:
+class RecordedCropsReader(FeedReader):
     """Crops the runtime recorded (``HandTracker`` with ``record_crops``): an ``.npz`` with
     ``crops`` (M, 1, 128, 128) uint8 and ``meta`` (M, 28) float32; mono batches of 4."""
 
@@ -110,7 +118,7 @@ class RecordedCropsReader:
                 crops, meta = z["crops"], z["meta"]
         except (OSError, KeyError, ValueError) as exc:
             raise ValueError(f"{path}: not a recorded-crops file (crops, meta): {exc}") from None
-        self.feeds = [
+        super().__init__([
             {
                 "crops": crops[s : s + 4],
                 "meta": meta[s : s + 4].astype(np.float32),
@@ -118,11 +126,4 @@ class RecordedCropsReader:
                 "stereo": np.zeros((0, 12), np.float32),
             }
             for s in range(0, len(crops) - 3, 4)
-        ]
-        self._it = iter(self.feeds)
-
-    def get_next(self) -> dict[str, np.ndarray] | None:
-        return next(self._it, None)
-
-    def rewind(self) -> None:
-        self._it = iter(self.feeds)
+        ])  # fmt: skip

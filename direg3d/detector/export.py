@@ -19,6 +19,7 @@ import numpy as np
 import onnx
 import torch
 
+from direg3d.calibration.readers import FeedReader
 from direg3d.contract import DETECTOR_FORMAT_VERSION, DetectorContract
 from direg3d.detector.metrics import choose_threshold, detection_report, scores_by_threshold
 from direg3d.detector.targets import image_labels
@@ -50,24 +51,14 @@ def conv_macs(net: torch.nn.Module, size: int) -> int:
     return int(total)
 
 
-class CanvasReader:
-    """onnxruntime calibration reader over a data set's detector canvases (pairs of cameras)."""
+class CanvasReader(FeedReader):
+    """Calibration feeds of a data set's detector canvases (pairs of cameras)."""
 
     def __init__(self, data: SynthDataset, count: int, seed: int = 0) -> None:
         c = data["frame_detector"]
         rng = np.random.default_rng(seed)
         frames = np.sort(rng.permutation(c.shape[0])[: max(1, count // c.shape[1])])
-        self.batches = [np.asarray(c[int(f)])[:, None] for f in frames]
-        self.i = 0
-
-    def get_next(self):
-        if self.i >= len(self.batches):
-            return None
-        self.i += 1
-        return {"frames": self.batches[self.i - 1]}
-
-    def rewind(self) -> None:
-        self.i = 0
+        super().__init__([{"frames": np.asarray(c[int(f)])[:, None]} for f in frames])
 
 
 def export_graph(

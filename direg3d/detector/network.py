@@ -63,6 +63,10 @@ class HandDetectorNet(nn.Module):
             self.head.bias.zero_()
             self.head.bias[0] = HEAT_PRIOR_BIAS
 
+    def arch(self) -> dict:
+        """What a checkpoint stores to build this network again."""
+        return {"widths": list(self.widths)}
+
     def forward(self, canvas: torch.Tensor) -> torch.Tensor:
         x = canvas.float() * (1.0 / 255.0)
         x4 = self.stage4(self.stem(x))

@@ -12,7 +12,6 @@ and the checkpoint with the best AP50 + side accuracy is kept as ``detector.pt``
 
 from __future__ import annotations
 
-import argparse
 import json
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -21,14 +20,12 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from direg3d.configfile import from_namespace
 from direg3d.contract import DETECTOR_FORMAT_VERSION, detector_format_problem
 from direg3d.detector.frames import DETECTOR_SIZE, transform_boxes
 from direg3d.detector.metrics import choose_threshold, decode_raw, report_on, scores_by_threshold
 from direg3d.detector.network import DEFAULT_WIDTHS, HandDetectorNet
 from direg3d.detector.targets import ImageLabels, concat_labels, image_labels, target_maps
 from direg3d.detector.trainer import (
-    add_run_flags,
     check_run_options,
     check_widths,
     fit,
@@ -36,6 +33,8 @@ from direg3d.detector.trainer import (
     jsonable,
     predict_batches,
     read_checkpoint,
+    run_main,
+    run_parser,
     save_network,
     training_device,
 )
@@ -259,19 +258,11 @@ def train(cfg: DetectorTrainConfig) -> dict:
 
 def main(argv: list[str] | None = None) -> None:
     d = DetectorTrainConfig.__dataclass_fields__
-    p = argparse.ArgumentParser(prog="direg3d-train-detector", description=__doc__.splitlines()[0])
-    add_run_flags(p, d, "detector")
+    p = run_parser("direg3d-train-detector", __doc__, DetectorTrainConfig, "detector")
     p.add_argument("--offset-weight", type=float, default=d["offset_weight"].default)
     p.add_argument("--size-weight", type=float, default=d["size_weight"].default)
     p.add_argument("--side-weight", type=float, default=d["side_weight"].default)
-    p.add_argument("--widths", type=int, nargs=5, default=list(d["widths"].default))
-    a = p.parse_args(argv)
-    try:
-        cfg = from_namespace(DetectorTrainConfig, a, data=tuple(a.data), widths=tuple(a.widths))
-        summary = train(cfg)
-    except ValueError as exc:
-        raise SystemExit(f"direg3d-train-detector: {exc}") from None
-    print(json.dumps(summary["best"], indent=1))
+    run_main(p, argv, DetectorTrainConfig, train)
 
 
 if __name__ == "__main__":

@@ -1,7 +1,7 @@
 """What the detector's and the verifier's training commands share (``direg3d-train-detector``,
 ``direg3d-train-verifier``): the checks of their run options, the warm-up + cosine schedule
-(over steps or over wall time), checkpoints read with ``weights_only=True``, and the flags of
-the run."""
+(over steps or over wall time), checkpoints read with ``weights_only=True``, the command line
+of a run (``run_parser``) and what the command does with it (``run_main``)."""
 
 from __future__ import annotations
 
@@ -13,6 +13,8 @@ from pathlib import Path
 
 import numpy as np
 import torch
+
+from direg3d.configfile import from_namespace
 
 #: the run options both configs have (name -> what the check expects)
 _WHOLE = ("steps", "batch_size", "val_every")
@@ -71,11 +73,10 @@ def jsonable(cfg) -> dict:
 
 
 def save_network(path: Path, kind: str, format_version: str, net, extra: dict) -> None:
-    """A checkpoint of ``net`` (its ``widths``, or its ``arch()`` where it has one, and its
-    weights) with ``extra`` as JSON."""
+    """A checkpoint of ``net`` (its ``arch()``: what builds it again, and its weights) with
+    ``extra`` as JSON."""
     state = {k: v.detach().cpu() for k, v in net.state_dict().items()}
-    arch = net.arch() if hasattr(net, "arch") else {"widths": list(net.widths)}
-    torch.save({"kind": kind, "format_version": format_version, **arch,
+    torch.save({"kind": kind, "format_version": format_version, **net.arch(),
                 "state_dict": state, "extra": json.dumps(extra)}, path)  # fmt: skip
 
 
@@ -92,24 +93,43 @@ def read_checkpoint(path: Path, kind: str, what: str) -> dict:
     return ck
 
 
-def add_run_flags(p: argparse.ArgumentParser, defaults: dict, what: str) -> None:
-    """The flags of a run both commands have (``defaults``: the config's dataclass fields)."""
+def run_parser(prog: str, doc: str, config, what: str) -> argparse.ArgumentParser:
+    """The command line of a training command with the flags a run of either command has
+    (``config``: its config dataclass, whose defaults the flags take; ``what``: the network)."""
+    d = config.__dataclass_fields__
+    p = argparse.ArgumentParser(prog=prog, description=doc.splitlines()[0])
     p.add_argument("--data", type=Path, action="append", required=True, help="repeatable")
-    p.add_argument("--out", type=Path, default=defaults["out"].default)
-    p.add_argument("--steps", type=int, default=defaults["steps"].default)
-    p.add_argument("--batch-size", type=int, default=defaults["batch_size"].default)
-    p.add_argument("--lr", type=float, default=defaults["lr"].default)
-    p.add_argument("--val-every", type=int, default=defaults["val_every"].default)
-    p.add_argument("--seed", type=int, default=defaults["seed"].default)
-    p.add_argument("--bf16", default=defaults["bf16"].default, choices=("auto", "on", "off"))
-    p.add_argument("--threads", type=int, default=defaults["threads"].default)
+    p.add_argument("--out", type=Path, default=d["out"].default)
+    p.add_argument("--steps", type=int, default=d["steps"].default)
+    p.add_argument("--batch-size", type=int, default=d["batch_size"].default)
+    p.add_argument("--lr", type=float, default=d["lr"].default)
+    p.add_argument("--val-every", type=int, default=d["val_every"].default)
+    p.add_argument("--val-share", type=float, default=d["val_share"].default)
+    p.add_argument("--seed", type=int, default=d["seed"].default)
+    p.add_argument("--bf16", default=d["bf16"].default, choices=("auto", "on", "off"))
+    p.add_argument("--threads", type=int, default=d["threads"].default)
     p.add_argument("--init", type=Path, default=None, help=f"start from a {what} checkpoint")
     p.add_argument(
         "--max-minutes",
         type=float,
-        default=defaults["max_minutes"].default,
+        default=d["max_minutes"].default,
         help="the schedule runs over this wall time, then training stops (--steps bounds it)",
     )
+    widths = d["widths"].default
+    p.add_argument("--widths", type=int, nargs=len(widths), default=list(widths))
+    return p
+
+
+def run_main(p: argparse.ArgumentParser, argv: list[str] | None, config, train) -> None:
+    """Parse ``argv``, build ``config`` from it, ``train`` it and print its best held-out
+    figures; a bad option exits naming it."""
+    a = p.parse_args(argv)
+    try:
+        cfg = from_namespace(config, a, data=tuple(a.data), widths=tuple(a.widths))
+        summary = train(cfg)
+    except ValueError as exc:
+        raise SystemExit(f"{p.prog}: {exc}") from None
+    print(json.dumps(summary["best"], indent=1))
 
 
 def held_out_split(rng, frame_of_row: np.ndarray, share: float) -> tuple[np.ndarray, np.ndarray]:

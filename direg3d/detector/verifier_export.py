@@ -23,6 +23,7 @@ import numpy as np
 import onnx
 import torch
 
+from direg3d.calibration.readers import FeedReader
 from direg3d.contract import VERIFIER_FORMAT_VERSION, VerifierContract
 from direg3d.detector.export import DETECTOR_QUANTIZATION, conv_macs, export_graph
 from direg3d.detector.metrics import choose_threshold, scores_by_threshold
@@ -42,24 +43,16 @@ VERIFIER_THRESHOLDS = (0.4, 0.45, 0.5, 0.55, 0.6, 0.65, 0.7, 0.75, 0.8)
 VERIFIER_QUANTIZATION = replace(DETECTOR_QUANTIZATION, calibration_count=512)
 
 
-class PatchReader:
-    """onnxruntime calibration reader over a data set's verifier patches (batches of 16)."""
+class PatchReader(FeedReader):
+    """Calibration feeds of a data set's verifier patches (batches of 16)."""
 
     def __init__(self, data: SynthDataset, count: int, seed: int = 0) -> None:
         p = data["patch_image"]
         rng = np.random.default_rng(seed)
         idx = np.sort(rng.permutation(p.shape[0])[:count])
-        self.batches = [np.asarray(p[idx[s : s + 16]])[:, None] for s in range(0, len(idx), 16)]
-        self.i = 0
-
-    def get_next(self):
-        if self.i >= len(self.batches):
-            return None
-        self.i += 1
-        return {"patches": self.batches[self.i - 1]}
-
-    def rewind(self) -> None:
-        self.i = 0
+        super().__init__([
+            {"patches": np.asarray(p[idx[s : s + 16]])[:, None]} for s in range(0, len(idx), 16)
+        ])  # fmt: skip
 
 
 def _detector_maps(detector: Path, data: SynthDataset, threads: int) -> np.ndarray:

@@ -18,7 +18,6 @@ checkpoint with the best hand accuracy + side accuracy is kept as ``verifier.pt`
 
 from __future__ import annotations
 
-import argparse
 import json
 from dataclasses import dataclass
 from pathlib import Path
@@ -28,13 +27,11 @@ import torch
 import torch.nn.functional as F
 from tqdm import tqdm
 
-from direg3d.configfile import from_namespace
 from direg3d.contract import VERIFIER_FORMAT_VERSION
 from direg3d.detector.decode import box_iou
 from direg3d.detector.patch_data import SOURCE_DETECTOR
 from direg3d.detector.patches import refined_boxes
 from direg3d.detector.trainer import (
-    add_run_flags,
     check_run_options,
     check_widths,
     fit,
@@ -42,6 +39,8 @@ from direg3d.detector.trainer import (
     jsonable,
     predict_batches,
     read_checkpoint,
+    run_main,
+    run_parser,
     save_network,
     training_device,
 )
@@ -315,20 +314,11 @@ def train(cfg: VerifierTrainConfig) -> dict:
 
 def main(argv: list[str] | None = None) -> None:
     d = VerifierTrainConfig.__dataclass_fields__
-    p = argparse.ArgumentParser(prog="direg3d-train-verifier", description=__doc__.splitlines()[0])
-    add_run_flags(p, d, "verifier")
+    p = run_parser("direg3d-train-verifier", __doc__, VerifierTrainConfig, "verifier")
     p.add_argument("--side-weight", type=float, default=d["side_weight"].default)
     p.add_argument("--box-weight", type=float, default=d["box_weight"].default)
-    p.add_argument("--widths", type=int, nargs=4, default=list(d["widths"].default))
     p.add_argument("--head", default=d["head"].default, choices=VERIFIER_HEADS)
-    p.add_argument("--val-share", type=float, default=d["val_share"].default)
-    a = p.parse_args(argv)
-    try:
-        cfg = from_namespace(VerifierTrainConfig, a, data=tuple(a.data), widths=tuple(a.widths))
-        summary = train(cfg)
-    except ValueError as exc:
-        raise SystemExit(f"direg3d-train-verifier: {exc}") from None
-    print(json.dumps(summary["best"], indent=1))
+    run_main(p, argv, VerifierTrainConfig, train)
 
 
 if __name__ == "__main__":
