@@ -9,7 +9,11 @@ over time. ``--detector`` times the worst case of detection: the built-in detect
 frames of every frame plus the crops (its own stage, ``stages_ms.detector``); with a hand
 verifier, its worst case (four candidates in each camera, which the noise frames never give) is
 timed on every frame too and added to the detector stage and the end-to-end figure
-(``stages_ms.verifier_worst_case``); without ``--detector`` the detector is off.
+(``stages_ms.verifier_worst_case``); without ``--detector`` the detector is off. The side
+check (``runtime/side_check.py``) runs only on a frame where a hand appears, so it is not in
+the end-to-end figure: its worst case (two new candidates in each camera, each run both ways)
+is timed on every frame beside it (``stages_ms.side_check_worst_case``), and
+``end_to_end_new_hands_ms`` is the end-to-end figure with it added.
 """
 
 from __future__ import annotations
@@ -167,19 +171,25 @@ def bench_model(model: str, cfg: BenchConfig) -> dict:
             tracker.track(frames, dets, i / 30)
         worst = _worst_candidates(rig, dets)
         verifier = None if tracker.detector is None else tracker.detector.verifier
+        check = None if tracker.detector is None else tracker.detector.side_check
         images = [frames[n] for n in rig.names]
         turns = [quarter_turns(rc.T_rig_cam) for rc in rig]
+        cams = [rc.camera for rc in rig]
         rows = []
         for i in range(cfg.frames):
             r = tracker.track(frames, dets, (cfg.warmup + i) / 30).timings
-            v = 0.0
+            v = c = 0.0
             if verifier is not None:  # its worst case, which noise frames never call for
                 t0 = time.perf_counter()
                 verifier.refine(images, turns, worst)
                 v = (time.perf_counter() - t0) * 1e3
+            if check is not None:  # a frame where both hands appear in both cameras
+                t0 = time.perf_counter()
+                check.refine(images, cams, rig.rotations, worst)
+                c = (time.perf_counter() - t0) * 1e3
             rows.append(
                 (r.total_ms + v, r.preprocess_ms, r.inference_ms, r.postprocess_ms,
-                 r.detector_ms + v, v)
+                 r.detector_ms + v, v, c)
             )  # fmt: skip
         rss = _rss_mb()
         detector = tracker.detector
@@ -194,11 +204,16 @@ def bench_model(model: str, cfg: BenchConfig) -> dict:
         stages["detector"] = _stats(t[:, 4])
     if detector is not None and detector.verifier is not None:
         stages["verifier_worst_case"] = _stats(t[:, 5])
+    new_hands = None
+    if detector is not None and detector.side_check is not None:
+        stages["side_check_worst_case"] = _stats(t[:, 6])
+        new_hands = _stats(t[:, 0] + t[:, 6])
     return {
         "model": model,
         "path": str(path),
         "size_bytes": path.stat().st_size,
         "end_to_end_ms": _stats(t[:, 0]),
+        "end_to_end_new_hands_ms": new_hands,
         "stages_ms": stages,
         "detector": None
         if detector is None
@@ -213,6 +228,12 @@ def bench_model(model: str, cfg: BenchConfig) -> dict:
                 "path": str(detector.verifier.path),
                 "size_bytes": detector.verifier.path.stat().st_size,
                 "candidates_per_frame": sum(len(c) for c in worst),
+            },
+            "side_check": None
+            if detector.side_check is None
+            else {
+                "weights": str(tracker.options.detector.side_check_path),
+                "candidates_checked": len(detector.side_check.selected(worst)),
             },
         },
         "within_budget": float((t[:, 0] <= cfg.budget_ms).mean()),
@@ -324,6 +345,7 @@ def run(cfg: BenchConfig) -> dict:
             "detector": first["detector"],
             "model": first["model"],
             "end_to_end_ms": first["end_to_end_ms"],
+            "end_to_end_new_hands_ms": first["end_to_end_new_hands_ms"],
             "stages_ms": first["stages_ms"],
             "within_budget": first["within_budget"],
             "budget_ms": cfg.budget_ms,

@@ -60,6 +60,7 @@ class DemoConfig:
     #: the hand verifier ONNX ("shipped": the shipped int8 build where one ships; "none": none)
     verifier: str = "shipped"
     verify_tracks: bool = False  # DetectorOptions.verify_tracks
+    side_check: bool = True  # DetectorOptions.side_check
     json: Path | None = None  # also write the summary here
 
     def __post_init__(self) -> None:
@@ -271,6 +272,8 @@ def run(config: DemoConfig) -> dict:
         detector = replace(detector, stereo=None)
     if config.verify_tracks:
         detector = replace(detector, verify_tracks=True)
+    if not config.side_check:
+        detector = replace(detector, side_check=False)
     if config.verifier != "shipped":
         detector = replace(
             detector, verifier_path=None if config.verifier == "none" else Path(config.verifier)
@@ -310,6 +313,7 @@ def run(config: DemoConfig) -> dict:
         if tracker.detector is None or tracker.detector.verifier is None
         else str(tracker.detector.verifier.path),
         "verify_tracks": config.verify_tracks,
+        "side_check": tracker.detector is not None and tracker.detector.side_check is not None,
         "hand_frames_visible": sum(r["visible"] for r in runs),
         "hand_frames_missed": sum(r["lost"] for r in runs),
         "hand_frames_missed_share": round(
@@ -419,6 +423,12 @@ def main(argv: list[str] | None = None) -> None:
         help="the verifier looks at the predicted boxes of tracked hands the detector did not "
         "box (DetectorOptions.verify_tracks)",
     )
+    p.add_argument(
+        "--no-side-check",
+        action="store_true",
+        help="a new hand's side from the detector alone, without the hand model's side check "
+        "(DetectorOptions.side_check)",
+    )
     p.add_argument("--json", type=Path, default=None, help="also write the summary to this file")
     a = p.parse_args(argv)
     try:
@@ -428,6 +438,7 @@ def main(argv: list[str] | None = None) -> None:
             mono_scale=not a.no_mono_scale,
             detector_stereo=not a.no_detector_stereo,
             verify_tracks=a.verify_tracks,
+            side_check=not a.no_side_check,
         )
     except ValueError as exc:  # the config names the option; the CLI adds the dashes
         name, _, why = str(exc).partition(":")

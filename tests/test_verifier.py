@@ -291,11 +291,23 @@ def test_verifier_options_and_files_refuse_bad_values(tmp_path, small_export):
         HandVerifier(small_export["fp32"])
 
 
-def test_the_runtime_detects_what_the_evaluation_decodes(small_verifier):
-    """``HandDetector.detect`` with a verifier on a frame's raw images gives the boxes and sides
-    that the evaluation's decoding of the same frame (stored canvases and frames) gives at the
-    runtime's threshold: one path, so the eval's figures are the runtime's."""
+@pytest.mark.parametrize("side_check", [False, True])
+def test_the_runtime_detects_what_the_evaluation_decodes(small_verifier, side_check):
+    """``HandDetector.detect`` with a verifier (and the shipped side check) on a frame's raw
+    images gives the boxes and sides that the evaluation's decoding of the same frame (stored
+    canvases and frames) gives at the runtime's threshold: one path, so the eval's figures are
+    the runtime's."""
     pytest.importorskip("numba")
+    check = None
+    if side_check:
+        from direg3d.assets import DEFAULT_INT8, shipped_side_check
+        from direg3d.runtime.session import ModelSession
+        from direg3d.runtime.side_check import HandSideCheck, SideCheckOptions, SideCheckWeights
+
+        if shipped_side_check() is None:
+            pytest.skip("no shipped side check")
+        weights = SideCheckWeights.load(shipped_side_check())
+        check = HandSideCheck(ModelSession(DEFAULT_INT8, 1), weights, SideCheckOptions(0.3))
     from direg3d.assets import shipped_detector
     from direg3d.detector.evaluate import decode_dataset, frame_views
     from direg3d.detector.stereo import StereoOptions
@@ -310,13 +322,15 @@ def test_the_runtime_detects_what_the_evaluation_decodes(small_verifier):
     canvas = np.asarray(data["frame_detector"])
     maps = session.run(None, {"frames": canvas.reshape(-1, 1, *canvas.shape[2:])})[0]
     threshold = 0.5
-    scores, boxes = decode_dataset(maps, data, StereoOptions(), floor=0.2, verifier=verifier)
+    scores, boxes = decode_dataset(
+        maps, data, StereoOptions(), floor=0.2, verifier=verifier, side_check=check
+    )
     t_rig_cam = np.asarray(data["frame_T_rig_cam"])
     compared = 0
     for f in range(canvas.shape[0]):
         rig = Rig(tuple(RigCamera(f"c{k}", data.camera(f, k), t_rig_cam[f, k]) for k in range(2)))
         det = HandDetector(shipped_detector(), rig, 1, threshold, stereo=StereoOptions(),
-                           verifier=verifier)  # fmt: skip
+                           verifier=verifier, side_check=check)  # fmt: skip
         found, _ = det.detect(frame_views(data, f)[0])
         got = {(rig.index(d.camera), ("right", "left").index(d.side)): d for d in found}
         for k in range(2):

@@ -221,12 +221,17 @@ def detector_lines(a: argparse.Namespace) -> list[str]:
             "| --- | --- | --- | --- | --- | --- |",
         ]
         runtime = "cross-view confirmation" if "stereo" in ev else ""
-        if ev.get("verifier"):
-            runtime = "verifier and cross-view confirmation"
+        steps = [
+            n for n, k in (("verifier", "verifier"), ("side check", "side_check")) if ev.get(k)
+        ]
+        if steps:
+            runtime = ", ".join(steps) + " and cross-view confirmation"
         rows = [(f"{runtime} (the runtime's)", ev)]
         if "each_camera_alone" in ev:
-            rows.append(("each camera alone" + (", verifier" if ev.get("verifier") else ""),
+            rows.append(("each camera alone" + "".join(f", {n}" for n in steps),
                          ev["each_camera_alone"]))  # fmt: skip
+        if ev.get("without_side_check"):
+            rows.append(("without the side check", ev["without_side_check"]))
         alone = _load(a.detector_eval_alone)
         if alone and ev.get("verifier"):
             rows.append(("without the verifier: cross-view confirmation", alone))
@@ -245,6 +250,14 @@ def detector_lines(a: argparse.Namespace) -> list[str]:
                 if r["count"]
             )
             + ".",
+        ]
+    if ev and ev.get("side_check"):
+        w = ev["side_check"]["weights"]
+        lines += [
+            "",
+            "The side check (`runtime/side_check.py`): each new hand's crop run through the hand "
+            "model as a right and as a left hand; weights fitted by `tools/fit_side_check.py` on "
+            f"{w['fitted_on']}.",
         ]
     lines += verifier_lines(a)
     quest = _load(a.detector_quest)

@@ -23,6 +23,11 @@
 #
 # also releases the hand verifier: its export with the options and threshold chosen on VAL,
 # and the test-set figures with it and without it (VAL and TEST then made with --store-frames).
+#
+#   SIDE_CHECK=1 VAL=... TEST=... KEEP_DETECTOR=1 tools/release_detector.sh
+#
+# refits the side check's weights on VAL (tools/fit_side_check.py; done too whenever the
+# detector or the verifier is released) and measures everything that depends on them again.
 set -euo pipefail
 BIN=${BIN:-.venv/bin}
 SEQ=${SEQ:-10}
@@ -74,13 +79,17 @@ if [ -n "${VERIFIER_RUN:-}" ]; then
     cp out/export_verifier/verifier_export_report.json "$R/verifier_export_report.json"
 fi
 
-if [ -z "${KEEP_DETECTOR:-}" ] || [ -n "${VERIFIER_RUN:-}" ]; then
+if [ -z "${KEEP_DETECTOR:-}" ] || [ -n "${VERIFIER_RUN:-}" ] || [ -n "${SIDE_CHECK:-}" ]; then
+    # the side check's weights, fitted on the held-out set for this detector and verifier
+    : "${VAL:?held-out data set (--store-frames --detector-frames) for the side check}"
+    "$BIN/python" tools/fit_side_check.py --data "$VAL" --weights "$A/side_check.json" \
+        --json "$R/side_check_fit.json" > out/fit_side_check.log
     # the test set decoded as the runtime decodes (with the shipped verifier where one ships and
     # the set has its raw frames), and the detector without the verifier beside it
     "$BIN/direg3d-eval" --model "$A/direg3d_int8.onnx" --data "$TEST" --detector \
         --out out/eval_detector > out/eval_detector.log
     "$BIN/direg3d-eval" --model "$A/direg3d_int8.onnx" --data "$TEST" --detector --verifier none \
-        --out out/eval_detector_alone > out/eval_detector_alone.log
+        --side-check none --out out/eval_detector_alone > out/eval_detector_alone.log
     "$BIN/python" -c "
 import json
 for src, dst in (('eval_detector', 'eval_detector'), ('eval_detector_alone', 'eval_detector_alone')):
@@ -93,13 +102,16 @@ for src, dst in (('eval_detector', 'eval_detector'), ('eval_detector_alone', 'ev
         --store-frames --rig tests/fixtures/quest3-like-rig-1280x1024.json > /dev/null
     "$BIN/python" -c "
 import json
+from pathlib import Path
 from direg3d.assets import shipped_detector, shipped_verifier
 from direg3d.detector.evaluate import evaluate_detector
 from direg3d.detector.verify import HandVerifier
 from direg3d.synth.dataset import SynthDataset
+from direg3d.train.evaluate import load_side_check
+data = SynthDataset('out/det_quest')
 v = shipped_verifier()
-r = evaluate_detector(shipped_detector(), SynthDataset('out/det_quest'),
-                      verifier=None if v is None else HandVerifier(v))
+r = evaluate_detector(shipped_detector(), data, verifier=None if v is None else HandVerifier(v),
+                      side_check=load_side_check('shipped', Path('$A/direg3d_int8.onnx'), data))
 json.dump(r, open('$R/eval_detector_quest.json', 'w'), indent=1)"
 fi
 

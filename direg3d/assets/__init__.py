@@ -49,3 +49,13 @@ VERIFIER_INT8 = ASSETS / "verifier_int8.onnx"
 def shipped_verifier() -> Path | None:
     """The shipped verifier the tracker's detector uses by default (None where none ships)."""
     return VERIFIER_INT8 if VERIFIER_INT8.exists() else None
+
+
+#: the side check's weights (``runtime/side_check.py``, fitted by ``tools/fit_side_check.py``
+#: on held-out detector frames for the shipped hand model, detector and verifier)
+SIDE_CHECK = ASSETS / "side_check.json"
+
+
+def shipped_side_check() -> Path | None:
+    """The shipped side check weights (None where none ship)."""
+    return SIDE_CHECK if SIDE_CHECK.exists() else None

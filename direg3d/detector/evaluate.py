@@ -11,6 +11,7 @@ from __future__ import annotations
 from dataclasses import asdict
 from functools import partial
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -19,6 +20,9 @@ from direg3d.detector.metrics import detection_report, match
 from direg3d.detector.stereo import StereoOptions, decode_views
 from direg3d.detector.targets import image_labels
 from direg3d.detector.verify import HandVerifier
+
+if TYPE_CHECKING:
+    from direg3d.runtime.side_check import HandSideCheck
 
 #: wrist distance bins (m) of the recall table, as the hand model's eval
 DISTANCE_BINS_M = (0.0, 0.2, 0.35, 0.5, 0.7, 1.0, 10.0)
@@ -43,18 +47,30 @@ def frame_views(data, f: int) -> tuple[list[np.ndarray], list[int]]:
     return images, turns
 
 
+def _refine(verifier, side_check, images, turns, data, f: int, cands):
+    """A frame's candidates through the verifier and the side check, as the runtime's."""
+    if verifier is not None:
+        cands = verifier.refine(images, turns, cands)
+    if side_check is not None:
+        cams = [data.camera(f, k) for k in range(len(images))]
+        rotations = np.asarray(data["frame_T_rig_cam"][f])[:, :3, :3]
+        cands = side_check.refine(images, cams, rotations, cands)
+    return cands
+
+
 def decode_dataset(
     maps: np.ndarray,
     data,
     stereo: StereoOptions | None,
     floor: float = AP_FLOOR,
     verifier: HandVerifier | None = None,
+    side_check: HandSideCheck | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Maps (F x K, 5, G, G) of every canvas of a ``SynthDataset`` (frame-major) -> (scores
     (F x K, 2), boxes (F x K, 2, 4) raw pixels), decoded frame by frame as the runtime does
     (``stereo.decode_views``, with each frame's stored cameras and T_rig_cam, and ``verifier``'s
-    refinement on the frame's raw images where given), every candidate down to ``floor`` kept
-    (threshold them after)."""
+    refinement, then ``side_check``'s, on the frame's raw images where given), every candidate
+    down to ``floor`` kept (threshold them after)."""
     affine = np.asarray(data["frame_detector_affine"])  # (F, K, 2, 3)
     f_n, k_n = affine.shape[:2]
     t_rig_cam = np.asarray(data["frame_T_rig_cam"])
@@ -65,9 +81,9 @@ def decode_dataset(
         cams = [data.camera(f, k) for k in range(k_n)] if stereo is not None else [None] * k_n
         to_raw = np.stack([invert_affine(affine[f, k]) for k in range(k_n)])
         refine = None
-        if verifier is not None:
+        if verifier is not None or side_check is not None:
             images, turns = frame_views(data, f)
-            refine = partial(verifier.refine, images, turns)
+            refine = partial(_refine, verifier, side_check, images, turns, data, f)
         scores[f], boxes[f] = decode_views(
             maps[f], to_raw, cams, t_rig_cam[f], floor, stereo, refine=refine
         )
@@ -82,13 +98,16 @@ def evaluate_detector(
     picture: Path | None = None,
     stereo: StereoOptions | None = None,
     verifier: HandVerifier | None = None,
+    side_check: HandSideCheck | None = None,
 ) -> dict:
     """The detection figures (``detector/metrics.py``) of the detector file ``path`` on the
     ``SynthDataset`` ``data``, at ``threshold`` (None: the model's own), decoded with
     ``stereo`` (None: the runtime's default ``StereoOptions()``), and under ``each_camera_alone``
     the same without cross-view confirmation; ``picture``: also a PNG of the first frames with
     hands (``detector/picture.py``); ``verifier``: the hand verifier's refinement too (the
-    data set then needs its raw frames), at its own threshold unless ``threshold`` is given."""
+    data set then needs its raw frames), at its own threshold unless ``threshold`` is given;
+    ``side_check``: the hand model's side evidence after it (``runtime/side_check.py``), with
+    the figures without it under ``without_side_check``."""
     from direg3d.runtime.detector import detector_session, model_threshold
 
     session, contract = detector_session(Path(path), threads)
@@ -107,17 +126,30 @@ def evaluate_detector(
     affine = np.asarray(data["frame_detector_affine"]).reshape(-1, 2, 3)
     maps = np.concatenate(maps)
     stereo = stereo or StereoOptions()
-    scores, boxes = decode_dataset(maps, data, stereo, verifier=verifier)
+    scores, boxes = decode_dataset(maps, data, stereo, verifier=verifier, side_check=side_check)
     rep = {"model": str(path), **detection_report(scores, boxes, labels, threshold)}
     if verifier is not None:
         rep["verifier"] = {"model": str(verifier.path), "options": asdict(verifier.options)}
     rep["build"] = "fp32" if meta.get("quantization", "null") == "null" else "int8"
     rep["stereo"] = asdict(stereo)
-    alone = detection_report(
-        *decode_dataset(maps, data, None, verifier=verifier), labels, threshold
-    )
     keep = ("recall_iou50", "precision_iou50", "ap50", "side_accuracy")
-    rep["each_camera_alone"] = {k: alone[k] for k in keep + ("false_hands_per_1000_empty_frames",)}
+    keep = keep + ("false_hands_per_1000_empty_frames",)
+    if side_check is not None:
+        rep["side_check"] = {
+            "model": str(side_check.model.path),
+            "options": asdict(side_check.options),
+            "weights": asdict(side_check.weights),
+        }
+        plain = detection_report(
+            *decode_dataset(maps, data, stereo, verifier=verifier), labels, threshold
+        )
+        rep["without_side_check"] = {k: plain[k] for k in keep}
+    alone = detection_report(
+        *decode_dataset(maps, data, None, verifier=verifier, side_check=side_check),
+        labels,
+        threshold,
+    )
+    rep["each_camera_alone"] = {k: alone[k] for k in keep}
     # recall by wrist distance: a labelled hand is found when a detection above the threshold
     # matched it (either side)
     outcome, matched = match(scores, boxes, labels)

@@ -13,7 +13,7 @@ NumPy, OpenCV and onnxruntime only.
 from __future__ import annotations
 
 import json
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from functools import partial
 from pathlib import Path
@@ -28,6 +28,7 @@ from direg3d.detector.verify import HandVerifier, VerifierOptions
 from direg3d.geometry import Rig
 from direg3d.runtime.results import Detection
 from direg3d.runtime.session import open_session
+from direg3d.runtime.side_check import HandSideCheck
 
 
 def _default_detector() -> Path:
@@ -40,6 +41,12 @@ def _default_verifier() -> Path | None:
     from direg3d.assets import shipped_verifier
 
     return shipped_verifier()
+
+
+def _default_side_weights() -> Path | None:
+    from direg3d.assets import shipped_side_check
+
+    return shipped_side_check()
 
 
 @dataclass(frozen=True)
@@ -66,6 +73,11 @@ class DetectorOptions:
     did not box a tracked hand, the verifier looks at its predicted box, and a hand of its side
     there is that hand's detection (``HandTracker._verified_tracks``): fewer missed hand-frames,
     more hand-frames on the wrong hand (off by default; ``docs/experiments.md``).
+    side_check: a candidate that may start a track (not over a tracked hand's predicted box) is
+    run through the hand model as a right and as a left hand, and its side logit moved by what
+    that says (``runtime/side_check.py``; only at shed level 0, and with a model that has the
+    2D head). side_check_path: its weights (default: the shipped ones, fitted for the shipped
+    hand model; None: no side check).
     """
 
     mode: str = "auto"
@@ -77,6 +89,8 @@ class DetectorOptions:
     verifier_path: Path | None = field(default_factory=_default_verifier)
     verifier: VerifierOptions | None = None
     verify_tracks: bool = False
+    side_check: bool = True
+    side_check_path: Path | None = field(default_factory=_default_side_weights)
 
     def __post_init__(self) -> None:
         if self.mode not in ("auto", "always", "off"):
@@ -149,12 +163,14 @@ class HandDetector:
         session: ort.InferenceSession | None = None,
         stereo: StereoOptions | None = None,
         verifier: HandVerifier | None = None,
+        side_check: HandSideCheck | None = None,
     ) -> None:
         self.path = Path(path)
         self.session, self.contract = detector_session(self.path, threads, session)
         meta = self.session.get_modelmeta().custom_metadata_map
         self.quantization = json.loads(meta.get("quantization", "null"))
         self.verifier = verifier
+        self.side_check = side_check
         if threshold is None and verifier is not None and verifier.threshold is not None:
             threshold = verifier.threshold
         self.threshold = model_threshold(self.session) if threshold is None else threshold
@@ -163,12 +179,15 @@ class HandDetector:
         # decoded down to the floor of what may still become a detection: the verifier may
         # lift a candidate over the threshold, cross-view confirmation may too
         self._floor = None
+        if side_check is not None:
+            self._floor = min(self.threshold, side_check.options.floor)
         if verifier is not None:
-            self._floor = min(self.threshold, verifier.options.floor)
+            self._floor = min(self._floor or self.threshold, verifier.options.floor)
             if stereo is not None:
                 self._floor = min(self._floor, stereo.floor)
         self._cameras = [rc.camera for rc in rig]
         self._t_rig_cam = [rc.T_rig_cam for rc in rig]
+        self._rotations = rig.rotations
         size = self.contract.canvas_size
         self._turns = [quarter_turns(rc.T_rig_cam) for rc in rig]
         self._to_raw = np.stack(
@@ -179,9 +198,18 @@ class HandDetector:
         )  # (K, 2, 3) canvas -> raw pixels, fixed per camera
         self._batch = np.zeros((len(rig), 1, size, size), np.uint8)
 
-    def detect(self, images: Sequence[np.ndarray | None], cameras: Sequence[int] | None = None):
+    def detect(
+        self,
+        images: Sequence[np.ndarray | None],
+        cameras: Sequence[int] | None = None,
+        known: Mapping[int, Sequence[np.ndarray]] | None = None,
+        check_sides: bool = True,
+    ):
         """Detections in the frames of the rig's cameras (``images`` in rig order; None: no
         frame). ``cameras``: the camera indices to look at (default: every camera with a frame).
+        ``known``: boxes (raw px) by camera index of hands whose side is known (tracked), which
+        the side check leaves alone; ``check_sides``: whether the side check (where there is
+        one) runs this time.
 
         Returns
         -------
@@ -198,10 +226,9 @@ class HandDetector:
             fill_canvas(images[k], self._turns[k], self.contract.canvas_size, self._batch[i, 0])
         maps = self.session.run(None, {"frames": self._batch[: len(ks)]})[0]
         refine = None
-        if self.verifier is not None:
-            refine = partial(
-                self.verifier.refine, [images[k] for k in ks], [self._turns[k] for k in ks]
-            )
+        check = self.side_check if check_sides else None
+        if self.verifier is not None or check is not None:
+            refine = partial(self._refine, ks, images, check, known or {})
         scores, boxes = decode_views(
             maps,
             self._to_raw[ks],
@@ -221,6 +248,18 @@ class HandDetector:
                 box = tuple(map(float, boxes[i, s]))
                 out.append(Detection(self.rig.names[k], side, box, float(scores[i, s])))
         return out, maps
+
+    def _refine(self, ks: list[int], images, check, known, cands):
+        """Candidates of cameras ``ks`` through the verifier, then the side check."""
+        views = [images[k] for k in ks]
+        if self.verifier is not None:
+            cands = self.verifier.refine(views, [self._turns[k] for k in ks], cands)
+        if check is not None:
+            cams = [self._cameras[k] for k in ks]
+            cands = check.refine(
+                views, cams, self._rotations[ks], cands, [known.get(k, ()) for k in ks]
+            )
+        return cands
 
     @property
     def turns(self) -> list[int]:

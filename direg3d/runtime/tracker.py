@@ -22,9 +22,12 @@ side: a passed detection, then the detector's box, then the tracked hand's predi
 frames the detector misses). A detector box that overlaps another side's tracked hand (IoU >=
 ``IDENTITY_IOU``) is dropped: a track keeps its side; and where the detector's boxes made a
 right and a left hand whose wrists are closer than ``GHOST_DISTANCE_M``, they are one hand seen
-as both sides, and the less confident goes. Latency budget: above shed level 0 the
-detector looks at one camera a frame (alternating) and skips the while-tracked refresh; then
-crops are shed as ``runtime/budget.py`` says.
+as both sides, and the less confident goes. A detector candidate that is not over a tracked
+hand's predicted box may start a track: the side check (``runtime/side_check.py``) runs its
+crop through this tracker's own model as a right and as a left hand, and what the model makes
+of each moves the candidate's side before the sides are assigned. Latency budget: above shed
+level 0 the detector looks at one camera a frame (alternating), skips the while-tracked
+refresh and the side check; then crops are shed as ``runtime/budget.py`` says.
 """
 
 from __future__ import annotations
@@ -60,6 +63,7 @@ from direg3d.runtime.results import (
 )
 from direg3d.runtime.scale import MonoScaleCalibration, MonoScaleSettings
 from direg3d.runtime.session import ModelSession
+from direg3d.runtime.side_check import HandSideCheck, SideCheckWeights
 
 #: keypoint confidence = exp(-sigma / CONFIDENCE_SCALE_M), sigma the predicted error scale
 CONFIDENCE_SCALE_M = 0.05
@@ -180,6 +184,14 @@ class HandTracker:
             verifier = None
             if o.detector.verifier_path is not None:
                 verifier = HandVerifier(o.detector.verifier_path, o.threads, o.detector.verifier)
+            side_check = None
+            if (
+                o.detector.side_check
+                and o.detector.side_check_path is not None
+                and "keypoints_2d" in self.model.output_names
+            ):
+                weights = SideCheckWeights.load(o.detector.side_check_path)
+                side_check = HandSideCheck(self.model, weights, model_path=o.model_path)
             self.detector = HandDetector(
                 o.detector.model_path,
                 o.rig,
@@ -188,6 +200,7 @@ class HandTracker:
                 detector_session,
                 o.detector.stereo,
                 verifier,
+                side_check,
             )
         self._since_detector = 0  # frames since the detector last ran
         self._unconfirmed = dict.fromkeys(SIDES, 0)  # detector runs in a row without its box
@@ -403,7 +416,13 @@ class HandTracker:
             self._detector_camera = (self._detector_camera + 1) % len(cams)
             cams = [cams[self._detector_camera]]
         self._since_detector = 0
-        found, _ = self.detector.detect(images, cams)
+        known: dict[int, list[np.ndarray]] = {}  # tracked hands' boxes: their sides are known
+        for hand in self._last.values():
+            for k in cams:
+                box = self._predict_box(k, hand)
+                if box is not None:
+                    known.setdefault(k, []).append(box)
+        found, _ = self.detector.detect(images, cams, known, check_sides=level == 0)
         return found, tuple(self.rig.names[k] for k in cams)
 
     def _verified_tracks(self, images, found, ran: tuple[str, ...]) -> list[Detection]:

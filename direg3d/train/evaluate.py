@@ -372,6 +372,13 @@ def main(argv: list[str] | None = None) -> None:
         "default, where one ships and the data set has raw frames; 'none'; or its ONNX file, "
         "which needs a data set made with --store-frames)",
     )
+    p.add_argument(
+        "--side-check",
+        default="shipped",
+        help="with --detector: the hand model's side check as the runtime runs it ('shipped', "
+        "the default: the shipped weights, read by --model where it is an ONNX file with a 2D "
+        "head, else by the shipped int8 build; 'none'; or a weights JSON file); needs raw frames",
+    )
     a = p.parse_args(argv)
     try:
         detector = None
@@ -407,6 +414,7 @@ def main(argv: list[str] | None = None) -> None:
                 data,
                 picture=cfg.out / "detections.png",
                 verifier=None if verifier is None else HandVerifier(verifier),
+                side_check=load_side_check(a.side_check, cfg.model, data),
             )
             report["detector"].setdefault("verifier", None)
         except ValueError as exc:
@@ -440,6 +448,32 @@ def _verifier(choice: str, data: SynthDataset) -> Path | None:
     if not path.is_file():
         raise ValueError(f"verifier: no such file {path}")
     return path
+
+
+def load_side_check(choice: str, model: Path, data: SynthDataset):
+    """The side check ``direg3d-eval --side-check`` names (None: none), reading the hand model
+    the runtime would: ``model`` where it is an ONNX file with the 2D head, else the shipped
+    int8 build."""
+    if choice == "none":
+        return None
+    from direg3d.assets import shipped_int8_model, shipped_side_check
+    from direg3d.runtime.session import ModelSession
+    from direg3d.runtime.side_check import HandSideCheck, SideCheckWeights
+
+    path = shipped_side_check() if choice == "shipped" else Path(choice)
+    if path is None:
+        return None
+    if not path.is_file():
+        raise ValueError(f"side_check: no such file {path}")
+    if "frame_images" not in data.arrays:
+        print("direg3d-eval: the data set has no raw frames: the detector without its side check")
+        return None
+    onnx = model if model.suffix == ".onnx" else shipped_int8_model()
+    session = ModelSession(onnx, 2)
+    if "keypoints_2d" not in session.output_names:
+        print(f"direg3d-eval: {onnx} has no 2D head: the detector without its side check")
+        return None
+    return HandSideCheck(session, SideCheckWeights.load(path), model_path=onnx)
 
 
 if __name__ == "__main__":
