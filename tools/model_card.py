@@ -284,6 +284,14 @@ def detector_lines(a: argparse.Namespace) -> list[str]:
                 f" The detector stage and the end-to-end figure include the verifier's worst case "
                 f"(four candidates a camera), p50 {worst['p50']:.2f} / p99 {worst['p99']:.2f} ms."
             )
+        check = bench["stages_ms"].get("side_check_worst_case")
+        if check:
+            new = bench["end_to_end_new_hands_ms"]
+            lines[-1] += (
+                f" A frame where new hands appear also pays the side check, at worst (two new "
+                f"candidates a camera, each run both ways) p50 {check['p50']:.2f} / p99 "
+                f"{check['p99']:.2f} ms: end to end p50 {new['p50']:.2f} / p99 {new['p99']:.2f} ms."
+            )
         without = _load(a.detector_bench_without)
         if without:
             w = without["end_to_end_ms"]
