@@ -594,3 +594,37 @@ def test_verified_tracks_confirm_a_hand_the_detector_stopped_boxing(
         truth = scene["boxes"].get((scene["rig"].index(d.camera), sides.index(d.side)))
         if truth is not None:
             assert box_iou(np.array(d.box), np.array(truth)) > 0.3
+
+
+@pytest.mark.parametrize("one_hand_each", [True, False])
+def test_a_new_hand_boxed_as_the_tracked_side_is_the_other_hand(scene, one_hand_each):
+    """``one_hand_each``: while only the right hand is tracked, a detector box called "right"
+    that lies off it is the left hand appearing (a user has one of each): it starts the left
+    track, and the right track stays where it was. Without it, the right track jumps onto the
+    other hand and the left one is never tracked."""
+    rig = scene["rig"]
+    left_as_right = {(k, 0): scene["boxes"][(k, 1)] for k in range(2)}
+    opts = HandTrackerOptions(
+        rig=rig, min_confidence=0.0, warmup_runs=0, filter=OneEuroSettings(enabled=False),
+        detector=DetectorOptions(
+            model_path=scene["fp32"], verifier_path=None, side_check=False,
+            one_hand_each=one_hand_each,
+        ),
+    )  # fmt: skip
+    session = _ScriptedSession(rig, lambda i: left_as_right)
+    tracker = HandTracker(opts, detector_session=session)
+    given = [Detection(rig.names[k], "right", scene["boxes"][(k, 0)], 0.9) for k in range(2)]
+    first = tracker.track(scene["frames"], given, timestamp=0.0)
+    assert [h.side for h in first.hands] == ["right"]
+    second = tracker.track(scene["frames"], timestamp=0.1)
+    assert second.detector_ran and {d.side for d in second.detections} == {"right"}
+    by_side = {h.side: h for h in second.hands}
+    moved = np.linalg.norm(by_side["right"].keypoints[0] - first.hands[0].keypoints[0])
+    if one_hand_each:
+        assert set(by_side) == {"right", "left"}
+        assert moved < 0.08  # a wrist 0.7 m away: its depth moves with the box (5 cm here)
+        assert by_side["left"].from_detector
+        apart = np.linalg.norm(by_side["left"].keypoints[0] - by_side["right"].keypoints[0])
+        assert apart > 0.12  # the two hands' wrists are 20 cm apart in this scene
+    else:
+        assert set(by_side) == {"right"} and moved > 0.12

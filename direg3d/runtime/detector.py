@@ -77,7 +77,9 @@ class DetectorOptions:
     run through the hand model as a right and as a left hand, and its side logit moved by what
     that says (``runtime/side_check.py``; only at shed level 0, and with a model that has the
     2D head). side_check_path: its weights (default: the shipped ones, fitted for the shipped
-    hand model; None: no side check).
+    hand model; None: no side check). one_hand_each: while one hand is tracked, a detector box
+    of its side that lies off it is the other hand (a user has one of each;
+    ``HandTracker._one_hand_each``).
     """
 
     mode: str = "auto"
@@ -90,6 +92,7 @@ class DetectorOptions:
     verifier: VerifierOptions | None = None
     verify_tracks: bool = False
     side_check: bool = True
+    one_hand_each: bool = True
     side_check_path: Path | None = field(default_factory=_default_side_weights)
 
     def __post_init__(self) -> None:

@@ -22,10 +22,12 @@ side: a passed detection, then the detector's box, then the tracked hand's predi
 frames the detector misses). A detector box that overlaps another side's tracked hand (IoU >=
 ``IDENTITY_IOU``) is dropped: a track keeps its side; and where the detector's boxes made a
 right and a left hand whose wrists are closer than ``GHOST_DISTANCE_M``, they are one hand seen
-as both sides, and the less confident goes. A detector candidate that is not over a tracked
-hand's predicted box may start a track: the side check (``runtime/side_check.py``) runs its
-crop through this tracker's own model as a right and as a left hand, and what the model makes
-of each moves the candidate's side before the sides are assigned. Latency budget: above shed
+as both sides, and the less confident goes; while one hand is tracked, a detector box of its
+side off its predicted box is the other hand (``DetectorOptions.one_hand_each``). A detector
+candidate that is not over a tracked hand's predicted box may start a track: the side check
+(``runtime/side_check.py``) runs its crop through this tracker's own model as a right and as
+a left hand, and what the model makes of each moves the candidate's side before the sides are
+assigned. Latency budget: above shed
 level 0 the detector looks at one camera a frame (alternating), skips the while-tracked
 refresh and the side check; then crops are shed as ``runtime/budget.py`` says.
 """
@@ -36,7 +38,7 @@ import math
 import threading
 import time
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -72,6 +74,9 @@ CONFIDENCE_SCALE_M = 0.05
 TRACK_OVERLAP_IOU = 0.2
 #: a detector box overlapping another side's predicted box this much is that hand, not a new one
 IDENTITY_IOU = 0.5
+#: a detector box of the tracked side overlapping the tracked hand's predicted box less than
+#: this is another hand (``DetectorOptions.one_hand_each``)
+NEW_HAND_IOU = 0.1
 #: two wrists are never this close (m): a right and a left result this close are one hand
 GHOST_DISTANCE_M = 0.04
 
@@ -339,6 +344,8 @@ class HandTracker:
                     box = self._predict_box(k, hand)
                     if box is not None:
                         predicted[(k, side)] = box
+        if self.options.detector.one_hand_each:
+            found = self._one_hand_each(found, predicted)
         for d in found:
             k = self.rig.index(d.camera)
             key, box = (k, d.side), np.asarray(d.box, np.float64)
@@ -358,6 +365,32 @@ class HandTracker:
                 hand = self._last[side]
                 best[(k, side)] = _Crop(k, side, box, float(hand.confidence.mean()) * 0.5, False)
         return list(best.values())
+
+    def _one_hand_each(self, found, predicted) -> list[Detection]:
+        """While one side is tracked: in a camera where the tracked hand has a predicted box, a
+        detector box of the tracked side that lies off it (IoU < ``NEW_HAND_IOU``) is a new hand,
+        and a user's new hand is the other one: it takes the untracked side; where the detector
+        gave the untracked side to the tracked hand's box (IoU >= ``IDENTITY_IOU``) instead, the
+        two boxes swap sides."""
+        if len(self._last) != 1:
+            return list(found)
+        (tracked,) = self._last
+        other = SIDES[1 - SIDES.index(tracked)]
+        out = list(found)
+        for k in range(len(self.cameras)):
+            mine = predicted.get((k, tracked))
+            if mine is None:
+                continue
+            name = self.rig.names[k]
+            t = next((i for i, d in enumerate(out) if d.camera == name and d.side == tracked), None)
+            o = next((i for i, d in enumerate(out) if d.camera == name and d.side == other), None)
+            if t is None or box_iou(np.asarray(out[t].box), mine) >= NEW_HAND_IOU:
+                continue
+            if o is None:
+                out[t] = replace(out[t], side=other)
+            elif box_iou(np.asarray(out[o].box), mine) >= IDENTITY_IOU:
+                out[t], out[o] = replace(out[t], side=other), replace(out[o], side=tracked)
+        return out
 
     def _check_detections(self, detections) -> None:
         """Raise ``ValueError`` for detections that are not a sequence of ``Detection`` of this
