@@ -6,7 +6,8 @@ through the network as one batch, each canvas' maps are decoded to candidates
 (``detector/decode.py``) mapped back to raw pixels, candidates of two cameras that are one hand
 share their evidence (``detector/stereo.py``), and each camera keeps at most one box per side;
 with a hand verifier, each candidate is looked at again at full resolution before the views are
-fused (``detector/verify.py``).
+fused (``detector/verify.py``), and with a side check, a candidate that may be a new hand is run
+through the hand model as a right and as a left hand (``runtime/side_check.py``).
 NumPy, OpenCV and onnxruntime only.
 """
 
