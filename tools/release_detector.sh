@@ -12,11 +12,12 @@
 # TEST: a fresh set made with `direg3d-synth --detector-frames` (frames with hands of a seed
 # never trained on, merged with empty frames: `--hands-p 1,0,0`).
 #
-#   KEEP_DETECTOR=1 tools/release_detector.sh
+#   VAL=/work/data/det_val_all TEST=/work/data/det_test_all KEEP_DETECTOR=1 tools/release_detector.sh
 #
 # after a release of the hand model alone: the shipped detector, its ONNX builds and its own
 # figures (export report, test set, Quest-3-like rig) stay as committed, and what depends on the
-# hand model (both benches, the three demos) and the model card are made again.
+# hand model (the side check's weights and the figures with them, both benches, the three
+# demos) and the model card are made again.
 #
 #   VERIFIER_RUN=runs/ver1 VERIFIER_CALIB=/work/data/ver_train VAL=... TEST=... \
 #       [KEEP_DETECTOR=1] tools/release_detector.sh
@@ -27,7 +28,9 @@
 #   SIDE_CHECK=1 VAL=... TEST=... KEEP_DETECTOR=1 tools/release_detector.sh
 #
 # refits the side check's weights on VAL (tools/fit_side_check.py; done too whenever the
-# detector or the verifier is released) and measures everything that depends on them again.
+# detector or the verifier is released, and after a hand model release, whose int8 build the
+# shipped weights do not name) and measures everything that depends on them again: VAL and
+# TEST are then needed with KEEP_DETECTOR=1 too.
 set -euo pipefail
 BIN=${BIN:-.venv/bin}
 SEQ=${SEQ:-10}
@@ -79,7 +82,14 @@ if [ -n "${VERIFIER_RUN:-}" ]; then
     cp out/export_verifier/verifier_export_report.json "$R/verifier_export_report.json"
 fi
 
-if [ -z "${KEEP_DETECTOR:-}" ] || [ -n "${VERIFIER_RUN:-}" ] || [ -n "${SIDE_CHECK:-}" ]; then
+# the side check's weights are the hand model's too: stale after a hand model release
+STALE_SIDE_CHECK=$("$BIN/python" -c "
+from direg3d.assets import DEFAULT_INT8, shipped_side_check
+from direg3d.runtime.side_check import SideCheckWeights, file_sha256
+p = shipped_side_check()
+print('' if p is None or file_sha256(DEFAULT_INT8) in SideCheckWeights.load(p).models else 1)")
+if [ -z "${KEEP_DETECTOR:-}" ] || [ -n "${VERIFIER_RUN:-}" ] || [ -n "${SIDE_CHECK:-}" ] \
+    || [ -n "$STALE_SIDE_CHECK" ]; then
     # the side check's weights, fitted on the held-out set for this detector and verifier
     : "${VAL:?held-out data set (--store-frames --detector-frames) for the side check}"
     "$BIN/python" tools/fit_side_check.py --data "$VAL" --weights "$A/side_check.json" \
