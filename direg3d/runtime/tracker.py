@@ -20,7 +20,8 @@ detections (mode "auto"; "always": beside them too; "off": never): every frame w
 not tracked, every ``interval`` frames (default 1) while both are. Precedence per camera and
 side: a passed detection, then the detector's box, then the tracked hand's predicted box (the
 frames the detector misses). A detector box that overlaps another side's tracked hand (IoU >=
-``IDENTITY_IOU``) is dropped: a track keeps its side; and where the detector's boxes made a
+``IDENTITY_IOU``, or >= ``OTHER_HAND_IOU`` and more than its own side's) is dropped: a track
+keeps its side; and where the detector's boxes made a
 right and a left hand whose wrists are closer than ``GHOST_DISTANCE_M``, they are one hand seen
 as both sides, and the less confident goes; while one hand is tracked, a detector box of its
 side off its predicted box is the other hand (``DetectorOptions.one_hand_each``). A detector
@@ -77,6 +78,9 @@ IDENTITY_IOU = 0.5
 #: a detector box of the tracked side overlapping the tracked hand's predicted box less than
 #: this is another hand (``DetectorOptions.one_hand_each``)
 NEW_HAND_IOU = 0.1
+#: a detector box overlapping another side's predicted box this much, and more than its own
+#: side's, is that hand too
+OTHER_HAND_IOU = 0.2
 #: two wrists are never this close (m): a right and a left result this close are one hand
 GHOST_DISTANCE_M = 0.04
 
@@ -352,7 +356,12 @@ class HandTracker:
             if key in best:
                 continue  # a passed detection of this hand
             others = [b for (kk, s), b in predicted.items() if kk == k and s != d.side]
-            if any(box_iou(box, b) >= IDENTITY_IOU for b in others):
+            own = predicted.get(key)
+            own_iou = box_iou(box, own) if own is not None else 0.0
+            if any(
+                box_iou(box, b) >= IDENTITY_IOU or own_iou < box_iou(box, b) >= OTHER_HAND_IOU
+                for b in others
+            ):
                 continue  # another side's tracked hand: the track keeps its side
             why = self._box_problem(box, k, images)
             if why:
