@@ -667,3 +667,35 @@ def test_a_detector_box_more_over_the_other_tracked_hand_is_that_hand(scene, mon
         assert moved < 0.08
     else:
         assert onto_left < moved
+
+
+def test_a_box_on_the_other_tracked_hand_confirms_that_hand(scene):
+    """Both hands tracked; every frame after, the detector boxes only the left hand, loosely,
+    as a right hand. That box is the left hand's: it keeps the left track confirmed, and the
+    right track, boxed by nothing, is dropped after ``unconfirmed_frames`` (2) runs (before,
+    the box confirmed the right track and the left one went)."""
+    rig = scene["rig"]
+
+    def loose(box, f=1.8):
+        b = np.asarray(box, float)
+        c, h = 0.5 * (b[:2] + b[2:]), 0.5 * f * (b[2:] - b[:2])
+        return tuple(np.r_[c - h, c + h])
+
+    left_as_right = {(k, 0): loose(scene["boxes"][(k, 1)]) for k in range(2)}
+    opts = HandTrackerOptions(
+        rig=rig, min_confidence=0.0, warmup_runs=0, filter=OneEuroSettings(enabled=False),
+        detector=DetectorOptions(
+            model_path=scene["fp32"], verifier_path=None, side_check=False, unconfirmed_frames=2,
+        ),
+    )  # fmt: skip
+    tracker = HandTracker(opts, detector_session=_ScriptedSession(rig, lambda i: left_as_right))
+    given = [
+        Detection(rig.names[k], ("right", "left")[s], scene["boxes"][(k, s)], 0.9)
+        for k in range(2)
+        for s in (0, 1)
+    ]
+    tracker.track(scene["frames"], given, 0.0)
+    sides = [
+        [h.side for h in tracker.track(scene["frames"], timestamp=0.1 * t).hands] for t in (1, 2, 3)
+    ]
+    assert sides[0] == ["right", "left"] and sides[1] == ["left"] and "left" in sides[2]

@@ -339,15 +339,7 @@ class HandTracker:
                 if best[key].score >= d.score:
                     continue
             best[key] = _Crop(k, d.side, box, float(d.score), True, i)
-        predicted: dict[tuple[int, str], np.ndarray] = {}
-        if self.options.detection_free:
-            for side, hand in self._last.items():
-                for k in range(len(self.cameras)):
-                    if images[k] is None:
-                        continue
-                    box = self._predict_box(k, hand)
-                    if box is not None:
-                        predicted[(k, side)] = box
+        predicted = self._predicted(images)
         if self.options.detector.one_hand_each:
             found = self._one_hand_each(found, predicted)
         for d in found:
@@ -355,13 +347,7 @@ class HandTracker:
             key, box = (k, d.side), np.asarray(d.box, np.float64)
             if key in best:
                 continue  # a passed detection of this hand
-            others = [b for (kk, s), b in predicted.items() if kk == k and s != d.side]
-            own = predicted.get(key)
-            own_iou = box_iou(box, own) if own is not None else 0.0
-            if any(
-                box_iou(box, b) >= IDENTITY_IOU or own_iou < box_iou(box, b) >= OTHER_HAND_IOU
-                for b in others
-            ):
+            if self._owner(d, predicted) != d.side:
                 continue  # another side's tracked hand: the track keeps its side
             why = self._box_problem(box, k, images)
             if why:
@@ -510,17 +496,48 @@ class HandTracker:
                     kept.append(Detection(name, side, tuple(map(float, b)), float(p)))
         return kept
 
-    def _expire_unconfirmed(self, found, ran, detections) -> None:
+    def _predicted(self, images) -> dict[tuple[int, str], np.ndarray]:
+        """Each tracked hand's predicted box (raw px) by (camera, side), in the cameras with a
+        frame (none without ``detection_free``)."""
+        predicted: dict[tuple[int, str], np.ndarray] = {}
+        if self.options.detection_free:
+            for side, hand in self._last.items():
+                for k in range(len(self.cameras)):
+                    if images[k] is None:
+                        continue
+                    box = self._predict_box(k, hand)
+                    if box is not None:
+                        predicted[(k, side)] = box
+        return predicted
+
+    def _owner(self, d: Detection, predicted: dict) -> str:
+        """The side whose hand a detector box is: another side's tracked hand where the box
+        lies on its predicted box (IoU >= ``IDENTITY_IOU``, or >= ``OTHER_HAND_IOU`` and more
+        than on its own side's), else its own side."""
+        k = self.rig.index(d.camera)
+        box = np.asarray(d.box, np.float64)
+        own = predicted.get((k, d.side))
+        own_iou = box_iou(box, own) if own is not None else 0.0
+        for (kk, s), b in predicted.items():
+            if kk == k and s != d.side:
+                iou = box_iou(box, b)
+                if iou >= IDENTITY_IOU or own_iou < iou >= OTHER_HAND_IOU:
+                    return s
+        return d.side
+
+    def _expire_unconfirmed(self, found, ran, detections, images) -> None:
         """Drop a track that the detector has run past ``unconfirmed_frames`` times in a row
-        without a box of its side (nor a passed detection of it): its predicted boxes have
-        drifted off the hand, or it was born on something else."""
+        without a box of its hand (nor a passed detection of it): its predicted boxes have
+        drifted off the hand, or it was born on something else. A detector box is the hand
+        ``_owner`` says, which for a box on another side's tracked hand is that hand."""
         limit = self.options.detector.unconfirmed_frames
         for side in SIDES:
             if side not in self._last:  # also a track ended without _lose (no crops at all)
                 self._unconfirmed[side] = 0
         if not ran or not limit:
             return
-        boxed = {d.side for d in found} | {d.side for d in detections or ()}
+        predicted = self._predicted(images)
+        boxed = {self._owner(d, predicted) for d in found} | {d.side for d in detections or ()}
         for side in list(self._last):
             self._unconfirmed[side] = 0 if side in boxed else self._unconfirmed[side] + 1
             if self._unconfirmed[side] >= limit:
@@ -604,7 +621,7 @@ class HandTracker:
         if ran and self.options.detector.verify_tracks:
             found = found + self._verified_tracks(images, found, ran)
         detector_ms = (time.perf_counter() - td) * 1e3 if ran else 0.0
-        self._expire_unconfirmed(found, ran, detections)
+        self._expire_unconfirmed(found, ran, detections, images)
         crops = self._collect(images, list(detections or ()), skipped, found)
         self._timestamp = float(timestamp)
         crops = self._shed(crops, level)
