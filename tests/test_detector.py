@@ -630,28 +630,24 @@ def test_a_new_hand_boxed_as_the_tracked_side_is_the_other_hand(scene, one_hand_
         assert set(by_side) == {"right"} and moved > 0.12
 
 
-@pytest.mark.parametrize("rule", [True, False])
-def test_a_detector_box_more_over_the_other_tracked_hand_is_that_hand(scene, monkeypatch, rule):
-    """Both hands tracked; the detector then boxes the left hand, loosely (1.8x its box: IoU
-    about 0.3 with the left track's predicted box, none with the right's), as a right hand. It
-    lies more over the left track than over the right one, so it is the left hand and is
-    dropped: the right track stays put. Without the rule (``OTHER_HAND_IOU`` 1) the right
-    track jumps onto the left hand."""
-    import direg3d.runtime.tracker as tracker_module
-
-    if not rule:
-        monkeypatch.setattr(tracker_module, "OTHER_HAND_IOU", 1.0)
-    rig = scene["rig"]
+def _left_boxed_loosely_as_right(scene, **detector):
+    """A tracker with both hands of ``scene`` tracked (passed at the first frame), whose
+    detector then boxes only the left hand, loosely (1.8x its box: IoU about 0.3 with the left
+    track's predicted box, none with the right's), as a right hand; and the first frame's
+    wrists by side."""
 
     def loose(box, f=1.8):
         b = np.asarray(box, float)
         c, h = 0.5 * (b[:2] + b[2:]), 0.5 * f * (b[2:] - b[:2])
         return tuple(np.r_[c - h, c + h])
 
+    rig = scene["rig"]
     left_as_right = {(k, 0): loose(scene["boxes"][(k, 1)]) for k in range(2)}
     opts = HandTrackerOptions(
         rig=rig, min_confidence=0.0, warmup_runs=0, filter=OneEuroSettings(enabled=False),
-        detector=DetectorOptions(model_path=scene["fp32"], verifier_path=None, side_check=False),
+        detector=DetectorOptions(
+            model_path=scene["fp32"], verifier_path=None, side_check=False, **detector
+        ),
     )  # fmt: skip
     tracker = HandTracker(opts, detector_session=_ScriptedSession(rig, lambda i: left_as_right))
     given = [
@@ -660,6 +656,20 @@ def test_a_detector_box_more_over_the_other_tracked_hand_is_that_hand(scene, mon
         for s in (0, 1)
     ]
     first = {h.side: h.keypoints[0] for h in tracker.track(scene["frames"], given, 0.0).hands}
+    return tracker, first
+
+
+@pytest.mark.parametrize("rule", [True, False])
+def test_a_detector_box_more_over_the_other_tracked_hand_is_that_hand(scene, monkeypatch, rule):
+    """Both hands tracked; the detector then boxes the left hand loosely as a right hand. The
+    box lies more over the left track than over the right one, so it is the left hand and is
+    dropped: the right track stays put. Without the rule (``OTHER_HAND_IOU`` 1) the right
+    track jumps onto the left hand."""
+    import direg3d.runtime.tracker as tracker_module
+
+    if not rule:
+        monkeypatch.setattr(tracker_module, "OTHER_HAND_IOU", 1.0)
+    tracker, first = _left_boxed_loosely_as_right(scene)
     second = {h.side: h.keypoints[0] for h in tracker.track(scene["frames"], timestamp=0.1).hands}
     moved = np.linalg.norm(second["right"] - first["right"])
     onto_left = np.linalg.norm(second["right"] - first["left"])
@@ -674,27 +684,7 @@ def test_a_box_on_the_other_tracked_hand_confirms_that_hand(scene):
     as a right hand. That box is the left hand's: it keeps the left track confirmed, and the
     right track, boxed by nothing, is dropped after ``unconfirmed_frames`` (2) runs (before,
     the box confirmed the right track and the left one went)."""
-    rig = scene["rig"]
-
-    def loose(box, f=1.8):
-        b = np.asarray(box, float)
-        c, h = 0.5 * (b[:2] + b[2:]), 0.5 * f * (b[2:] - b[:2])
-        return tuple(np.r_[c - h, c + h])
-
-    left_as_right = {(k, 0): loose(scene["boxes"][(k, 1)]) for k in range(2)}
-    opts = HandTrackerOptions(
-        rig=rig, min_confidence=0.0, warmup_runs=0, filter=OneEuroSettings(enabled=False),
-        detector=DetectorOptions(
-            model_path=scene["fp32"], verifier_path=None, side_check=False, unconfirmed_frames=2,
-        ),
-    )  # fmt: skip
-    tracker = HandTracker(opts, detector_session=_ScriptedSession(rig, lambda i: left_as_right))
-    given = [
-        Detection(rig.names[k], ("right", "left")[s], scene["boxes"][(k, s)], 0.9)
-        for k in range(2)
-        for s in (0, 1)
-    ]
-    tracker.track(scene["frames"], given, 0.0)
+    tracker, _ = _left_boxed_loosely_as_right(scene, unconfirmed_frames=2)
     sides = [
         [h.side for h in tracker.track(scene["frames"], timestamp=0.1 * t).hands] for t in (1, 2, 3)
     ]
