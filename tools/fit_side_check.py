@@ -30,7 +30,7 @@ from direg3d.assets import (
     shipped_detector,
     shipped_verifier,
 )
-from direg3d.detector.decode import box_iou
+from direg3d.detector.decode import box_iou, logit
 from direg3d.detector.evaluate import evaluate_detector, frame_views
 from direg3d.detector.frames import invert_affine
 from direg3d.detector.stereo import raw_candidates
@@ -40,6 +40,7 @@ from direg3d.reports import emit_report
 from direg3d.runtime.detector import detector_session
 from direg3d.runtime.session import ModelSession
 from direg3d.runtime.side_check import (
+    LOGIT_CLIP,
     SIDE_FEATURES,
     HandSideCheck,
     SideCheckWeights,
@@ -96,8 +97,7 @@ def collect(check: HandSideCheck, data: SynthDataset) -> tuple[np.ndarray, np.nd
             g = int(np.argmax(ious))
             if ious[g] < 0.5:
                 continue
-            p = np.clip(cands[v].p_left[i], 1e-6, 1 - 1e-6)
-            xs.append([np.log(p / (1 - p)), *(ft[0] - ft[1])])
+            xs.append([logit(cands[v].p_left[i], LOGIT_CLIP), *(ft[0] - ft[1])])
             ys.append(float(labels.side[row, g]))
     return np.array(xs).reshape(-1, 1 + len(SIDE_FEATURES)), np.array(ys)
 

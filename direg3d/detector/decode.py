@@ -40,6 +40,13 @@ def sigmoid(x) -> np.ndarray:
     return 1.0 / (1.0 + np.exp(-np.asarray(x, np.float64)))
 
 
+def logit(p, clip: float) -> np.ndarray:
+    """The inverse of :func:`sigmoid` of probabilities ``p`` (kept within 1e-6 of 0 and 1),
+    clipped to +-``clip``."""
+    p = np.clip(np.asarray(p, np.float64), 1e-6, 1 - 1e-6)
+    return np.clip(np.log(p / (1 - p)), -clip, clip)
+
+
 def distinct(boxes: np.ndarray, order) -> list[int]:
     """The boxes (K, 4), taken in ``order`` (best first), that are not the same hand again: a
     box overlapping an already kept one at IoU >= ``SAME_HAND_IOU`` is dropped."""

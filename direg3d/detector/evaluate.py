@@ -47,17 +47,6 @@ def frame_views(data, f: int) -> tuple[list[np.ndarray], list[int]]:
     return images, turns
 
 
-def _refine(verifier, side_check, images, turns, data, f: int, cands):
-    """A frame's candidates through the verifier and the side check, as the runtime's."""
-    if verifier is not None:
-        cands = verifier.refine(images, turns, cands)
-    if side_check is not None:
-        cams = [data.camera(f, k) for k in range(len(images))]
-        rotations = np.asarray(data["frame_T_rig_cam"][f])[:, :3, :3]
-        cands = side_check.refine(images, cams, rotations, cands)
-    return cands
-
-
 def decode_dataset(
     maps: np.ndarray,
     data,
@@ -82,8 +71,19 @@ def decode_dataset(
         to_raw = np.stack([invert_affine(affine[f, k]) for k in range(k_n)])
         refine = None
         if verifier is not None or side_check is not None:
+            from direg3d.runtime.detector import refine_candidates
+
             images, turns = frame_views(data, f)
-            refine = partial(_refine, verifier, side_check, images, turns, data, f)
+            views = [data.camera(f, k) for k in range(k_n)]
+            refine = partial(
+                refine_candidates,
+                verifier,
+                side_check,
+                images,
+                turns,
+                views,
+                t_rig_cam[f, :, :3, :3],
+            )
         scores[f], boxes[f] = decode_views(
             maps[f], to_raw, cams, t_rig_cam[f], floor, stereo, refine=refine
         )

@@ -42,6 +42,7 @@ import numpy as np
 
 from direg3d.contract import DetectorContract
 from direg3d.detector.decode import Candidates, assign_sides, candidates, stack_hands
+from direg3d.detector.decode import logit as to_logit
 from direg3d.detector.frames import transform_boxes
 from direg3d.geometry.boxes import square_boxes
 from direg3d.geometry.fisheye import FisheyeCamera
@@ -185,11 +186,6 @@ def _seen_by(r: _Rays, idx: np.ndarray, camera: FisheyeCamera, t_rig_cam) -> np.
     return ok.reshape(len(idx), -1).all(1) & r.ok[idx]
 
 
-def _logit(p: np.ndarray) -> np.ndarray:
-    p = np.clip(np.asarray(p, np.float64), 1e-6, 1 - 1e-6)
-    return np.clip(np.log(p / (1 - p)), -SIDE_LOGIT_CLIP, SIDE_LOGIT_CLIP)
-
-
 def fuse_views(
     cands: Sequence[Candidates],
     cameras: Sequence[FisheyeCamera],
@@ -204,7 +200,7 @@ def fuse_views(
     """
     n = len(cands)
     score = [np.array(c.score, np.float64) for c in cands]
-    logit = [_logit(c.p_left) for c in cands]
+    logit = [to_logit(c.p_left, SIDE_LOGIT_CLIP) for c in cands]
     boxes = [np.array(c.box, np.float64) for c in cands]
     rays = [
         _view_rays(c, cam, t, options) if len(c) else None

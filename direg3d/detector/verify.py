@@ -24,15 +24,10 @@ from pathlib import Path
 import numpy as np
 
 from direg3d.contract import VERIFIER_FORMAT_VERSION, VerifierContract
-from direg3d.detector.decode import Candidates, distinct, sigmoid
+from direg3d.detector.decode import Candidates, distinct, logit, sigmoid
 from direg3d.detector.patches import cut_patch, patch_affine, refined_boxes
 
 LOGIT_CLIP = 8.0
-
-
-def _logit(p) -> np.ndarray:
-    p = np.clip(np.asarray(p, np.float64), 1e-6, 1 - 1e-6)
-    return np.clip(np.log(p / (1 - p)), -LOGIT_CLIP, LOGIT_CLIP)
 
 
 @dataclass(frozen=True)
@@ -155,8 +150,8 @@ class HandVerifier:
         box = [np.array(c.box, np.float64) for c in cands]
         for m, (v, i) in enumerate(which):
             w = o.score_weight
-            score[v][i] = sigmoid((1 - w) * _logit(score[v][i]) + w * out[m, 0])
-            side = o.detector_side_weight * _logit(p_left[v][i]) + out[m, 1]
+            score[v][i] = sigmoid((1 - w) * logit(score[v][i], LOGIT_CLIP) + w * out[m, 0])
+            side = o.detector_side_weight * logit(p_left[v][i], LOGIT_CLIP) + out[m, 1]
             p_left[v][i] = sigmoid(np.clip(side, -LOGIT_CLIP, LOGIT_CLIP))
             box[v][i] = moved[m]
         return [_suppress(replace(c, score=s, p_left=p, box=b))

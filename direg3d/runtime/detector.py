@@ -32,6 +32,27 @@ from direg3d.runtime.session import open_session
 from direg3d.runtime.side_check import HandSideCheck
 
 
+def refine_candidates(
+    verifier: HandVerifier | None,
+    side_check: HandSideCheck | None,
+    images: Sequence[np.ndarray],
+    turns: Sequence[int],
+    cameras: Sequence,
+    rotations: np.ndarray,
+    cands,
+    known: Sequence[Sequence[np.ndarray]] | None = None,
+):
+    """A frame's candidates per view through the verifier, then the side check (either may be
+    None), as the runtime and the evaluation both decode: view v is ``images[v]`` turned
+    ``turns[v]``, seen by ``cameras[v]`` with R_rig_cam ``rotations[v]``; ``known[v]``: boxes of
+    tracked hands the side check leaves alone."""
+    if verifier is not None:
+        cands = verifier.refine(images, turns, cands)
+    if side_check is not None:
+        cands = side_check.refine(images, cameras, rotations, cands, known)
+    return cands
+
+
 def _default_detector() -> Path:
     from direg3d.assets import shipped_detector
 
@@ -182,13 +203,10 @@ class HandDetector:
         self.stereo = stereo
         # decoded down to the floor of what may still become a detection: the verifier may
         # lift a candidate over the threshold, cross-view confirmation may too
-        self._floor = None
-        if side_check is not None:
-            self._floor = min(self.threshold, side_check.options.floor)
-        if verifier is not None:
-            self._floor = min(self._floor or self.threshold, verifier.options.floor)
-            if stereo is not None:
-                self._floor = min(self._floor, stereo.floor)
+        floors = [s.options.floor for s in (verifier, side_check) if s is not None]
+        if verifier is not None and stereo is not None:
+            floors.append(stereo.floor)
+        self._floor = min(self.threshold, *floors) if floors else None
         self._cameras = [rc.camera for rc in rig]
         self._t_rig_cam = [rc.T_rig_cam for rc in rig]
         self._rotations = rig.rotations
@@ -232,7 +250,17 @@ class HandDetector:
         refine = None
         check = self.side_check if check_sides else None
         if self.verifier is not None or check is not None:
-            refine = partial(self._refine, ks, images, check, known or {})
+            known = known or {}
+            refine = partial(
+                refine_candidates,
+                self.verifier,
+                check,
+                [images[k] for k in ks],
+                [self._turns[k] for k in ks],
+                [self._cameras[k] for k in ks],
+                self._rotations[ks],
+                known=[known.get(k, ()) for k in ks],
+            )
         scores, boxes = decode_views(
             maps,
             self._to_raw[ks],
@@ -252,18 +280,6 @@ class HandDetector:
                 box = tuple(map(float, boxes[i, s]))
                 out.append(Detection(self.rig.names[k], side, box, float(scores[i, s])))
         return out, maps
-
-    def _refine(self, ks: list[int], images, check, known, cands):
-        """Candidates of cameras ``ks`` through the verifier, then the side check."""
-        views = [images[k] for k in ks]
-        if self.verifier is not None:
-            cands = self.verifier.refine(views, [self._turns[k] for k in ks], cands)
-        if check is not None:
-            cams = [self._cameras[k] for k in ks]
-            cands = check.refine(
-                views, cams, self._rotations[ks], cands, [known.get(k, ()) for k in ks]
-            )
-        return cands
 
     @property
     def turns(self) -> list[int]:

@@ -8,7 +8,7 @@ disagree with themselves: the 3D head's keypoints leave the 2D head's rays, the 
 spread out, the variance head is less sure. :func:`side_features` reads five such figures off
 one crop; :class:`HandSideCheck` runs each candidate's crop both ways in one ``session.run``
 and adds ``SideCheckWeights`` (a logistic combination fitted on held-out frames,
-``benchmarks/side_check.py --fit``) of the differences to the candidate's side logit, before
+``tools/fit_side_check.py``) of the differences to the candidate's side logit, before
 the views are fused and each camera's sides assigned (``detector/stereo.py``).
 
 It needs a model with the 2D head (``keypoints_2d`` outputs). NumPy and onnxruntime only.
@@ -25,7 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
-from direg3d.detector.decode import Candidates, box_iou, sigmoid
+from direg3d.detector.decode import Candidates, box_iou, logit, sigmoid
 from direg3d.geometry.ray_fusion import crop_rays
 from direg3d.geometry.views import camera_params, prepare_views, warp_crops
 
@@ -272,7 +272,6 @@ class HandSideCheck:
         ev = self.evidence(self.features(images, cameras, rotations, view, boxes))
         p_left = [np.array(c.p_left, np.float64) for c in cands]
         for (v, i), e in zip(which, ev, strict=True):
-            p = np.clip(p_left[v][i], 1e-6, 1 - 1e-6)
-            logit = self.weights.prior * np.log(p / (1 - p)) + e
-            p_left[v][i] = sigmoid(np.clip(logit, -LOGIT_CLIP, LOGIT_CLIP))
+            moved = self.weights.prior * logit(p_left[v][i], LOGIT_CLIP) + e
+            p_left[v][i] = sigmoid(np.clip(moved, -LOGIT_CLIP, LOGIT_CLIP))
         return [replace(c, p_left=p) for c, p in zip(cands, p_left, strict=True)]

@@ -321,9 +321,11 @@ class HandTracker:
         detections: Sequence[Detection],
         skipped: list[str],
         found: Sequence[Detection] = (),
+        predicted: dict[tuple[int, str], np.ndarray] | None = None,
     ) -> list[_Crop]:
-        """Crops of the passed detections, the tracked hands' predicted boxes and the
-        detector's boxes (``found``), by the precedence in the module docstring."""
+        """Crops of the passed detections, the tracked hands' predicted boxes (``predicted``,
+        ``_predicted``'s) and the detector's boxes (``found``), by the precedence in the module
+        docstring."""
         best: dict[tuple[int, str], _Crop] = {}
         for i, d in enumerate(detections):
             k = self.rig.index(d.camera)
@@ -339,7 +341,7 @@ class HandTracker:
                 if best[key].score >= d.score:
                     continue
             best[key] = _Crop(k, d.side, box, float(d.score), True, i)
-        predicted = self._predicted(images)
+        predicted = dict(predicted or {})  # popped below where a detector box replaces one
         if self.options.detector.one_hand_each:
             found = self._one_hand_each(found, predicted)
         for d in found:
@@ -428,7 +430,9 @@ class HandTracker:
             return SkipReason.NO_FRAME, f"no frame for camera {self.rig.names[k]!r}"
         return None
 
-    def _detect(self, images, detections, level: int) -> tuple[list[Detection], tuple[str, ...]]:
+    def _detect(
+        self, images, detections, level: int, predicted: dict
+    ) -> tuple[list[Detection], tuple[str, ...]]:
         """The detector's boxes of this frame when its policy says it runs (module docstring);
         returns (detections, the cameras it looked at)."""
         d = self.options.detector
@@ -445,11 +449,8 @@ class HandTracker:
             cams = [cams[self._detector_camera]]
         self._since_detector = 0
         known: dict[int, list[np.ndarray]] = {}  # tracked hands' boxes: their sides are known
-        for hand in self._last.values():
-            for k in cams:
-                box = self._predict_box(k, hand)
-                if box is not None:
-                    known.setdefault(k, []).append(box)
+        for (k, _), box in predicted.items():
+            known.setdefault(k, []).append(box)
         found, _ = self.detector.detect(images, cams, known, check_sides=level == 0)
         return found, tuple(self.rig.names[k] for k in cams)
 
@@ -525,7 +526,7 @@ class HandTracker:
                     return s
         return d.side
 
-    def _expire_unconfirmed(self, found, ran, detections, images) -> None:
+    def _expire_unconfirmed(self, found, ran, detections, predicted: dict) -> None:
         """Drop a track that the detector has run past ``unconfirmed_frames`` times in a row
         without a box of its hand (nor a passed detection of it): its predicted boxes have
         drifted off the hand, or it was born on something else. A detector box is the hand
@@ -536,7 +537,6 @@ class HandTracker:
                 self._unconfirmed[side] = 0
         if not ran or not limit:
             return
-        predicted = self._predicted(images)
         boxed = {self._owner(d, predicted) for d in found} | {d.side for d in detections or ()}
         for side in list(self._last):
             self._unconfirmed[side] = 0 if side in boxed else self._unconfirmed[side] + 1
@@ -617,12 +617,14 @@ class HandTracker:
         skipped: list[str] = []
         level = self.budget.level
         td = time.perf_counter()
-        found, ran = self._detect(images, detections, level)
+        predicted = self._predicted(images)  # the tracked hands' boxes, once a frame
+        found, ran = self._detect(images, detections, level, predicted)
         if ran and self.options.detector.verify_tracks:
             found = found + self._verified_tracks(images, found, ran)
         detector_ms = (time.perf_counter() - td) * 1e3 if ran else 0.0
-        self._expire_unconfirmed(found, ran, detections, images)
-        crops = self._collect(images, list(detections or ()), skipped, found)
+        self._expire_unconfirmed(found, ran, detections, predicted)
+        predicted = {key: b for key, b in predicted.items() if key[1] in self._last}
+        crops = self._collect(images, list(detections or ()), skipped, found, predicted)
         self._timestamp = float(timestamp)
         crops = self._shed(crops, level)
         views = None
