@@ -162,6 +162,21 @@ def detector_format_problem(made: str | None) -> str | None:
     return why
 
 
+#: the detector canvas sides a network and its data may have: multiples of the network's
+#: coarsest stride (32), small enough for a frame-rate pass (``DetectorContract.canvas_size``)
+CANVAS_SIZES = range(96, 513, 32)
+
+
+def check_canvas_size(size, name: str = "canvas_size") -> int:
+    """``size`` if it is a detector canvas side of :data:`CANVAS_SIZES`, else ``ValueError``."""
+    if isinstance(size, bool) or not isinstance(size, int) or size not in CANVAS_SIZES:
+        raise ValueError(
+            f"{name}: expected a multiple of 32 from {CANVAS_SIZES.start} to "
+            f"{CANVAS_SIZES.stop - 1} pixels, got {size!r}"
+        )
+    return size
+
+
 @dataclass(frozen=True)
 class DetectorContract:
     """What an exported hand detector takes and gives (``detector/``).
@@ -171,6 +186,9 @@ class DetectorContract:
     stride) float32: the logit of "a hand's centre is in this cell" (either side), the logit of
     "that hand is a left hand", the centre's offset x, y in cells, log(box side /
     size_unit_px); boxes are squares of ``box_padding`` x the hand's visible extent.
+
+    ``canvas_size`` is the exported network's own (any of :data:`CANVAS_SIZES`: a larger canvas
+    sees small hands at more pixels for more time); the rest is fixed.
 
     Format ``direg3d-detector-1`` (one centre heatmap per side at stride 8) is refused: its maps
     mean something else, and its network cannot be converted (retrain).
@@ -198,8 +216,10 @@ class DetectorContract:
 
     def check_session(self, session, source: str) -> None:
         """Refuse a graph whose input or output differs from the contract (named)."""
-        if self != DetectorContract(**{**asdict(self), "format_version": DETECTOR_FORMAT_VERSION}):
+        ours = DetectorContract(format_version=self.format_version, canvas_size=self.canvas_size)
+        if self != ours or self.format_version != DETECTOR_FORMAT_VERSION:
             raise ValueError(f"{source}: detector contract {self} is not this direg3d's")
+        check_canvas_size(self.canvas_size, f"{source}: its detector contract's canvas_size")
         ins, outs = session.get_inputs(), session.get_outputs()
         if [i.name for i in ins] != ["frames"] or ins[0].type != "tensor(uint8)":
             raise ValueError(

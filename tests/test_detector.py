@@ -253,6 +253,54 @@ def test_training_writes_a_loadable_checkpoint_and_its_log(small_detector):
     assert any("val" in json.loads(line) for line in log)
 
 
+def test_a_detector_of_another_canvas_size_trains_exports_and_runs(small_detector, tmp_path):
+    """Canvas 128 instead of 160: its data, a run fine-tuned from the 160 checkpoint, the export
+    (its contract names 128), the runtime on raw frames; a set stored at one size serves a
+    detector of another from its raw frames, and one without them is refused by name."""
+    from direg3d.contract import check_canvas_size
+    from direg3d.detector.export import export_detector
+    from direg3d.detector.frames import dataset_canvases
+    from direg3d.detector.train import DetectorTrainConfig, load_detector, load_images, train
+    from direg3d.runtime.detector import detector_session
+    from direg3d.synth.cli import SynthCommand, run
+    from direg3d.synth.dataset import SynthDataset
+
+    run(SynthCommand(tmp_path / "d", 6, 33, 1, 6, store_frames=True, detector_frames=True,
+                     detector_size=128))  # fmt: skip
+    data = SynthDataset(tmp_path / "d")
+    assert data["frame_detector"].shape[1:] == (2, 128, 128)
+    stored, aff = dataset_canvases(data, 128)
+    rebuilt, aff160 = dataset_canvases(data, 160)  # from the raw frames
+    cams, t = data.camera(2, 1), np.asarray(data["frame_T_rig_cam"][2, 1])
+    raw = np.asarray(data["frame_images"][2, 1])[: cams.height, : cams.width]
+    want, want_aff = detector_view(np.ascontiguousarray(raw), quarter_turns(t), 160)
+    assert np.array_equal(rebuilt[2][1], want) and np.allclose(aff160[2, 1], want_aff)
+    assert np.array_equal(np.asarray(stored[2][1]), detector_view(raw, quarter_turns(t), 128)[0])
+    with pytest.raises(ValueError, match="no raw frames.*--detector-size 128"):
+        dataset_canvases(small_detector["data"], 128)
+    with pytest.raises(ValueError, match="one run trains one canvas size"):
+        load_images((tmp_path / "d", small_detector["root"] / "data"))
+    with pytest.raises(ValueError, match="multiple of 32"):
+        check_canvas_size(100)
+
+    cfg = DetectorTrainConfig(data=(tmp_path / "d",), out=tmp_path / "run", steps=3,
+                              batch_size=4, val_every=3, warmup_steps=1, val_share=0.3,
+                              widths=(4, 8, 8, 8, 8), init=small_detector["checkpoint"])  # fmt: skip
+    assert train(cfg)["canvas_size"] == 128
+    assert load_detector(tmp_path / "run" / "detector.pt")[0].canvas_size == 128
+    rep = export_detector(tmp_path / "run" / "detector.pt", tmp_path / "onnx", False,
+                          tmp_path / "d", tmp_path / "d", threshold_data=tmp_path / "d")  # fmt: skip
+    assert rep["fp32_vs_torch_max_abs"] < 1e-3 and "fp32" in rep["test"]
+    session, contract = detector_session(tmp_path / "onnx" / "detector_fp32.onnx", 1)
+    assert contract.canvas_size == 128 and contract.grid == 32
+    rig = default_rig()
+    det = HandDetector(tmp_path / "onnx" / "detector_fp32.onnx", rig, threshold=0.05)
+    frames = [cv2.resize(np.asarray(data["frame_images"][0, k]), (rc.camera.width,
+              rc.camera.height), interpolation=cv2.INTER_AREA) for k, rc in enumerate(rig)]  # fmt: skip
+    found, maps = det.detect(frames)
+    assert maps.shape == (2, 5, 32, 32) and len(found) <= 4
+
+
 def test_augment_flips_the_frames_part_of_the_canvas_and_swaps_the_sides():
     torch = pytest.importorskip("torch")
     from direg3d.detector.train import augment

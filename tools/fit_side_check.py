@@ -32,7 +32,7 @@ from direg3d.assets import (
 )
 from direg3d.detector.decode import box_iou, logit
 from direg3d.detector.evaluate import evaluate_detector, frame_views
-from direg3d.detector.frames import invert_affine
+from direg3d.detector.frames import dataset_canvases, invert_affine
 from direg3d.detector.stereo import raw_candidates
 from direg3d.detector.targets import image_labels
 from direg3d.detector.verify import HandVerifier
@@ -70,9 +70,9 @@ def collect(check: HandSideCheck, data: SynthDataset) -> tuple[np.ndarray, np.nd
     verifier = HandVerifier(shipped_verifier())
     floor = min(verifier.threshold, verifier.options.floor, check.options.floor)
     labels = image_labels(data)
-    canvas, aff = data["frame_detector"], np.asarray(data["frame_detector_affine"])
-    f_n, k_n = aff.shape[:2]
     size = contract.canvas_size
+    canvas, aff = dataset_canvases(data, size)
+    f_n, k_n = aff.shape[:2]
     t_rig_cam = np.asarray(data["frame_T_rig_cam"])
     xs, ys = [], []
     for f in tqdm(range(f_n), desc="side features", unit="frame"):

@@ -102,6 +102,8 @@ def _synth_commands(cards: list[dict], paths: list[str], flag: str) -> list[str]
         extra = f" --hands-p {','.join(f'{x:g}' for x in hp)}" if hp and hp[0] == 1 else ""
         shards = card.get("frames_per_shard")
         extra = (f" --frames-per-shard {shards}" if shards else "") + f" {flag}{extra}"
+        if card.get("detector_canvas") not in (None, 160):
+            extra = f" --detector-size {card['detector_canvas']}{extra}"
         out.append(
             f"direg3d-synth --out {Path(path).name} --frames {card.get('frames')} --seed "
             f"{card.get('seed')}{extra}"
@@ -181,8 +183,9 @@ def detector_lines(a: argparse.Namespace) -> list[str]:
     cfg = summary["config"]
     cards = _load(a.detector_data_cards) or []
     lines = ["", "## The hand detector", ""]
+    side = summary.get("canvas_size", 160)  # runs before the canvas size was a setting: 160
     lines += [
-        f"`HandDetectorNet` widths {cfg['widths']} on 160x160 upright canvases: "
+        f"`HandDetectorNet` widths {cfg['widths']} on {side}x{side} upright canvases: "
         f"{export['parameters']:,} parameters, {export['macs_per_canvas'] / 1e6:.1f} M "
         f"multiply-adds a canvas; int8 {export['size_bytes']['int8'] / 1e3:.0f} kB, fp32 "
         f"{export['size_bytes']['fp32'] / 1e3:.0f} kB.",

@@ -15,7 +15,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from direg3d.detector.frames import invert_affine, quarter_turns
+from direg3d.detector.frames import dataset_canvases, invert_affine, quarter_turns
 from direg3d.detector.metrics import detection_report, match
 from direg3d.detector.stereo import StereoOptions, decode_views
 from direg3d.detector.targets import image_labels
@@ -54,13 +54,16 @@ def decode_dataset(
     floor: float = AP_FLOOR,
     verifier: HandVerifier | None = None,
     side_check: HandSideCheck | None = None,
+    affine: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Maps (F x K, 5, G, G) of every canvas of a ``SynthDataset`` (frame-major) -> (scores
     (F x K, 2), boxes (F x K, 2, 4) raw pixels), decoded frame by frame as the runtime does
     (``stereo.decode_views``, with each frame's stored cameras and T_rig_cam, and ``verifier``'s
     refinement, then ``side_check``'s, on the frame's raw images where given), every candidate
-    down to ``floor`` kept (threshold them after)."""
-    affine = np.asarray(data["frame_detector_affine"])  # (F, K, 2, 3)
+    down to ``floor`` kept (threshold them after). ``affine`` (F, K, 2, 3): raw -> canvas of the
+    canvases the maps are of (None: the stored ones', ``frames.dataset_canvases``)."""
+    if affine is None:
+        affine = np.asarray(data["frame_detector_affine"])  # (F, K, 2, 3)
     f_n, k_n = affine.shape[:2]
     t_rig_cam = np.asarray(data["frame_T_rig_cam"])
     maps = np.asarray(maps).reshape(f_n, k_n, *maps.shape[1:])
@@ -117,16 +120,17 @@ def evaluate_detector(
         if verifier is not None and verifier.threshold is not None:
             threshold = verifier.threshold
     labels = image_labels(data)
-    canvas = data["frame_detector"]
     size = contract.canvas_size
+    canvas, frame_affine = dataset_canvases(data, size)
     maps = [
         session.run(None, {"frames": np.asarray(canvas[s : s + 32]).reshape(-1, 1, size, size)})[0]
         for s in range(0, canvas.shape[0], 32)
     ]
-    affine = np.asarray(data["frame_detector_affine"]).reshape(-1, 2, 3)
+    affine = frame_affine.reshape(-1, 2, 3)
     maps = np.concatenate(maps)
     stereo = stereo or StereoOptions()
-    scores, boxes = decode_dataset(maps, data, stereo, verifier=verifier, side_check=side_check)
+    decode = partial(decode_dataset, maps, data, affine=frame_affine)
+    scores, boxes = decode(stereo, verifier=verifier, side_check=side_check)
     rep = {"model": str(path), **detection_report(scores, boxes, labels, threshold)}
     if verifier is not None:
         rep["verifier"] = {"model": str(verifier.path), "options": asdict(verifier.options)}
@@ -140,12 +144,10 @@ def evaluate_detector(
             "options": asdict(side_check.options),
             "weights": asdict(side_check.weights),
         }
-        plain = detection_report(
-            *decode_dataset(maps, data, stereo, verifier=verifier), labels, threshold
-        )
+        plain = detection_report(*decode(stereo, verifier=verifier), labels, threshold)
         rep["without_side_check"] = {k: plain[k] for k in keep}
     alone = detection_report(
-        *decode_dataset(maps, data, None, verifier=verifier, side_check=side_check),
+        *decode(None, verifier=verifier, side_check=side_check),
         labels,
         threshold,
     )

@@ -21,6 +21,7 @@ import torch
 
 from direg3d.calibration.readers import FeedReader
 from direg3d.contract import DETECTOR_FORMAT_VERSION, DetectorContract
+from direg3d.detector.frames import dataset_canvases
 from direg3d.detector.metrics import choose_threshold, detection_report, scores_by_threshold
 from direg3d.detector.targets import image_labels
 from direg3d.export.onnx_export import OPSET, set_metadata
@@ -54,8 +55,8 @@ def conv_macs(net: torch.nn.Module, size: int) -> int:
 class CanvasReader(FeedReader):
     """Calibration feeds of a data set's detector canvases (pairs of cameras)."""
 
-    def __init__(self, data: SynthDataset, count: int, seed: int = 0) -> None:
-        c = data["frame_detector"]
+    def __init__(self, data: SynthDataset, count: int, size: int, seed: int = 0) -> None:
+        c = dataset_canvases(data, size)[0]
         rng = np.random.default_rng(seed)
         frames = np.sort(rng.permutation(c.shape[0])[: max(1, count // c.shape[1])])
         super().__init__([{"frames": np.asarray(c[int(f)])[:, None]} for f in frames])
@@ -87,7 +88,7 @@ def export_graph(
 
 
 def export_fp32(net: torch.nn.Module, path: Path, extra: dict) -> Path:
-    c = DetectorContract()
+    c = DetectorContract(canvas_size=net.canvas_size)
     example = torch.zeros(2, 1, c.canvas_size, c.canvas_size, dtype=torch.uint8)
     meta = {
         "format_version": DETECTOR_FORMAT_VERSION,
@@ -106,7 +107,7 @@ def pair_latency_ms(path: Path, threads: int, canvases: np.ndarray, repeats: int
     return {"p50": float(np.median(t)), "p99": float(np.percentile(t, 99))}
 
 
-def _render_calibration_set(out: Path) -> Path:
+def _render_calibration_set(out: Path, size: int) -> Path:
     from direg3d.synth.cli import SynthCommand
     from direg3d.synth.cli import run as synth
 
@@ -115,7 +116,12 @@ def _render_calibration_set(out: Path) -> Path:
             f"direg3d-export: no --calibration given: rendering {CALIBRATION_FRAMES} synthetic "
             f"frames (seed {CALIBRATION_SEED}) with detector canvases into {out}"
         )
-        synth(SynthCommand(out, CALIBRATION_FRAMES, CALIBRATION_SEED, 2, 75, detector_frames=True))
+        synth(
+            SynthCommand(
+                out, CALIBRATION_FRAMES, CALIBRATION_SEED, 2, 75, detector_frames=True,
+                detector_size=size,
+            )
+        )  # fmt: skip
     return out
 
 
@@ -144,21 +150,22 @@ def export_detector(
 
     net, extra = load_detector(checkpoint)
     out.mkdir(parents=True, exist_ok=True)
-    size = DetectorContract().canvas_size
+    size = net.canvas_size
     val = extra.get("val") or {}
     by = val.get("by_threshold")
     if threshold_data is not None:
         held = SynthDataset(threshold_data)
-        c = np.asarray(held["frame_detector"])
-        maps = predict(net, c.reshape(-1, *c.shape[2:]))
-        by = scores_by_threshold(*decode_dataset(maps, held, StereoOptions()), image_labels(held))
+        c, aff = dataset_canvases(held, size)
+        maps = predict(net, np.asarray(c[:]).reshape(-1, size, size))
+        decoded = decode_dataset(maps, held, StereoOptions(), affine=aff)
+        by = scores_by_threshold(*decoded, image_labels(held))
     threshold = choose_threshold(by) if by else 0.5
     meta = {"threshold": str(threshold), "threshold_choice": json.dumps(by)}
     fp32 = export_fp32(net, out / "detector_fp32.onnx", meta)
     if calibration is None and (int8 or test_data is None):
-        calibration = _render_calibration_set(out / "calibration_detector")
+        calibration = _render_calibration_set(out / f"calibration_detector_{size}", size)
     calib = SynthDataset(calibration) if calibration is not None else SynthDataset(test_data)
-    canvases = np.asarray(calib["frame_detector"][:16]).reshape(-1, 1, size, size)
+    canvases = np.asarray(dataset_canvases(calib, size)[0][:16]).reshape(-1, 1, size, size)
     ref = predict(net, canvases[:, 0])
     got = make_session(fp32, threads).run(None, {"frames": canvases})[0]
     report: dict = {
@@ -174,7 +181,7 @@ def export_detector(
         "latency_pair_ms": {"fp32": pair_latency_ms(fp32, threads, canvases)},
     }
     if int8:
-        reader = CanvasReader(calib, DETECTOR_QUANTIZATION.calibration_count)
+        reader = CanvasReader(calib, DETECTOR_QUANTIZATION.calibration_count, size)
         q = quantize_int8(fp32, out / "detector_int8.onnx", reader, DETECTOR_QUANTIZATION)
         got8 = make_session(q, threads).run(None, {"frames": canvases})[0]
         report["files"]["int8"] = q.name
@@ -185,13 +192,13 @@ def export_detector(
     if test_data is not None:
         test = SynthDataset(test_data)
         labels = image_labels(test)
-        c = np.asarray(test["frame_detector"])
-        c = c.reshape(-1, 1, *c.shape[2:])
+        c, aff = dataset_canvases(test, size)
+        c = np.asarray(c[:]).reshape(-1, 1, size, size)
         report["test"] = {}
         for key, name in report["files"].items():
             sess = make_session(out / name, threads)
             maps = np.concatenate([sess.run(None, {"frames": c[s : s + 64]})[0]
                                    for s in range(0, len(c), 64)])  # fmt: skip
-            decoded = decode_dataset(maps, test, StereoOptions())
+            decoded = decode_dataset(maps, test, StereoOptions(), affine=aff)
             report["test"][key] = detection_report(*decoded, labels, threshold)
     return report

@@ -118,3 +118,56 @@ def invert_affine(affine: np.ndarray) -> np.ndarray:
     """The (2, 3) inverse of a (2, 3) affine."""
     full = np.vstack([affine, [0.0, 0.0, 1.0]])
     return np.linalg.inv(full)[:2]
+
+
+class RebuiltCanvases:
+    """A data set's detector canvases of side ``size`` made from its raw frames
+    (``direg3d-synth --store-frames``) as they are read: indexed by frame like the stored
+    ``frame_detector`` array (an int, a slice or an index array -> (..., K, S, S) uint8)."""
+
+    def __init__(self, data, size: int) -> None:
+        self.data, self.size = data, size
+        self._turns = [[quarter_turns(t) for t in f] for f in np.asarray(data["frame_T_rig_cam"])]
+        self._cams = np.asarray(data["frame_cameras"])
+        self.shape = (*self._cams.shape[:2], size, size)
+
+    def __len__(self) -> int:
+        return self.shape[0]
+
+    def __getitem__(self, idx) -> np.ndarray:
+        rows = np.arange(self.shape[0])[idx]
+        out = np.zeros((*np.shape(rows), *self.shape[1:]), np.uint8)
+        flat = out.reshape(-1, *self.shape[1:])
+        for i, f in enumerate(np.ravel(rows)):
+            raw = np.asarray(self.data["frame_images"][int(f)])
+            for k, cam in enumerate(self._cams[f]):
+                image = np.ascontiguousarray(raw[k, : int(cam[9]), : int(cam[8])])
+                fill_canvas(image, self._turns[f][k], self.size, flat[i, k])
+        return out
+
+    def affine(self) -> np.ndarray:
+        """(F, K, 2, 3) raw pixels -> these canvases' pixels."""
+        return np.stack([
+            np.stack([canvas_affine(int(c[8]), int(c[9]), t, self.size)
+                      for c, t in zip(cams, turns, strict=True)])
+            for cams, turns in zip(self._cams, self._turns, strict=True)
+        ])  # fmt: skip
+
+
+def dataset_canvases(data, size: int):
+    """(canvases (F, K, S, S) uint8, indexable by frame; affine (F, K, 2, 3) raw -> canvas) of
+    a ``SynthDataset`` for a detector of canvas side ``size``: the stored ``frame_detector`` if
+    it has that side, else made from the raw frames (so one held-out or test set serves
+    detectors of any canvas); ``ValueError`` where neither is there."""
+    stored = data["frame_detector"] if "frame_detector" in data.arrays else None
+    if stored is not None and stored.shape[-1] == size:
+        return stored, np.asarray(data["frame_detector_affine"])
+    if "frame_images" not in data.arrays:
+        have = f"canvases of side {stored.shape[-1]}" if stored is not None else "no canvases"
+        raise ValueError(
+            f"data {data.root}: {have} and no raw frames, a detector of canvas {size} needs "
+            f"either; generate it with direg3d-synth --detector-frames --detector-size {size} "
+            "(or --store-frames)"
+        )
+    rebuilt = RebuiltCanvases(data, size)
+    return rebuilt, rebuilt.affine()

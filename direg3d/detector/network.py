@@ -1,4 +1,5 @@
-"""The hand detector's network: a small centre-heatmap CNN on the upright 160x160 canvas.
+"""The hand detector's network: a small centre-heatmap CNN on the upright canvas (160x160 by
+default, any multiple of 32).
 
 Input: (N, 1, S, S) uint8 canvases (``detector/frames.py``), scaled to [0, 1] inside the graph.
 Output: (N, 5, S / 4, S / 4) float32 maps at stride 4:
@@ -21,7 +22,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from direg3d.contract import DetectorContract
+from direg3d.contract import DetectorContract, check_canvas_size
 
 _C = DetectorContract()
 STRIDE = _C.stride
@@ -41,12 +42,18 @@ def _cbr(cin: int, cout: int, stride: int = 1, k: int = 3) -> nn.Sequential:
 
 class HandDetectorNet(nn.Module):
     """``widths``: channels at strides 2, 4, 8 and 16 (stride 32 keeps the last), and of the
-    stride-4 head."""
+    stride-4 head. ``canvas_size``: the canvas side it is trained and exported for (the
+    convolutions take any multiple of 32; the export fixes it)."""
 
-    def __init__(self, widths: tuple[int, int, int, int, int] = DEFAULT_WIDTHS) -> None:
+    def __init__(
+        self,
+        widths: tuple[int, int, int, int, int] = DEFAULT_WIDTHS,
+        canvas_size: int = _C.canvas_size,
+    ) -> None:
         super().__init__()
         if len(widths) != 5 or any(int(w) < 1 for w in widths):
             raise ValueError(f"widths: expected 5 channel counts >= 1, got {widths!r}")
+        self.canvas_size = check_canvas_size(canvas_size)
         a, b, c, d, e = (int(w) for w in widths)
         self.widths = (a, b, c, d, e)
         self.stem = _cbr(1, a, 2)
@@ -65,7 +72,7 @@ class HandDetectorNet(nn.Module):
 
     def arch(self) -> dict:
         """What a checkpoint stores to build this network again."""
-        return {"widths": list(self.widths)}
+        return {"widths": list(self.widths), "canvas_size": self.canvas_size}
 
     def forward(self, canvas: torch.Tensor) -> torch.Tensor:
         x = canvas.float() * (1.0 / 255.0)

@@ -86,7 +86,8 @@ class DetectorData:
 
 
 def load_images(paths: tuple[Path, ...]) -> DetectorData:
-    """All detector canvases of the data sets, read into RAM (a 160x160 canvas is 25 kB)."""
+    """All detector canvases of the data sets, read into RAM (a 160x160 canvas is 25 kB); they
+    must share one canvas side (``direg3d-synth --detector-size``), the network's."""
     from direg3d.synth.dataset import SynthDataset
 
     canvases, labels, widths, affines = [], [], [], []
@@ -94,13 +95,18 @@ def load_images(paths: tuple[Path, ...]) -> DetectorData:
         d = SynthDataset(p)
         lab = image_labels(d)
         c = np.asarray(d["frame_detector"])
+        if canvases and c.shape[-1] != canvases[0].shape[-1]:
+            raise ValueError(
+                f"data: {p} has canvases of side {c.shape[-1]}, {paths[0]} of side "
+                f"{canvases[0].shape[-1]}: one run trains one canvas size"
+            )
         canvases.append(c.reshape(-1, *c.shape[2:]))
         aff = np.asarray(d["frame_detector_affine"]).reshape(-1, 2, 3)
         cams = np.asarray(d["frame_cameras"]).reshape(-1, 10)
         corners = np.stack([-0.5 * np.ones(len(cams)), -0.5 * np.ones(len(cams)),
                             cams[:, 8] - 0.5, cams[:, 9] - 0.5], -1)  # fmt: skip
         edge = np.stack([transform_boxes(corners[i], aff[i]) for i in range(len(cams))])
-        widths.append(np.round(edge[:, 2] + 0.5).astype(np.int32).clip(1, DETECTOR_SIZE))
+        widths.append(np.round(edge[:, 2] + 0.5).astype(np.int32).clip(1, c.shape[-1]))
         labels.append(lab)
         affines.append(aff)
     merged = concat_labels(labels)
@@ -196,7 +202,7 @@ def load_detector(path: Path) -> tuple[HandDetectorNet, dict]:
     why = detector_format_problem(ck.get("format_version", "direg3d-detector-1"))
     if why:
         raise ValueError(f"detector checkpoint {path}: made for other maps ({why})")
-    net = HandDetectorNet(tuple(ck["widths"]))
+    net = HandDetectorNet(tuple(ck["widths"]), int(ck.get("canvas_size", DETECTOR_SIZE)))
     net.load_state_dict(ck["state_dict"])
     return net.eval(), json.loads(ck.get("extra", "{}"))
 
@@ -211,8 +217,9 @@ def train(cfg: DetectorTrainConfig) -> dict:
     n = len(data.labels)
     train_idx, val_idx = held_out_split(rng, data.labels.frame, cfg.val_share)
     val_labels = data.labels.take(val_idx)
-    net = HandDetectorNet(cfg.widths)
-    if init is not None:
+    size = int(data.canvas.shape[-1])
+    net = HandDetectorNet(cfg.widths, size)
+    if init is not None:  # convolutions: the weights of one canvas size serve another
         if init.widths != net.widths:
             raise ValueError(f"init: a detector of widths {init.widths}, expected {net.widths}")
         net.load_state_dict(init.state_dict())
@@ -220,7 +227,8 @@ def train(cfg: DetectorTrainConfig) -> dict:
     net.to(device)
     gen = torch.Generator(device=device).manual_seed(cfg.seed)
     summary = {"config": jsonable(cfg), "images": n, "train_images": len(train_idx),
-               "val_images": len(val_idx), "bf16": bf16, "device": str(device)}  # fmt: skip
+               "val_images": len(val_idx), "canvas_size": size, "bf16": bf16,
+               "device": str(device)}  # fmt: skip
 
     def loss_of(_step):
         idx = rng.choice(train_idx, cfg.batch_size)
@@ -229,7 +237,7 @@ def train(cfg: DetectorTrainConfig) -> dict:
             rng, torch.from_numpy(data.canvas[idx]).to(device), lab.boxes_canvas[idx],
             lab.side[idx], lab.required[idx], data.content_width[idx], gen,
         )  # fmt: skip
-        targets = target_maps(boxes, side, req)
+        targets = target_maps(boxes, side, req, size)
         with torch.autocast(device.type, dtype=torch.bfloat16, enabled=bf16):
             maps = net(x)
         return detector_loss(maps, targets, cfg.offset_weight, cfg.size_weight, cfg.side_weight)

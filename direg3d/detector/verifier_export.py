@@ -26,6 +26,7 @@ import torch
 from direg3d.calibration.readers import FeedReader
 from direg3d.contract import VERIFIER_FORMAT_VERSION, VerifierContract
 from direg3d.detector.export import DETECTOR_QUANTIZATION, conv_macs, export_graph
+from direg3d.detector.frames import dataset_canvases
 from direg3d.detector.metrics import choose_threshold, scores_by_threshold
 from direg3d.detector.verify import HandVerifier, VerifierOptions
 from direg3d.export.onnx_export import set_metadata
@@ -55,18 +56,21 @@ class PatchReader(FeedReader):
         ])  # fmt: skip
 
 
-def _detector_maps(detector: Path, data: SynthDataset, threads: int) -> np.ndarray:
+def _detector_maps(
+    detector: Path, data: SynthDataset, threads: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """(maps (F x K, 5, G, G), affine (F, K, 2, 3) raw -> canvas) of the detector ``detector``
+    on every frame of ``data``."""
     from direg3d.runtime.detector import detector_session
 
     session, contract = detector_session(detector, threads)
-    c = data["frame_detector"]
     size = contract.canvas_size
-    return np.concatenate(
-        [
-            session.run(None, {"frames": np.asarray(c[s : s + 32]).reshape(-1, 1, size, size)})[0]
-            for s in range(0, c.shape[0], 32)
-        ]
-    )
+    c, affine = dataset_canvases(data, size)
+    maps = [
+        session.run(None, {"frames": np.asarray(c[s : s + 32]).reshape(-1, 1, size, size)})[0]
+        for s in range(0, c.shape[0], 32)
+    ]
+    return np.concatenate(maps), affine
 
 
 def choose_options(
@@ -80,7 +84,7 @@ def choose_options(
     from direg3d.detector.stereo import StereoOptions
     from direg3d.detector.targets import image_labels
 
-    maps = _detector_maps(detector, data, threads)
+    maps, affine = _detector_maps(detector, data, threads)
     labels = image_labels(data)
     grid, best = [], None
     verifier = HandVerifier(path, threads)  # one session, each combination in turn
@@ -88,7 +92,7 @@ def choose_options(
         opts = VerifierOptions(score_weight=score_w, detector_side_weight=side_w)
         verifier.options = opts
         by = scores_by_threshold(
-            *decode_dataset(maps, data, StereoOptions(), verifier=verifier),
+            *decode_dataset(maps, data, StereoOptions(), verifier=verifier, affine=affine),
             labels,
             VERIFIER_THRESHOLDS,
         )

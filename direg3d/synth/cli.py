@@ -18,6 +18,8 @@ import numpy as np
 from tqdm import tqdm
 
 from direg3d.configfile import from_namespace
+from direg3d.contract import check_canvas_size
+from direg3d.detector.frames import DETECTOR_SIZE
 from direg3d.geometry import Rig
 from direg3d.synth.dataset import GENERATOR_VERSION, SynthConfig, generate_shard
 from direg3d.synth.scene import RigDistribution, SceneOptions
@@ -35,6 +37,7 @@ class SynthCommand:
     rigs: tuple[Path, ...] = field(default_factory=tuple)
     store_frames: bool = False
     detector_frames: bool = False
+    detector_size: int = DETECTOR_SIZE  # the detector canvases' side (``--detector-frames``)
     verifier_patches: bool = False
     proposal_model: Path | None = None
     hands_p: tuple[float, float, float] = SceneOptions().hand_count_p
@@ -46,6 +49,7 @@ class SynthCommand:
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:
                 raise ValueError(f"{name}: expected a whole number >= 1, got {value!r}")
+        check_canvas_size(self.detector_size, "detector_size")
         if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
             raise ValueError(f"seed: expected a whole number >= 0, got {self.seed!r}")
         if Path(self.out).exists() and not Path(self.out).is_dir():
@@ -107,6 +111,7 @@ def run(cmd: SynthCommand) -> dict:
         seed=cmd.seed,
         store_frames=cmd.store_frames,
         store_detector_frames=cmd.detector_frames,
+        detector_size=cmd.detector_size,
         verifier_patches=cmd.verifier_patches,
         proposal_model=None if cmd.proposal_model is None else str(cmd.proposal_model),
         scene=replace(SceneOptions(), hand_count_p=tuple(cmd.hands_p)),
@@ -174,6 +179,7 @@ def _card(cmd: SynthCommand, config: SynthConfig, stats: list[dict], wall: float
         if cmd.rigs
         else config.rig_distribution.to_dict(),
         "detector": asdict(config.detector),
+        "detector_canvas": config.detector_size if config.store_detector_frames else None,
         "verifier_patches": {"proposal_model": config.proposal_model or "shipped"}
         if config.verifier_patches
         else None,
@@ -243,6 +249,12 @@ def main(argv: list[str] | None = None) -> None:
         "--detector-frames",
         action="store_true",
         help="also store each frame as the hand detector sees it (direg3d-train-detector's data)",
+    )
+    parser.add_argument(
+        "--detector-size",
+        type=int,
+        default=DETECTOR_SIZE,
+        help=f"the detector canvases' side in pixels, a multiple of 32 (default {DETECTOR_SIZE})",
     )
     parser.add_argument(
         "--verifier-patches",

@@ -10,7 +10,7 @@ Arrays of a shard (F frames, H hands, C crops, P stereo pairs, K cameras, V vert
 frame_cameras               (F, K, 10) f64    fx, fy, cx, cy, k1..k4, width, height
 frame_T_rig_cam             (F, K, 4, 4) f64  camera -> rig
 frame_images (optional)     (F, K, Hm, Wm) u8 raw frames (``store_frames``), zero-padded
-frame_detector (optional)   (F, K, 160, 160)  the detector's upright canvas of each frame
+frame_detector (optional)   (F, K, S, S)      the detector's upright canvas of each frame
                             u8                (``store_detector_frames``, ``detector/frames.py``)
 frame_detector_affine (opt) (F, K, 2, 3) f64  raw pixels -> canvas pixels
 patch_* (optional)          (M, ...)          the verifier's patches (``verifier_patches``,
@@ -89,6 +89,7 @@ class SynthConfig:
     seed: int = 0
     store_frames: bool = False
     store_detector_frames: bool = False
+    detector_size: int = DETECTOR_SIZE  # the detector canvases' side in pixels
     #: also the verifier's patches (``detector/patch_data.py``), about the candidates of the
     #: detector ONNX file ``proposal_model`` (None: the shipped one) among others
     verifier_patches: bool = False
@@ -350,12 +351,13 @@ def _to_arrays(frames: list[FrameRecord], config: SynthConfig, model: HandModel)
                 imgs[fi, k, : vw.image.shape[0], : vw.image.shape[1]] = vw.image
         arrays["frame_images"] = imgs
     if config.store_detector_frames:
-        canvas = np.zeros((len(frames), n_k, DETECTOR_SIZE, DETECTOR_SIZE), np.uint8)
+        size = config.detector_size
+        canvas = np.zeros((len(frames), n_k, size, size), np.uint8)
         affine = np.zeros((len(frames), n_k, 2, 3))
         for fi, fr in enumerate(frames):
             for k, (vw, rc) in enumerate(zip(fr.views, fr.scene.rig, strict=True)):
                 turns = quarter_turns(rc.T_rig_cam)
-                _, affine[fi, k] = detector_view(vw.image, turns, out=canvas[fi, k])
+                _, affine[fi, k] = detector_view(vw.image, turns, size, canvas[fi, k])
         arrays["frame_detector"] = canvas
         arrays["frame_detector_affine"] = affine
     if config.verifier_patches:
