@@ -31,6 +31,7 @@ EMPTY=${EMPTY:-3000}              # frames without a hand (--hands-p 1,0,0)
 TRAIN_MINUTES=${TRAIN_MINUTES:-6}
 STEPS=${STEPS:-1000000}           # an upper bound: the schedule follows TRAIN_MINUTES
 INIT=${INIT:-}                    # a checkpoint of these widths to start from
+SIZE=${SIZE:-160}                 # the detector canvas' side (--detector-size; a multiple of 32)
 if [ "$NET" = verifier ]; then
     SEED=${SEED:-2641}
     EMPTY_SEED=${EMPTY_SEED:-2642}
@@ -47,7 +48,7 @@ else
     LR=${LR:-6e-3}
     WIDTHS=${WIDTHS:-16 32 64 128 48}
     NET_FLAGS=
-    STORE=--detector-frames
+    STORE="--detector-frames --detector-size $SIZE"
     TRAINER=direg3d.detector.train
 fi
 WORK=${WORK:-/tmp/direg3d_gpu_$NET}
@@ -59,8 +60,10 @@ log=$OUT/gpu_stage_$NET.log
 {
     date -u
     gpu_device
+    # shellcheck disable=SC2086  # STORE is one flag, or a flag and a flag with its value
     "$PY" -m direg3d.synth.cli --out "$WORK/train" --frames "$FRAMES" --seed "$SEED" \
         --workers "$WORKERS" $STORE
+    # shellcheck disable=SC2086
     "$PY" -m direg3d.synth.cli --out "$WORK/empty" --frames "$EMPTY" --seed "$EMPTY_SEED" \
         --workers "$WORKERS" $STORE --hands-p 1,0,0
     date -u
