@@ -8,8 +8,10 @@
 # with tools/release_detector.sh (RUN=the fetched folder; VAL and TEST are sets made here).
 #
 #   run: PYTHONUNBUFFERED=1 scripts/gpu_stage_detector.sh       (device tool, timeout_s 600)
-#   here (CPU smoke, about a minute): OUT=/tmp/gpu_det FRAMES=40 EMPTY=10 TRAIN_MINUTES=0.1 \
-#       BATCH=8 WIDTHS="4 8 8 8 8" WORKERS=2 scripts/gpu_stage_detector.sh
+#   here (CPU smoke, about a minute): PY=.venv/bin/python OUT=/tmp/gpu_det FRAMES=40 EMPTY=10 \
+#       TRAIN_MINUTES=0.1 BATCH=8 WIDTHS="4 8 8 8 8" WORKERS=2 scripts/gpu_stage_detector.sh
+#   SIZE=192 (any multiple of 32) trains on canvases of that side instead of 160; INIT a
+#   checkpoint of another side is fine (the network is convolutions)
 #
 # NET=verifier trains the hand verifier instead (detector/verify.py): the frames are made with
 # --verifier-patches (about the shipped detector's candidates), direg3d-train-verifier trains,
