@@ -47,6 +47,17 @@ def frame_views(data, f: int) -> tuple[list[np.ndarray], list[int]]:
     return images, turns
 
 
+def detector_maps(session, canvas, frames: int = 32) -> np.ndarray:
+    """Maps (F x K, 5, G, G) of the detector ``session`` on a data set's canvases ``canvas``
+    (F, K, S, S) uint8, indexable by frame (``frames.dataset_canvases``), ``frames`` frames a
+    run."""
+    size = canvas.shape[-1]
+    return np.concatenate([
+        session.run(None, {"frames": np.asarray(canvas[s : s + frames]).reshape(-1, 1, size, size)})[0]
+        for s in range(0, canvas.shape[0], frames)
+    ])  # fmt: skip
+
+
 def decode_dataset(
     maps: np.ndarray,
     data,
@@ -70,14 +81,14 @@ def decode_dataset(
     scores = np.zeros((f_n, k_n, 2))
     boxes = np.full((f_n, k_n, 2, 4), np.nan)
     for f in range(f_n):
-        cams = [data.camera(f, k) for k in range(k_n)] if stereo is not None else [None] * k_n
+        views = [data.camera(f, k) for k in range(k_n)]
+        cams = views if stereo is not None else [None] * k_n
         to_raw = np.stack([invert_affine(affine[f, k]) for k in range(k_n)])
         refine = None
         if verifier is not None or side_check is not None:
             from direg3d.runtime.detector import refine_candidates
 
             images, turns = frame_views(data, f)
-            views = [data.camera(f, k) for k in range(k_n)]
             refine = partial(
                 refine_candidates,
                 verifier,
@@ -122,12 +133,8 @@ def evaluate_detector(
     labels = image_labels(data)
     size = contract.canvas_size
     canvas, frame_affine = dataset_canvases(data, size)
-    maps = [
-        session.run(None, {"frames": np.asarray(canvas[s : s + 32]).reshape(-1, 1, size, size)})[0]
-        for s in range(0, canvas.shape[0], 32)
-    ]
+    maps = detector_maps(session, canvas)
     affine = frame_affine.reshape(-1, 2, 3)
-    maps = np.concatenate(maps)
     stereo = stereo or StereoOptions()
     decode = partial(decode_dataset, maps, data, affine=frame_affine)
     scores, boxes = decode(stereo, verifier=verifier, side_check=side_check)

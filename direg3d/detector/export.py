@@ -140,7 +140,7 @@ def export_detector(
     ``threshold_data`` (a held-out set with frames without hands: the false hands they draw
     limit it), decoded as the runtime decodes (cross-view confirmation on), else on the training
     run's held-out frames (each camera alone). The test figures are decoded the same way."""
-    from direg3d.detector.evaluate import decode_dataset
+    from direg3d.detector.evaluate import decode_dataset, detector_maps
     from direg3d.detector.stereo import StereoOptions
     from direg3d.detector.train import load_detector, predict
     from direg3d.runtime.detector import detector_session
@@ -193,12 +193,10 @@ def export_detector(
         test = SynthDataset(test_data)
         labels = image_labels(test)
         c, aff = dataset_canvases(test, size)
-        c = np.asarray(c[:]).reshape(-1, 1, size, size)
+        c = np.asarray(c[:])  # read once for both builds
         report["test"] = {}
         for key, name in report["files"].items():
-            sess = make_session(out / name, threads)
-            maps = np.concatenate([sess.run(None, {"frames": c[s : s + 64]})[0]
-                                   for s in range(0, len(c), 64)])  # fmt: skip
+            maps = detector_maps(make_session(out / name, threads), c)
             decoded = decode_dataset(maps, test, StereoOptions(), affine=aff)
             report["test"][key] = detection_report(*decoded, labels, threshold)
     return report

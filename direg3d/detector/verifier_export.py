@@ -61,16 +61,12 @@ def _detector_maps(
 ) -> tuple[np.ndarray, np.ndarray]:
     """(maps (F x K, 5, G, G), affine (F, K, 2, 3) raw -> canvas) of the detector ``detector``
     on every frame of ``data``."""
+    from direg3d.detector.evaluate import detector_maps
     from direg3d.runtime.detector import detector_session
 
     session, contract = detector_session(detector, threads)
-    size = contract.canvas_size
-    c, affine = dataset_canvases(data, size)
-    maps = [
-        session.run(None, {"frames": np.asarray(c[s : s + 32]).reshape(-1, 1, size, size)})[0]
-        for s in range(0, c.shape[0], 32)
-    ]
-    return np.concatenate(maps), affine
+    canvas, affine = dataset_canvases(data, contract.canvas_size)
+    return detector_maps(session, canvas), affine
 
 
 def choose_options(

@@ -454,9 +454,12 @@ class HandTracker:
         found, _ = self.detector.detect(images, cams, known, check_sides=level == 0)
         return found, tuple(self.rig.names[k] for k in cams)
 
-    def _verified_tracks(self, images, found, ran: tuple[str, ...]) -> list[Detection]:
+    def _verified_tracks(
+        self, images, found, ran: tuple[str, ...], predicted: dict
+    ) -> list[Detection]:
         """Tracked hands the detector did not box in a camera it looked at, looked at by its
-        verifier at their predicted boxes (``DetectorOptions.verify_tracks``): where it sees a
+        verifier at their predicted boxes (``predicted``, ``_predicted``'s;
+        ``DetectorOptions.verify_tracks``): where it sees a
         hand (its own probability at least the detector's threshold) of the track's side, and
         no other side's detector box lies over the predicted one, its refined box is the
         hand's box this frame, as a detection, and confirms the track."""
@@ -474,13 +477,15 @@ class HandTracker:
             )
 
         wanted: list[tuple[int, str, np.ndarray]] = []
-        for side, hand in self._last.items():
+        for side in self._last:
             for name in ran:
                 k = self.rig.index(name)
-                if images[k] is None or (name, side) in boxed:
-                    continue
-                box = self._predict_box(k, hand)
-                if box is not None and not over_other(box, name, side):
+                box = predicted.get((k, side))
+                if (
+                    box is not None
+                    and (name, side) not in boxed
+                    and not over_other(box, name, side)
+                ):
                     wanted.append((k, side, box))
         if not wanted:
             return []
@@ -620,7 +625,7 @@ class HandTracker:
         predicted = self._predicted(images)  # the tracked hands' boxes, once a frame
         found, ran = self._detect(images, detections, level, predicted)
         if ran and self.options.detector.verify_tracks:
-            found = found + self._verified_tracks(images, found, ran)
+            found = found + self._verified_tracks(images, found, ran, predicted)
         detector_ms = (time.perf_counter() - td) * 1e3 if ran else 0.0
         self._expire_unconfirmed(found, ran, detections, predicted)
         predicted = {key: b for key, b in predicted.items() if key[1] in self._last}
