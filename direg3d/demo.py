@@ -56,6 +56,7 @@ class DemoConfig:
     detector: Path | None = None  # detector ONNX (default: the shipped int8 build)
     detector_threshold: float | None = None  # None: the detector's own (in its metadata)
     unconfirmed_frames: int | None = None  # None: DetectorOptions' default
+    hold_occluded: int | None = None  # None: DetectorOptions' default
     detector_stereo: bool = True  # the detector's cross-view confirmation (detector/stereo.py)
     #: the hand verifier ONNX ("shipped": the shipped int8 build where one ships; "none": none)
     verifier: str = "shipped"
@@ -77,6 +78,10 @@ class DemoConfig:
         if self.unconfirmed_frames is not None and self.unconfirmed_frames < 0:
             raise ValueError(
                 f"unconfirmed_frames: expected a whole number >= 0, got {self.unconfirmed_frames}"
+            )
+        if self.hold_occluded is not None and self.hold_occluded < 0:
+            raise ValueError(
+                f"hold_occluded: expected a whole number >= 0, got {self.hold_occluded}"
             )
         if self.verifier not in ("shipped", "none") and not Path(self.verifier).is_file():
             raise ValueError(
@@ -135,6 +140,7 @@ def _track_sequence(config: DemoConfig, tracker, model, seed: int, picture: bool
     detector = DetectorSimulation(miss_p=0.3, truncate_p=0.0)
     out = {"mono": [], "stereo": [], "latency": [], "pre_post": [], "lost": 0, "tracking": 0}
     out["other_hand"] = 0
+    out["held"] = []  # errors of the hand-frames held under the other hand (mm)
     out.update(visible=0, from_detector=0, labels=[], scores=[], boxes=[], detector_ms=[])
     shots = []
     keep = set(np.linspace(0, config.frames - 1, config.strip).round().astype(int))
@@ -195,6 +201,8 @@ def _track_sequence(config: DemoConfig, tracker, model, seed: int, picture: bool
             gt = next(h for h in hands if h.side == hr.side).keypoints
             e = 1000 * np.linalg.norm(hr.keypoints - gt, axis=1).mean()
             out["stereo" if hr.stereo else "mono"].append(float(e))
+            if hr.occluded:
+                out["held"].append(float(e))
             other = next(h for h in hands if h.side != hr.side).keypoints
             out["other_hand"] += int(1000 * np.linalg.norm(hr.keypoints - other, axis=1).mean() < e)
         if picture and f in keep:
@@ -268,6 +276,8 @@ def run(config: DemoConfig) -> dict:
         detector = replace(detector, threshold=config.detector_threshold)
     if config.unconfirmed_frames is not None:
         detector = replace(detector, unconfirmed_frames=config.unconfirmed_frames)
+    if config.hold_occluded is not None:
+        detector = replace(detector, hold_occluded=config.hold_occluded)
     if not config.detector_stereo:
         detector = replace(detector, stereo=None)
     if config.verify_tracks:
@@ -320,6 +330,8 @@ def run(config: DemoConfig) -> dict:
             sum(r["lost"] for r in runs) / max(1, sum(r["visible"] for r in runs)), 4
         ),
         "hand_frames_on_other_hand": sum(r["other_hand"] for r in runs),
+        "hand_frames_held_occluded": sum(len(r["held"]) for r in runs),
+        "mkpe_held_occluded_mm": _mean([e for r in runs for e in r["held"]]),
         "hand_frames_from_detector": sum(r["from_detector"] for r in runs),
         "hand_frames_from_tracking_only": sum(r["tracking"] for r in runs),
         "mkpe_mm": _mean(mono + stereo),
@@ -406,6 +418,13 @@ def main(argv: list[str] | None = None) -> None:
         default=None,
         help="drop a track the detector has not boxed for this many runs (default: the "
         "tracker's, DetectorOptions.unconfirmed_frames; 0: never)",
+    )
+    p.add_argument(
+        "--hold-occluded",
+        type=int,
+        default=None,
+        help="hold a tracked hand under the other one at its last result for at most this "
+        "many frames (default: the tracker's, DetectorOptions.hold_occluded; 0: never)",
     )
     p.add_argument(
         "--no-detector-stereo",

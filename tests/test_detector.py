@@ -528,6 +528,8 @@ def test_a_detector_box_on_a_tracked_hand_keeps_that_hands_side(scene):
             else {**right_only, **{(k, 1): b for (k, _), b in right_only.items()}}
         )
 
+    # (the "left" box over the right track's predicted box is no tracked hand's: the right
+    # track is not held under it, ``HandTracker._occluded``)
     tracker, _ = _tracker(scene, script, interval=1)
     first = tracker.track(scene["frames"], timestamp=0.0)
     assert [h.side for h in first.hands] == ["right"]
@@ -731,9 +733,76 @@ def test_a_box_on_the_other_tracked_hand_confirms_that_hand(scene):
     """Both hands tracked; every frame after, the detector boxes only the left hand, loosely,
     as a right hand. That box is the left hand's: it keeps the left track confirmed, and the
     right track, boxed by nothing, is dropped after ``unconfirmed_frames`` (2) runs (before,
-    the box confirmed the right track and the left one went)."""
-    tracker, _ = _left_boxed_loosely_as_right(scene, unconfirmed_frames=2)
+    the box confirmed the right track and the left one went). (``hold_occluded`` off: the loose
+    box covers half of the right hand's predicted box, and the right track would be held.)"""
+    tracker, _ = _left_boxed_loosely_as_right(scene, unconfirmed_frames=2, hold_occluded=0)
     sides = [
         [h.side for h in tracker.track(scene["frames"], timestamp=0.1 * t).hands] for t in (1, 2, 3)
     ]
     assert sides[0] == ["right", "left"] and sides[1] == ["left"] and "left" in sides[2]
+
+
+@pytest.mark.parametrize("hold", [3, 0])
+def test_a_hand_under_the_other_is_held_then_lost_or_found_again(scene, monkeypatch, hold):
+    """``hold_occluded``: both hands tracked; the detector then boxes only the left hand for
+    four runs, then both again. The right track, under the left hand's box in both cameras
+    (here any left box covers it: ``HOLD_COVER`` 0, the scene's hands lie apart), is held at
+    its last result, flagged ``occluded``, for ``hold`` frames, then lost, then found again.
+    Without holding it follows its predicted boxes, and ``unconfirmed_frames`` (1) drops it at
+    once. (``one_hand_each`` off: the test model's predicted boxes are a pixel wide, so with one
+    hand tracked its own box would lie off it and be taken for the other hand.)"""
+    import direg3d.runtime.tracker as tracker_module
+
+    monkeypatch.setattr(tracker_module, "HOLD_COVER", 0.0)
+    left_only = {k: b for k, b in scene["boxes"].items() if k[1] == 1}
+
+    def script(i):
+        return scene["boxes"] if i == 0 or i >= 5 else left_only
+
+    tracker, session = _tracker(
+        scene, script, hold_occluded=hold, unconfirmed_frames=1, one_hand_each=False
+    )
+    res = [tracker.track(scene["frames"], timestamp=0.1 * t) for t in range(6)]
+    assert len(session.calls) == 6  # the detector ran every frame
+    sides = [[h.side for h in r.hands] for r in res]
+    first = {h.side: h for h in res[0].hands}
+    assert sides[0] == ["right", "left"] and not any(h.occluded for h in res[0].hands)
+    if hold:
+        assert sides[1:4] == [["right", "left"]] * 3
+        for r in res[1:4]:
+            right, left = r.hands
+            assert right.occluded and not right.from_detection and not left.occluded
+            np.testing.assert_array_equal(right.keypoints, first["right"].keypoints)
+    else:
+        assert sides[1:4] == [["left"]] * 3
+    assert sides[4] == ["left"]  # held past its limit (or never held): lost
+    back = {h.side: h for h in res[5].hands}
+    assert set(back) == {"right", "left"} and back["right"].from_detector
+    assert not back["right"].occluded
+    with pytest.raises(ValueError, match="detector.hold_occluded"):
+        DetectorOptions(hold_occluded=-1)
+
+
+def test_a_held_hand_at_the_other_hands_wrist_is_lost_and_the_cover_test(scene):
+    """A held hand whose wrist lies within ``GHOST_DISTANCE_M`` of the frame's other hand is
+    that hand seen twice (a ghost that fell under it): it is lost, not held. And ``_inside``:
+    the share of a box inside another."""
+    from direg3d.runtime.results import HandResult
+    from direg3d.runtime.tracker import _inside
+
+    def hand(side, wrist):
+        kps = np.zeros((21, 3)) + wrist
+        return HandResult(side, kps, kps, np.full(21, 0.8), np.zeros(45), np.zeros(10),
+                          np.eye(3), ("left",), True)  # fmt: skip
+
+    tracker, _ = _tracker(scene, lambda i: {})
+    for wrist, kept in (([0.1, 0, 0.4], True), ([0.01, 0, 0.4], False)):
+        tracker._last = {"right": hand("right", wrist)}
+        out = tracker._hold({"right"}, [hand("left", [0, 0, 0.4])])
+        assert [h.side for h in out] == (["right", "left"] if kept else ["left"])
+        assert ("right" in tracker._last) == kept
+        if kept:
+            assert out[0].occluded and not out[0].from_detection
+    assert _inside(np.array([0, 0, 10, 10.0]), (5, 0, 20, 20)) == pytest.approx(0.5)
+    assert _inside(np.array([0, 0, 10, 10.0]), (20, 20, 30, 30)) == 0.0
+    assert _inside(np.array([2, 2, 4, 4.0]), (0, 0, 10, 10)) == 1.0

@@ -312,16 +312,19 @@ def detector_lines(a: argparse.Namespace) -> list[str]:
     if demo:
         lines += ["", "`direg3d-demo --sequences N`:", ""]
         lines += [
-            "| boxes | MKPE mm | mono | stereo | hand-frames missed | tracked on the other hand |",
-            "| --- | --- | --- | --- | --- | --- |",
+            "| boxes | MKPE mm | mono | stereo | hand-frames missed | tracked on the other hand "
+            "| held under the other hand (MKPE mm) |",
+            "| --- | --- | --- | --- | --- | --- | --- |",
         ]
         for name, d in demo.items():
             other = d.get("hand_frames_on_other_hand")  # demos from before it was counted: none
             other = "-" if other is None else f"{other} of {d['hands_tracked']}"
+            held = d.get("hand_frames_held_occluded")  # likewise
+            held = "-" if not held else f"{held} ({d['mkpe_held_occluded_mm']})"
             lines.append(
                 f"| {name} | {d['mkpe_mm']} | {d['mkpe_mono_mm']} | {d['mkpe_stereo_mm']} | "
                 f"{d['hand_frames_missed']} of {d['hand_frames_visible']} | "
-                f"{other} |"
+                f"{other} | {held} |"
             )
     return lines
 

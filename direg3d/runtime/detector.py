@@ -101,7 +101,11 @@ class DetectorOptions:
     2D head). side_check_path: its weights (default: the shipped ones, fitted for the shipped
     hand model; None: no side check). one_hand_each: while one hand is tracked, a detector box
     of its side that lies off it is the other hand (a user has one of each;
-    ``HandTracker._one_hand_each``).
+    ``HandTracker._one_hand_each``). hold_occluded: a tracked hand that the detector did not
+    box, whose predicted box lies under the other side's detector box in every camera it
+    looked at (one hand over the other: its crop would show the other hand), is held at its
+    last result for at most this many frames in a row (``HandResult.occluded``) instead of
+    being re-estimated from that crop; 0: never (``HandTracker._occluded``).
     """
 
     mode: str = "auto"
@@ -115,6 +119,7 @@ class DetectorOptions:
     verify_tracks: bool = False
     side_check: bool = True
     one_hand_each: bool = True
+    hold_occluded: int = 10
     side_check_path: Path | None = field(default_factory=_default_side_weights)
 
     def __post_init__(self) -> None:
@@ -134,6 +139,11 @@ class DetectorOptions:
         if isinstance(u, bool) or not isinstance(u, int) or u < 0:
             raise ValueError(
                 f"detector.unconfirmed_frames: expected a whole number of frames >= 0, got {u!r}"
+            )
+        h = self.hold_occluded
+        if isinstance(h, bool) or not isinstance(h, int) or h < 0:
+            raise ValueError(
+                f"detector.hold_occluded: expected a whole number of frames >= 0, got {h!r}"
             )
         if self.threshold is not None and not 0.0 < self.threshold < 1.0:
             raise ValueError(f"detector.threshold: expected in (0, 1), got {self.threshold!r}")

@@ -109,7 +109,9 @@ class HandResult:
     a crop came from a box (passed or the built-in detector's) rather than from the last frame's
     hand; from_detector: from the built-in detector's box; mono_scale: the
     factor a mono result was scaled by about its camera centre (``HandTracker.mono_scale``; 1
-    for stereo results and uncalibrated mono ones).
+    for stereo results and uncalibrated mono ones). occluded: the hand is under the other one
+    in every camera the detector looked at, and this is its last seen result held
+    (``DetectorOptions.hold_occluded``), not a new estimate.
     """
 
     side: str
@@ -124,6 +126,7 @@ class HandResult:
     from_detection: bool = True
     mono_scale: float = 1.0
     from_detector: bool = False
+    occluded: bool = False
 
     def __post_init__(self) -> None:
         # read-only copies: the tracker keeps the result to predict the next frame's boxes, so

@@ -81,6 +81,9 @@ NEW_HAND_IOU = 0.1
 #: a detector box overlapping another side's predicted box this much, and more than its own
 #: side's, is that hand too
 OTHER_HAND_IOU = 0.2
+#: a tracked hand whose predicted box lies this much (a share of its area) inside another
+#: side's detector box is under that hand (``DetectorOptions.hold_occluded``)
+HOLD_COVER = 0.5
 #: two wrists are never this close (m): a right and a left result this close are one hand
 GHOST_DISTANCE_M = 0.04
 
@@ -171,6 +174,15 @@ class _Crop:
     from_detector: bool = False  # the built-in detector's box
 
 
+def _inside(box: np.ndarray, other) -> float:
+    """The share of ``box``'s area (x0, y0, x1, y1) that lies inside ``other``."""
+    o = np.asarray(other, np.float64)
+    w = min(box[2], o[2]) - max(box[0], o[0])
+    h = min(box[3], o[3]) - max(box[1], o[1])
+    area = (box[2] - box[0]) * (box[3] - box[1])
+    return float(max(w, 0.0) * max(h, 0.0) / area) if area > 0 else 0.0
+
+
 def _skip(
     detection: int | None, camera: str, side: str, reason: SkipReason, why: str, what: str = ""
 ) -> Skip:
@@ -213,6 +225,7 @@ class HandTracker:
             )
         self._since_detector = 0  # frames since the detector last ran
         self._unconfirmed = dict.fromkeys(SIDES, 0)  # detector runs in a row without its box
+        self._held = dict.fromkeys(SIDES, 0)  # frames in a row held under the other hand
         self._detector_camera = 0  # the camera it looks at next when shedding
         self.rig = o.rig
         self.cameras = [rc.camera for rc in self.rig]
@@ -284,6 +297,7 @@ class HandTracker:
         self._timestamp = None
         self._since_detector = 0
         self._unconfirmed = dict.fromkeys(SIDES, 0)
+        self._held = dict.fromkeys(SIDES, 0)
         for f in self._filters.values():
             f.reset()
 
@@ -531,7 +545,59 @@ class HandTracker:
                     return s
         return d.side
 
-    def _expire_unconfirmed(self, found, ran, detections, predicted: dict) -> None:
+    def _occluded(self, found, ran: tuple[str, ...], detections, predicted: dict) -> set[str]:
+        """The tracked sides to hold this frame (``DetectorOptions.hold_occluded``): the
+        detector ran and boxed no hand of theirs (``_owner``), nor was one passed, and in every
+        camera it looked at where the track has a predicted box, at least ``HOLD_COVER`` of
+        that box lies inside a detector box of another tracked side's hand (a box of an
+        untracked side over it may be this hand mislabelled); a side held past the limit in a row
+        is lost. While the detector does not run, a held side stays held (and counts). Held
+        sides are not counted as unconfirmed (``_expire_unconfirmed``) and get no crops."""
+        limit = self.options.detector.hold_occluded
+        held: set[str] = set()
+        for side in SIDES:
+            if side not in self._last:
+                self._held[side] = 0
+        if not limit or not self._last:
+            return held
+        passed = {d.side for d in detections or ()}
+        owners = [(d, self._owner(d, predicted)) for d in found]
+        for side in list(self._last):
+            if side in passed:
+                under = False
+            elif not ran:
+                under = self._held[side] > 0
+            else:
+                cams = [
+                    (name, predicted[(k, side)])
+                    for name in ran
+                    if (k := self.rig.index(name), side) in predicted
+                ]
+                under = (
+                    bool(cams)
+                    and all(o != side for _, o in owners)
+                    and all(
+                        any(
+                            d.camera == name
+                            and o != side
+                            and o in self._last
+                            and _inside(box, d.box) >= HOLD_COVER
+                            for d, o in owners
+                        )
+                        for name, box in cams
+                    )
+                )
+            if not under:
+                self._held[side] = 0
+                continue
+            self._held[side] += 1
+            if self._held[side] > limit:
+                self._lose(side)
+            else:
+                held.add(side)
+        return held
+
+    def _expire_unconfirmed(self, found, ran, detections, predicted: dict, held=()) -> None:
         """Drop a track that the detector has run past ``unconfirmed_frames`` times in a row
         without a box of its hand (nor a passed detection of it): its predicted boxes have
         drifted off the hand, or it was born on something else. A detector box is the hand
@@ -544,6 +610,8 @@ class HandTracker:
             return
         boxed = {self._owner(d, predicted) for d in found} | {d.side for d in detections or ()}
         for side in list(self._last):
+            if side in held:  # under the other hand: held, its own limit
+                continue
             self._unconfirmed[side] = 0 if side in boxed else self._unconfirmed[side] + 1
             if self._unconfirmed[side] >= limit:
                 self._lose(side)
@@ -553,6 +621,7 @@ class HandTracker:
         self._last.pop(side, None)
         self._filters[side].reset()
         self._unconfirmed[side] = 0
+        self._held[side] = 0
 
     def _predict_box(self, k: int, hand: HandResult) -> np.ndarray | None:
         """Next frame's box: the previous 3D hand projected into camera k."""
@@ -627,8 +696,11 @@ class HandTracker:
         if ran and self.options.detector.verify_tracks:
             found = found + self._verified_tracks(images, found, ran, predicted)
         detector_ms = (time.perf_counter() - td) * 1e3 if ran else 0.0
-        self._expire_unconfirmed(found, ran, detections, predicted)
-        predicted = {key: b for key, b in predicted.items() if key[1] in self._last}
+        held = self._occluded(found, ran, detections, predicted)
+        self._expire_unconfirmed(found, ran, detections, predicted, held)
+        predicted = {
+            key: b for key, b in predicted.items() if key[1] in self._last and key[1] not in held
+        }
         crops = self._collect(images, list(detections or ()), skipped, found, predicted)
         self._timestamp = float(timestamp)
         crops = self._shed(crops, level)
@@ -636,10 +708,13 @@ class HandTracker:
         if crops:
             crops, views = self._views(crops, skipped)
         if views is None:
-            self._last.clear()
+            self._last = {s: h for s, h in self._last.items() if s in held}
+            hands = self._hold(held, [])
             total = (time.perf_counter() - t0) * 1e3
             timings = self._timings(total - detector_ms, 0, 0, total, detector_ms)
-            return HandTrackerResult(timestamp, (), timings, tuple(skipped), tuple(found), ran)
+            return HandTrackerResult(
+                timestamp, tuple(hands), timings, tuple(skipped), tuple(found), ran
+            )
         n = len(crops)
         idx = np.array([c.camera for c in crops])
         warp_crops(images, idx, views.affines, self._crops[:n, 0], self.model.contract.crop_size)
@@ -649,7 +724,10 @@ class HandTracker:
         out = self.model.run(self._crops[:n], self._meta[:n], pairs, stereo)
         self._fuse_rays(out, self._meta[:n], pairs, stereo)
         t2 = time.perf_counter()
-        hands = self._postprocess(crops, views.rotations, out, pair_sides, pairs, stereo, timestamp)
+        hands = self._postprocess(
+            crops, views.rotations, out, pair_sides, pairs, stereo, timestamp, held
+        )
+        hands = self._hold(held, hands)
         t3 = time.perf_counter()
         total = (t3 - t0) * 1e3
         self.budget.update(total, True)
@@ -734,14 +812,15 @@ class HandTracker:
         return p, s, sides
 
     def _postprocess(
-        self, crops, rotations, out, pair_sides, pairs, stereo, timestamp
+        self, crops, rotations, out, pair_sides, pairs, stereo, timestamp, held=()
     ) -> list[HandResult]:
         kept = []  # per hand: side, its crops, output row and prefix, views, R, scale, verts, conf
         raw_kps = []  # per hand: its keypoints, rig frame, before the filter
         for side in SIDES:
             mine = [i for i, c in enumerate(crops) if c.side == side]
             if not mine:
-                self._lose(side)
+                if side not in held:
+                    self._lose(side)
                 continue
             if side in pair_sides:
                 p = pair_sides.index(side)
@@ -808,6 +887,27 @@ class HandTracker:
             self._last[side] = hand
             hands.append(hand)
         return self._drop_ghost(hands)
+
+    def _hold(self, held: set[str], hands: list[HandResult]) -> list[HandResult]:
+        """The frame's hands with the held ones (``_occluded``) added, in side order: each its
+        last result, flagged ``occluded``; one whose wrist lies within ``GHOST_DISTANCE_M`` of
+        this frame's other hand is that hand seen twice, and is lost instead."""
+        if not held:
+            return hands
+        out = list(hands)
+        for side in held:
+            last = self._last.get(side)
+            if last is None:
+                continue
+            if any(
+                np.linalg.norm(h.keypoints[0] - last.keypoints[0]) < GHOST_DISTANCE_M for h in hands
+            ):
+                self._lose(side)
+                continue
+            hand = replace(last, occluded=True, from_detection=False, from_detector=False)
+            self._last[side] = hand
+            out.append(hand)
+        return sorted(out, key=lambda h: SIDES.index(h.side))
 
     def _drop_ghost(self, hands: list[HandResult]) -> list[HandResult]:
         """A right and a left hand with wrists closer than ``GHOST_DISTANCE_M`` are one hand the
