@@ -806,3 +806,42 @@ def test_a_held_hand_at_the_other_hands_wrist_is_lost_and_the_cover_test(scene):
     assert _inside(np.array([0, 0, 10, 10.0]), (5, 0, 20, 20)) == pytest.approx(0.5)
     assert _inside(np.array([0, 0, 10, 10.0]), (20, 20, 30, 30)) == 0.0
     assert _inside(np.array([2, 2, 4, 4.0]), (0, 0, 10, 10)) == 1.0
+
+
+def test_a_crop_about_a_predicted_box_is_grown_where_it_shows_no_other_hand(scene):
+    """``tracking_crop_scale``: the crop cut about a tracked hand's predicted box is that box
+    scaled about its centre, unless the scaled box would overlap another side's crop in that
+    camera; a passed detection's box is cut as it is; scale 1 leaves predicted boxes alone."""
+    from dataclasses import replace
+
+    from direg3d.runtime.results import HandResult
+
+    def hand(side):
+        kps = np.zeros((21, 3)) + [0.0, 0.0, 0.4]
+        return HandResult(side, kps, kps, np.full(21, 0.8), np.zeros(45), np.zeros(10),
+                          np.eye(3), ("left",), True)  # fmt: skip
+
+    rig = scene["rig"]
+    images = [scene["frames"][n] for n in rig.names]
+    a, b = np.array([280, 200, 320, 240.0]), np.array([400, 300, 440, 340.0])
+    touching = np.array([322, 200, 362, 240.0])  # 2 px right of a: scaled, the two overlap
+    predicted = {(0, "right"): a, (0, "left"): b, (1, "right"): a, (1, "left"): touching}
+    passed = [Detection(rig.names[0], "right", (280, 200, 320, 240), 0.9)]
+    tracker, _ = _tracker(scene, lambda i: {})
+    f = tracker.options.tracking_crop_scale
+    assert f > 1.0
+    tracker._last = {"right": hand("right"), "left": hand("left")}
+    for given, scale in ((None, f), (passed, f), (None, 1.0)):
+        tracker.options = replace(tracker.options, tracking_crop_scale=scale)
+        crops = {
+            (c.camera, c.side): c for c in tracker._collect(images, given or [], [], (), predicted)
+        }
+        grown = {key: (c.box[2] - c.box[0]) / 40.0 for key, c in crops.items()}
+        for key, c in crops.items():
+            np.testing.assert_allclose(
+                0.5 * (c.box[:2] + c.box[2:]), 0.5 * (predicted[key][:2] + predicted[key][2:])
+            )
+        assert grown[(0, "right")] == pytest.approx(1.0 if given or scale == 1.0 else f)
+        assert grown[(0, "left")] == pytest.approx(scale)
+        assert grown[(1, "right")] == grown[(1, "left")] == pytest.approx(1.0)
+        assert crops[(0, "right")].from_detection == bool(given)

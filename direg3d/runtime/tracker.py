@@ -104,7 +104,13 @@ class HandTrackerOptions:
     policy; filter: One Euro settings; detection_free: predict next boxes from the tracked 3D
     hand; min_confidence: hands whose mean keypoint confidence falls below are dropped, and so
     are hands whose wrist is farther than max_distance_m from the rig origin (a lost track);
-    box_scale: detector boxes are squared and scaled by this; warmup_runs at creation.
+    box_scale: detector boxes are squared and scaled by this; tracking_padding: a tracked
+    hand's predicted box is this x the extent of its previous keypoints projected into the
+    camera (the box the tracker's rules compare with detector boxes); tracking_crop_scale: the
+    crop cut about a predicted box is that box scaled by this, to the size of the boxes the
+    network was trained on (the keypoints' extent leaves out the fingers' width: predicted boxes
+    were 0.85 of the true boxes' side, median), unless the scaled box would overlap another
+    side's crop in that camera (it would show the other hand); warmup_runs at creation.
     hand_size_m: the user's calibrated hand size (sum of the 20 bone lengths, metres; the mean
     built-in hand is about 0.83): one camera sees a hand's angular size only, so the network
     places a mono hand as if it were the mean hand; with this set, mono results are scaled
@@ -129,6 +135,7 @@ class HandTrackerOptions:
     min_confidence: float = 0.1
     box_scale: float = 1.0
     tracking_padding: float = 1.25
+    tracking_crop_scale: float = 1.16
     max_distance_m: float = 1.25
     warmup_runs: int = 10
     hand_size_m: float | None = None
@@ -149,6 +156,11 @@ class HandTrackerOptions:
             raise ValueError(
                 f"tracking_padding: expected in [1, 3] (box side / hand extent), got "
                 f"{self.tracking_padding!r}"
+            )
+        if not 1.0 <= self.tracking_crop_scale <= 2.0:
+            raise ValueError(
+                f"tracking_crop_scale: expected in [1, 2] (crop side / predicted box side), got "
+                f"{self.tracking_crop_scale!r}"
             )
         if not 0.0 < self.max_distance_m < 10.0:
             raise ValueError(f"max_distance_m: expected in (0, 10) m, got {self.max_distance_m!r}")
@@ -375,7 +387,24 @@ class HandTracker:
             if (k, side) not in best:
                 hand = self._last[side]
                 best[(k, side)] = _Crop(k, side, box, float(hand.confidence.mean()) * 0.5, False)
-        return list(best.values())
+        crops = list(best.values())
+        f = self.options.tracking_crop_scale
+        if f != 1.0:
+            grown = {}
+            for i, c in enumerate(crops):
+                if c.from_detection:
+                    continue
+                m, h = 0.5 * (c.box[:2] + c.box[2:]), 0.5 * f * (c.box[2:] - c.box[:2])
+                box = np.r_[m - h, m + h]
+                if all(
+                    box_iou(box, o.box) <= 0.0
+                    for o in crops
+                    if o.camera == c.camera and o.side != c.side
+                ):
+                    grown[i] = box
+            for i, box in grown.items():
+                crops[i] = replace(crops[i], box=box)
+        return crops
 
     def _one_hand_each(self, found, predicted) -> list[Detection]:
         """While one side is tracked: in a camera where the tracked hand has a predicted box, a
