@@ -483,6 +483,7 @@ def _tracker(scene, script, **detector):
         min_confidence=0.0,
         warmup_runs=0,
         filter=OneEuroSettings(enabled=False),
+        stereo_scale_gate=None,  # the small test model's views need not agree in scale
         detector=DetectorOptions(
             **{"model_path": scene["fp32"], "verifier_path": None, **detector}
         ),
@@ -845,3 +846,35 @@ def test_a_crop_about_a_predicted_box_is_grown_where_it_shows_no_other_hand(scen
         assert grown[(0, "left")] == pytest.approx(scale)
         assert grown[(1, "right")] == grown[(1, "left")] == pytest.approx(1.0)
         assert crops[(0, "right")].from_detection == bool(given)
+
+
+def test_a_stereo_result_whose_views_disagree_in_scale_is_no_hand(scene):
+    """``stereo_scale_gate``: each view's mono keypoints against the stereo ones in that view's
+    frame (view b's: ``R_ab x + t_ab``); a view that puts the hand at twice the stereo scale
+    about its camera centre (|log 2| > 0.4) is something that is not a hand, unless the side's
+    mono scale is 2 (a hand that size); None turns the gate off."""
+    from dataclasses import replace
+
+    rng = np.random.default_rng(3)
+    pk = rng.normal([0.0, 0.0, 0.4], 0.03, (21, 3))
+    t_ab = np.array([-0.06, 0.0, 0.0])
+    stereo_ab = np.r_[np.eye(3).ravel(), t_ab, np.zeros(4)]
+    pair = np.array([0, 1])
+
+    def out(scale_a, scale_b):
+        mono = np.stack([pk / scale_a, (pk + t_ab) / scale_b])
+        return {"keypoints": mono, "pair_keypoints": pk[None]}
+
+    assert HandTrackerOptions.__dataclass_fields__["stereo_scale_gate"].default == 0.4
+    tracker, _ = _tracker(scene, lambda i: {})
+    tracker.options = replace(tracker.options, stereo_scale_gate=0.4)
+    assert not tracker._scale_disagrees("right", out(1.0, 1.0), pair, 0, stereo_ab)
+    assert not tracker._scale_disagrees("right", out(1.0, 1.3), pair, 0, stereo_ab)
+    assert tracker._scale_disagrees("right", out(1.0, 2.0), pair, 0, stereo_ab)
+    assert tracker._scale_disagrees("right", out(0.5, 1.0), pair, 0, stereo_ab)
+    tracker._mono_scale = 2.0  # a hand twice the mean (HandTrackerOptions.hand_size_m)
+    assert not tracker._scale_disagrees("right", out(2.0, 2.0), pair, 0, stereo_ab)
+    assert tracker._scale_disagrees("right", out(1.0, 1.0), pair, 0, stereo_ab)
+    tracker._mono_scale = None
+    tracker.options = replace(tracker.options, stereo_scale_gate=None)
+    assert not tracker._scale_disagrees("right", out(1.0, 2.0), pair, 0, stereo_ab)

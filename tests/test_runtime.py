@@ -444,6 +444,8 @@ def test_one_tracker_entered_from_two_threads_raises_never_wrong(setup):
         ({"tracking_padding": float("nan")}, "tracking_padding"),
         ({"tracking_crop_scale": 0.9}, "tracking_crop_scale"),
         ({"tracking_crop_scale": float("nan")}, "tracking_crop_scale"),
+        ({"stereo_scale_gate": 0.0}, "stereo_scale_gate"),
+        ({"stereo_scale_gate": float("nan")}, "stereo_scale_gate"),
         ({"max_distance_m": -1.0}, "max_distance_m"),
         ({"warmup_runs": -1}, "warmup_runs"),
         ({"threads": 2.5}, "threads"),

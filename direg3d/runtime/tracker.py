@@ -64,7 +64,7 @@ from direg3d.runtime.results import (
     Skip,
     SkipReason,
 )
-from direg3d.runtime.scale import MonoScaleCalibration, MonoScaleSettings
+from direg3d.runtime.scale import MonoScaleCalibration, MonoScaleSettings, scale_about_origin
 from direg3d.runtime.session import ModelSession
 from direg3d.runtime.side_check import HandSideCheck, SideCheckWeights
 
@@ -110,7 +110,12 @@ class HandTrackerOptions:
     crop cut about a predicted box is that box scaled by this, to the size of the boxes the
     network was trained on (the keypoints' extent leaves out the fingers' width: predicted boxes
     were 0.85 of the true boxes' side, median), unless the scaled box would overlap another
-    side's crop in that camera (it would show the other hand); warmup_runs at creation.
+    side's crop in that camera (it would show the other hand); stereo_scale_gate: a stereo
+    result is a hand only where each view's mono prediction, which reads the hand's distance
+    from its angular size, agrees with the stereo one in scale about the camera centre to
+    within this (|log s - log mono_scale|; 0.4: 1.5x): a box on something that is not a hand,
+    confirmed in both cameras, gives a stereo result whose size and distance disagree (None: no
+    gate; ``HandTracker._scale_disagrees``); warmup_runs at creation.
     hand_size_m: the user's calibrated hand size (sum of the 20 bone lengths, metres; the mean
     built-in hand is about 0.83): one camera sees a hand's angular size only, so the network
     places a mono hand as if it were the mean hand; with this set, mono results are scaled
@@ -136,6 +141,7 @@ class HandTrackerOptions:
     box_scale: float = 1.0
     tracking_padding: float = 1.25
     tracking_crop_scale: float = 1.16
+    stereo_scale_gate: float | None = 0.4
     max_distance_m: float = 1.25
     warmup_runs: int = 10
     hand_size_m: float | None = None
@@ -161,6 +167,11 @@ class HandTrackerOptions:
             raise ValueError(
                 f"tracking_crop_scale: expected in [1, 2] (crop side / predicted box side), got "
                 f"{self.tracking_crop_scale!r}"
+            )
+        g = self.stereo_scale_gate
+        if g is not None and not 0.0 < g <= 2.0:
+            raise ValueError(
+                f"stereo_scale_gate: expected None or a log scale in (0, 2], got {g!r}"
             )
         if not 0.0 < self.max_distance_m < 10.0:
             raise ValueError(f"max_distance_m: expected in (0, 10) m, got {self.max_distance_m!r}")
@@ -873,7 +884,11 @@ class HandTracker:
             kps = (f * out[pre + "keypoints"][row]) @ r.T + t[:3, 3]
             conf = np.exp(-np.exp(0.5 * out[pre + "logvar"][row]) / CONFIDENCE_SCALE_M)
             lost = math.hypot(*kps[0]) > self.options.max_distance_m
-            if conf.mean() < self.options.min_confidence or lost:
+            if (
+                conf.mean() < self.options.min_confidence
+                or lost
+                or (pre and self._scale_disagrees(side, out, pairs[p], p, stereo[p]))
+            ):
                 self._lose(side)
                 continue
             if pre:  # both views' mono predictions against the metric stereo result
@@ -951,15 +966,35 @@ class HandTracker:
         self._lose(ghost.side)
         return [h for h in hands if h is not ghost]
 
-    def _learn_scale(self, side: str, out, pair: np.ndarray, p: int, stereo_ab: np.ndarray) -> None:
-        """Pair ``p`` = crops (a, b). Virtual frames a and b have the camera centres as origins,
+    @staticmethod
+    def _pair_views(out, pair: np.ndarray, p: int, stereo_ab: np.ndarray):
+        """Pair ``p`` = crops (a, b): each view's mono keypoints with the stereo keypoints in
+        that view's virtual frame. Virtual frames a and b have the camera centres as origins,
         so the stereo keypoints (view a's frame) in view b's frame are ``R_ab x + t_ab`` (the
         pair's stereo vector)."""
         a, b = int(pair[0]), int(pair[1])
         pk = out["pair_keypoints"][p]
         r_ab, t_ab = stereo_ab[:9].reshape(3, 3), stereo_ab[9:12]
-        self.scale_calibration.add(side, out["keypoints"][a], pk)
-        self.scale_calibration.add(side, out["keypoints"][b], pk @ r_ab.T + t_ab)
+        return ((out["keypoints"][a], pk), (out["keypoints"][b], pk @ r_ab.T + t_ab))
+
+    def _learn_scale(self, side: str, out, pair: np.ndarray, p: int, stereo_ab: np.ndarray) -> None:
+        """Both views of pair ``p`` as mono scale samples (``runtime/scale.py``)."""
+        for mono, target in self._pair_views(out, pair, p, stereo_ab):
+            self.scale_calibration.add(side, mono, target)
+
+    def _scale_disagrees(self, side: str, out, pair, p: int, stereo_ab) -> bool:
+        """Whether a view of pair ``p`` puts the hand at a scale about its camera centre
+        (stereo over mono, ``scale_about_origin``) more than ``stereo_scale_gate`` (log) off the
+        side's mono scale now (``mono_scale``; 1 before it is known)."""
+        gate = self.options.stereo_scale_gate
+        if gate is None:
+            return False
+        ref = math.log(self.mono_scale(side) or 1.0)
+        for mono, target in self._pair_views(out, pair, p, stereo_ab):
+            s = scale_about_origin(mono, target)
+            if not s > 0 or abs(math.log(s) - ref) > gate:
+                return True
+        return False
 
     def _timings(
         self, pre: float, inf: float, post: float, total: float, detector: float = 0.0
