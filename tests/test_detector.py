@@ -786,10 +786,10 @@ def test_a_hand_under_the_other_is_held_then_lost_or_found_again(scene, monkeypa
 
 def test_a_held_hand_at_the_other_hands_wrist_is_lost_and_the_cover_test(scene):
     """A held hand whose wrist lies within ``GHOST_DISTANCE_M`` of the frame's other hand is
-    that hand seen twice (a ghost that fell under it): it is lost, not held. And ``_inside``:
+    that hand seen twice (a ghost that fell under it): it is lost, not held. And ``box_cover``:
     the share of a box inside another."""
+    from direg3d.detector.decode import box_cover
     from direg3d.runtime.results import HandResult
-    from direg3d.runtime.tracker import _inside
 
     def hand(side, wrist):
         kps = np.zeros((21, 3)) + wrist
@@ -804,9 +804,9 @@ def test_a_held_hand_at_the_other_hands_wrist_is_lost_and_the_cover_test(scene):
         assert ("right" in tracker._last) == kept
         if kept:
             assert out[0].occluded and not out[0].from_detection
-    assert _inside(np.array([0, 0, 10, 10.0]), (5, 0, 20, 20)) == pytest.approx(0.5)
-    assert _inside(np.array([0, 0, 10, 10.0]), (20, 20, 30, 30)) == 0.0
-    assert _inside(np.array([2, 2, 4, 4.0]), (0, 0, 10, 10)) == 1.0
+    assert box_cover(np.array([0, 0, 10, 10.0]), (5, 0, 20, 20)) == pytest.approx(0.5)
+    assert box_cover(np.array([0, 0, 10, 10.0]), (20, 20, 30, 30)) == 0.0
+    assert box_cover(np.array([2, 2, 4, 4.0]), (0, 0, 10, 10)) == 1.0
 
 
 def test_a_crop_about_a_predicted_box_is_grown_where_it_shows_no_other_hand(scene):
@@ -861,20 +861,22 @@ def test_a_stereo_result_whose_views_disagree_in_scale_is_no_hand(scene):
     stereo_ab = np.r_[np.eye(3).ravel(), t_ab, np.zeros(4)]
     pair = np.array([0, 1])
 
-    def out(scale_a, scale_b):
+    tracker, _ = _tracker(scene, lambda i: {})
+
+    def scales(scale_a, scale_b):
         mono = np.stack([pk / scale_a, (pk + t_ab) / scale_b])
-        return {"keypoints": mono, "pair_keypoints": pk[None]}
+        out = {"keypoints": mono, "pair_keypoints": pk[None]}
+        return tracker._pair_scales(out, pair, 0, stereo_ab)
 
     assert HandTrackerOptions.__dataclass_fields__["stereo_scale_gate"].default == 0.4
-    tracker, _ = _tracker(scene, lambda i: {})
     tracker.options = replace(tracker.options, stereo_scale_gate=0.4)
-    assert not tracker._scale_disagrees("right", out(1.0, 1.0), pair, 0, stereo_ab)
-    assert not tracker._scale_disagrees("right", out(1.0, 1.3), pair, 0, stereo_ab)
-    assert tracker._scale_disagrees("right", out(1.0, 2.0), pair, 0, stereo_ab)
-    assert tracker._scale_disagrees("right", out(0.5, 1.0), pair, 0, stereo_ab)
+    assert not tracker._scale_disagrees("right", scales(1.0, 1.0))
+    assert not tracker._scale_disagrees("right", scales(1.0, 1.3))
+    assert tracker._scale_disagrees("right", scales(1.0, 2.0))
+    assert tracker._scale_disagrees("right", scales(0.5, 1.0))
     tracker._mono_scale = 2.0  # a hand twice the mean (HandTrackerOptions.hand_size_m)
-    assert not tracker._scale_disagrees("right", out(2.0, 2.0), pair, 0, stereo_ab)
-    assert tracker._scale_disagrees("right", out(1.0, 1.0), pair, 0, stereo_ab)
+    assert not tracker._scale_disagrees("right", scales(2.0, 2.0))
+    assert tracker._scale_disagrees("right", scales(1.0, 1.0))
     tracker._mono_scale = None
     tracker.options = replace(tracker.options, stereo_scale_gate=None)
-    assert not tracker._scale_disagrees("right", out(1.0, 2.0), pair, 0, stereo_ab)
+    assert not tracker._scale_disagrees("right", scales(1.0, 2.0))

@@ -24,8 +24,8 @@ SAME_HAND_IOU = 0.6
 MAX_CANDIDATES = 4
 
 
-def box_iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """IoU of boxes (..., 4) and (..., 4) (x0, y0, x1, y1), broadcast."""
+def _areas(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(intersection, area of a, area of b) of boxes (..., 4) (x0, y0, x1, y1), broadcast."""
     a = np.asarray(a, np.float64)
     b = np.asarray(b, np.float64)
     lo = np.maximum(a[..., :2], b[..., :2])
@@ -33,7 +33,20 @@ def box_iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     inter = np.prod(np.clip(hi - lo, 0, None), axis=-1)
     area_a = np.prod(np.clip(a[..., 2:] - a[..., :2], 0, None), axis=-1)
     area_b = np.prod(np.clip(b[..., 2:] - b[..., :2], 0, None), axis=-1)
+    return inter, area_a, area_b
+
+
+def box_iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """IoU of boxes (..., 4) and (..., 4) (x0, y0, x1, y1), broadcast."""
+    inter, area_a, area_b = _areas(a, b)
     return inter / np.maximum(area_a + area_b - inter, 1e-12)
+
+
+def box_cover(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """The share of each box ``a``'s area that lies inside ``b`` (..., 4), broadcast; 0 for an
+    empty ``a``."""
+    inter, area_a, _ = _areas(a, b)
+    return np.where(area_a > 0, inter / np.maximum(area_a, 1e-12), 0.0)
 
 
 def sigmoid(x) -> np.ndarray:

@@ -64,7 +64,11 @@ class MonoScaleCalibration:
     def add(self, side: str, mono_virtual: np.ndarray, stereo_virtual: np.ndarray) -> bool:
         """One view of a stereo hand: its mono keypoints and the stereo keypoints (21, 3), both in
         that view's virtual camera frame. Returns whether the sample was kept."""
-        s = scale_about_origin(mono_virtual, stereo_virtual)
+        return self.add_scale(side, scale_about_origin(mono_virtual, stereo_virtual))
+
+    def add_scale(self, side: str, s: float) -> bool:
+        """One view's scale (``scale_about_origin`` of its mono keypoints onto the stereo ones);
+        returns whether the sample was kept."""
         if not s > 0 or abs(np.log(s)) > self.settings.max_log_ratio:
             return False
         self._logs[side].append(float(np.log(s)))

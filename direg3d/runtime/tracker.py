@@ -44,7 +44,7 @@ from pathlib import Path
 
 import numpy as np
 
-from direg3d.detector.decode import box_iou, sigmoid
+from direg3d.detector.decode import box_cover, box_iou, sigmoid
 from direg3d.detector.verify import HandVerifier
 from direg3d.geometry import Rig, default_rig
 from direg3d.geometry.mirror import MIRROR_CAMERA, mirror_transform
@@ -195,15 +195,6 @@ class _Crop:
     from_detection: bool
     detection: int | None = None  # index in the frame's detections (None: predicted)
     from_detector: bool = False  # the built-in detector's box
-
-
-def _inside(box: np.ndarray, other) -> float:
-    """The share of ``box``'s area (x0, y0, x1, y1) that lies inside ``other``."""
-    o = np.asarray(other, np.float64)
-    w = min(box[2], o[2]) - max(box[0], o[0])
-    h = min(box[3], o[3]) - max(box[1], o[1])
-    area = (box[2] - box[0]) * (box[3] - box[1])
-    return float(max(w, 0.0) * max(h, 0.0) / area) if area > 0 else 0.0
 
 
 def _skip(
@@ -595,9 +586,6 @@ class HandTracker:
         sides are not counted as unconfirmed (``_expire_unconfirmed``) and get no crops."""
         limit = self.options.detector.hold_occluded
         held: set[str] = set()
-        for side in SIDES:
-            if side not in self._last:
-                self._held[side] = 0
         if not limit or not self._last:
             return held
         passed = {d.side for d in detections or ()}
@@ -621,7 +609,7 @@ class HandTracker:
                             d.camera == name
                             and o != side
                             and o in self._last
-                            and _inside(box, d.box) >= HOLD_COVER
+                            and box_cover(box, d.box) >= HOLD_COVER
                             for d, o in owners
                         )
                         for name, box in cams
@@ -748,7 +736,8 @@ class HandTracker:
         if crops:
             crops, views = self._views(crops, skipped)
         if views is None:
-            self._last = {s: h for s, h in self._last.items() if s in held}
+            for side in [s for s in self._last if s not in held]:
+                self._lose(side)
             hands = self._hold(held, [])
             total = (time.perf_counter() - t0) * 1e3
             timings = self._timings(total - detector_ms, 0, 0, total, detector_ms)
@@ -884,15 +873,17 @@ class HandTracker:
             kps = (f * out[pre + "keypoints"][row]) @ r.T + t[:3, 3]
             conf = np.exp(-np.exp(0.5 * out[pre + "logvar"][row]) / CONFIDENCE_SCALE_M)
             lost = math.hypot(*kps[0]) > self.options.max_distance_m
+            # both views' mono predictions against the metric stereo result
+            scales = self._pair_scales(out, pairs[p], p, stereo[p]) if pre else ()
             if (
                 conf.mean() < self.options.min_confidence
                 or lost
-                or (pre and self._scale_disagrees(side, out, pairs[p], p, stereo[p]))
+                or self._scale_disagrees(side, scales)
             ):
                 self._lose(side)
                 continue
-            if pre:  # both views' mono predictions against the metric stereo result
-                self._learn_scale(side, out, pairs[p], p, stereo[p])
+            for sc in scales:  # the mono scale learnt from stereo frames
+                self.scale_calibration.add_scale(side, sc)
             verts = (f * out[pre + "vertices"][row]) @ r.T + t[:3, 3]
             kept.append((side, mine, row, pre, views, r, f, verts, conf))
             raw_kps.append(kps)
@@ -967,34 +958,27 @@ class HandTracker:
         return [h for h in hands if h is not ghost]
 
     @staticmethod
-    def _pair_views(out, pair: np.ndarray, p: int, stereo_ab: np.ndarray):
-        """Pair ``p`` = crops (a, b): each view's mono keypoints with the stereo keypoints in
-        that view's virtual frame. Virtual frames a and b have the camera centres as origins,
-        so the stereo keypoints (view a's frame) in view b's frame are ``R_ab x + t_ab`` (the
-        pair's stereo vector)."""
+    def _pair_scales(out, pair: np.ndarray, p: int, stereo_ab: np.ndarray) -> tuple[float, ...]:
+        """Pair ``p`` = crops (a, b): each view's scale about its camera centre from its mono
+        keypoints onto the stereo ones (``scale_about_origin``). Virtual frames a and b have
+        the camera centres as origins, so the stereo keypoints (view a's frame) in view b's
+        frame are ``R_ab x + t_ab`` (the pair's stereo vector)."""
         a, b = int(pair[0]), int(pair[1])
         pk = out["pair_keypoints"][p]
         r_ab, t_ab = stereo_ab[:9].reshape(3, 3), stereo_ab[9:12]
-        return ((out["keypoints"][a], pk), (out["keypoints"][b], pk @ r_ab.T + t_ab))
+        return (
+            scale_about_origin(out["keypoints"][a], pk),
+            scale_about_origin(out["keypoints"][b], pk @ r_ab.T + t_ab),
+        )
 
-    def _learn_scale(self, side: str, out, pair: np.ndarray, p: int, stereo_ab: np.ndarray) -> None:
-        """Both views of pair ``p`` as mono scale samples (``runtime/scale.py``)."""
-        for mono, target in self._pair_views(out, pair, p, stereo_ab):
-            self.scale_calibration.add(side, mono, target)
-
-    def _scale_disagrees(self, side: str, out, pair, p: int, stereo_ab) -> bool:
-        """Whether a view of pair ``p`` puts the hand at a scale about its camera centre
-        (stereo over mono, ``scale_about_origin``) more than ``stereo_scale_gate`` (log) off the
-        side's mono scale now (``mono_scale``; 1 before it is known)."""
+    def _scale_disagrees(self, side: str, scales) -> bool:
+        """Whether a view's scale (``_pair_scales``) lies more than ``stereo_scale_gate`` (log)
+        off the side's mono scale now (``mono_scale``; 1 before it is known)."""
         gate = self.options.stereo_scale_gate
-        if gate is None:
+        if gate is None or not scales:
             return False
         ref = math.log(self.mono_scale(side) or 1.0)
-        for mono, target in self._pair_views(out, pair, p, stereo_ab):
-            s = scale_about_origin(mono, target)
-            if not s > 0 or abs(math.log(s) - ref) > gate:
-                return True
-        return False
+        return any(not s > 0 or abs(math.log(s) - ref) > gate for s in scales)
 
     def _timings(
         self, pre: float, inf: float, post: float, total: float, detector: float = 0.0
