@@ -63,10 +63,15 @@ def logit(p, clip: float) -> np.ndarray:
 def distinct(boxes: np.ndarray, order) -> list[int]:
     """The boxes (K, 4), taken in ``order`` (best first), that are not the same hand again: a
     box overlapping an already kept one at IoU >= ``SAME_HAND_IOU`` is dropped."""
+    order = [int(k) for k in order]
+    if len(order) < 2:
+        return order
+    b = np.asarray(boxes, np.float64)
+    same = box_iou(b[:, None], b[None]) >= SAME_HAND_IOU  # (K, K), once
     kept: list[int] = []
     for k in order:
-        if all(box_iou(boxes[k], boxes[j]) < SAME_HAND_IOU for j in kept):
-            kept.append(int(k))
+        if not same[k, kept].any():
+            kept.append(k)
     return kept
 
 

@@ -34,11 +34,11 @@ MIN_WINDOW_PX = 8
 
 def _window(box: np.ndarray, context: float) -> tuple[int, int, int]:
     """The integer square window (x0, y0, side) of raw pixels a patch is made of."""
-    c = 0.5 * (box[:2] + box[2:])
-    side = max(float(np.max(box[2:] - box[:2])) * context, MIN_WINDOW_PX)
+    bx0, by0, bx1, by1 = (float(v) for v in box)  # Python floats: a frame cuts up to 8
+    side = max(max(bx1 - bx0, by1 - by0) * context, MIN_WINDOW_PX)
     n = int(round(side))
-    x0 = int(round(c[0] + 0.5 - 0.5 * n))
-    y0 = int(round(c[1] + 0.5 - 0.5 * n))
+    x0 = int(round(0.5 * (bx0 + bx1) + 0.5 - 0.5 * n))
+    y0 = int(round(0.5 * (by0 + by1) + 0.5 - 0.5 * n))
     return x0, y0, n
 
 
@@ -46,7 +46,7 @@ def patch_affine(
     box: np.ndarray, turns: int, size: int = PATCH_SIZE, context: float = PATCH_CONTEXT
 ) -> np.ndarray:
     """(2, 3) raw pixels -> patch pixels of the patch about ``box`` (x0, y0, x1, y1 raw px)."""
-    x0, y0, n = _window(np.asarray(box, np.float64), context)
+    x0, y0, n = _window(box, context)
     s = size / n
     a = np.array([[s, 0.0, (0.5 - x0) * s - 0.5], [0.0, s, (0.5 - y0) * s - 0.5], [0, 0, 1.0]])
     return turned_affine(a, size, size, turns)
@@ -62,13 +62,16 @@ def cut_patch(
 ) -> np.ndarray:
     """The (size, size) uint8 upright patch of ``image`` (h, w) uint8 about ``box`` (raw px),
     zero outside the image; ``out``: a preallocated patch to fill."""
-    x0, y0, n = _window(np.asarray(box, np.float64), context)
+    x0, y0, n = _window(box, context)
     h, w = image.shape
-    win = np.zeros((n, n), np.uint8)
     ax, ay = max(x0, 0), max(y0, 0)
     bx, by = min(x0 + n, w), min(y0 + n, h)
-    if bx > ax and by > ay:
-        win[ay - y0 : by - y0, ax - x0 : bx - x0] = image[ay:by, ax:bx]
+    if (ax, ay, bx, by) == (x0, y0, x0 + n, y0 + n):
+        win = image[y0 : y0 + n, x0 : x0 + n]  # inside the frame: no copy
+    else:
+        win = np.zeros((n, n), np.uint8)
+        if bx > ax and by > ay:
+            win[ay - y0 : by - y0, ax - x0 : bx - x0] = image[ay:by, ax:bx]
     interp = cv2.INTER_AREA if n > size else cv2.INTER_LINEAR
     patch = turn_image(cv2.resize(win, (size, size), interpolation=interp), turns)
     if out is None:

@@ -148,12 +148,14 @@ class HandVerifier:
         score = [np.array(c.score, np.float64) for c in cands]
         p_left = [np.array(c.p_left, np.float64) for c in cands]
         box = [np.array(c.box, np.float64) for c in cands]
+        s0 = np.array([score[v][i] for v, i in which])
+        p0 = np.array([p_left[v][i] for v, i in which])
+        w = o.score_weight
+        s1 = sigmoid((1 - w) * logit(s0, LOGIT_CLIP) + w * out[:, 0])
+        side = o.detector_side_weight * logit(p0, LOGIT_CLIP) + out[:, 1]
+        p1 = sigmoid(np.clip(side, -LOGIT_CLIP, LOGIT_CLIP))
         for m, (v, i) in enumerate(which):
-            w = o.score_weight
-            score[v][i] = sigmoid((1 - w) * logit(score[v][i], LOGIT_CLIP) + w * out[m, 0])
-            side = o.detector_side_weight * logit(p_left[v][i], LOGIT_CLIP) + out[m, 1]
-            p_left[v][i] = sigmoid(np.clip(side, -LOGIT_CLIP, LOGIT_CLIP))
-            box[v][i] = moved[m]
+            score[v][i], p_left[v][i], box[v][i] = s1[m], p1[m], moved[m]
         return [_suppress(replace(c, score=s, p_left=p, box=b))
                 for c, s, p, b in zip(cands, score, p_left, box, strict=True)]  # fmt: skip
 
