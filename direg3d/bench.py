@@ -1,19 +1,27 @@
 """``direg3d-bench --crops 4 [--detector [PATH]] [--model int8|fp32|PATH ...] [--threads N]
-[--frames N] [--json F]``.
+[--frames N] [--scene rendered|noise] [--pace-ms MS] [--json F]``.
 
-End-to-end ``HandTracker.track`` latency on synthetic frames with ``--crops`` detections (two
-hands x two cameras for 4), per stage p50/p90/p99/max, the share of frames within the budget,
-fp32 and int8 (and torch eager where torch is installed) side by side in one run, RSS and model
-size, and a latency histogram PNG. ``--soak N`` instead runs N frames and reports memory and p99
-over time. ``--detector`` times the worst case of detection: the built-in detector on both
-frames of every frame plus the crops (its own stage, ``stages_ms.detector``); with a hand
-verifier, its worst case (four candidates in each camera, which the noise frames never give) is
-timed on every frame too and added to the detector stage and the end-to-end figure
-(``stages_ms.verifier_worst_case``); without ``--detector`` the detector is off. The side
-check (``runtime/side_check.py``) runs only on a frame where a hand appears, so it is not in
-the end-to-end figure: its worst case (two new candidates in each camera, each run both ways)
-is timed on every frame beside it (``stages_ms.side_check_worst_case``), and
-``end_to_end_new_hands_ms`` is the end-to-end figure with it added.
+End-to-end ``HandTracker.track`` latency, per stage p50/p90/p99/max, the share of frames within
+the budget, fp32 and int8 (and torch eager where torch is installed) side by side in one run,
+RSS and model size, and a latency histogram PNG. ``--soak N`` instead runs N frames and reports
+memory and p99 over time.
+
+The frames (``--scene``): ``rendered`` (default) is a rendered two-hand sequence through the
+default rig (``synth/sequence.py``, ``--scene-frames`` frames, looped, the tracker reset at each
+loop), what a user's camera gives: without ``--detector`` the tracker gets the hands' true boxes
+(at most ``--crops`` a frame: right hand in both cameras, then left), with ``--detector`` it gets
+the frames alone and its built-in detector runs on every frame, with its verifier and side check
+on the candidates the frames really give (its own stage, ``stages_ms.detector``). ``noise`` is
+the older worst-case input: noise frames and ``--crops`` fixed boxes, where the detector finds
+nothing, so its verifier's worst case (four candidates in each camera) is timed on every frame
+and added to the detector stage and the end-to-end figure. Either way, the verifier's and the
+side check's worst cases (``stages_ms.verifier_worst_case``; two new candidates in each camera,
+each run both ways: ``stages_ms.side_check_worst_case``) are timed beside every frame, and
+``end_to_end_new_hands_ms`` is the end-to-end figure with the side check's worst case added.
+``crops_per_frame`` counts the crops the tracker ran.
+
+``--pace-ms`` starts frames that far apart, as a camera would (0: back to back): on a machine
+whose idle cores slow down or lose their caches between frames, this is the latency an app sees.
 """
 
 from __future__ import annotations
@@ -54,8 +62,18 @@ class BenchConfig:
     torch_eager: bool = True
     detector: bool = False
     detector_model: Path | None = None  # default: the shipped int8 detector
+    scene: str = "rendered"  # "rendered": a rendered two-hand sequence; "noise": noise frames
+    scene_frames: int = 90  # frames of the rendered sequence (looped)
+    scene_seed: int = 11
+    pace_ms: float = 0.0  # a frame's start this long after the last one's (0: back to back)
 
     def __post_init__(self) -> None:
+        if self.scene not in ("rendered", "noise"):
+            raise ValueError(f"scene: expected 'rendered' or 'noise', got {self.scene!r}")
+        if self.scene_frames < 2:
+            raise ValueError(f"scene_frames: expected >= 2, got {self.scene_frames}")
+        if not self.pace_ms >= 0:
+            raise ValueError(f"pace_ms: expected >= 0 ms, got {self.pace_ms}")
         if self.frames < 1:
             raise ValueError(f"frames: expected >= 1, got {self.frames}")
         if self.soak < 0:
@@ -102,8 +120,53 @@ def _rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 
 
+@dataclass(frozen=True)
+class _Scene:
+    """The bench's input: a rig, frames by camera name per frame, the detections passed with
+    each frame (None: the frames alone), and whether it is the noise input."""
+
+    rig: object
+    frames: list[dict[str, np.ndarray]]
+    detections: list[list[Detection] | None]
+    noise: bool
+
+
+def _scene(cfg: BenchConfig) -> _Scene:
+    """The frames :func:`bench_model` tracks (module docstring)."""
+    if cfg.scene == "noise":
+        rig, frames, dets = _inputs(cfg.crops)
+        return _Scene(rig, [frames], [dets], True)
+    try:
+        from direg3d.handmodel import HandModel
+        from direg3d.synth.scene import DetectorSimulation
+        from direg3d.synth.sequence import render_sequence
+    except ImportError as exc:  # the runtime-only install has no renderer
+        raise ValueError(
+            f"scene: 'rendered' needs the renderer (pip install 'direg3d[synth]': {exc}); "
+            "--scene noise needs only the runtime"
+        ) from None
+
+    rig = default_rig()
+    model = HandModel.default()
+    rng = np.random.default_rng(cfg.scene_seed)
+    n = min(cfg.scene_frames, cfg.warmup + max(cfg.frames, cfg.soak))
+    truth = DetectorSimulation(miss_p=0.0, truncate_p=0.0)
+    frames, dets = [], []
+    for hands, views in render_sequence(rig, model, rng, cfg.scene_seed, max(n, 2)):
+        frames.append({rc.name: v.image for rc, v in zip(rig, views, strict=True)})
+        boxes = [
+            Detection(rc.name, hand.side, tuple(map(float, box)), 0.9)
+            for h, hand in enumerate(hands)
+            for rc, view in zip(rig, views, strict=True)
+            if (box := truth.detect(rng, view.hand_id == h)) is not None
+        ]
+        dets.append(None if cfg.detector else boxes[: cfg.crops])
+    return _Scene(rig, frames, dets, False)
+
+
 def _inputs(crops: int, seed: int = 0):
-    """Frames and ``crops`` detections of plausible hands (boxes around the image centre)."""
+    """Noise frames and ``crops`` detections of plausible hands (boxes around the image
+    centre)."""
     rig = default_rig()
     rng = np.random.default_rng(seed)
     frames = {n: rng.integers(0, 255, (480, 640), dtype=np.uint8) for n in rig.names}
@@ -145,41 +208,65 @@ def _stats(ms: np.ndarray) -> dict:
 
 
 def _detector_options(cfg: BenchConfig) -> DetectorOptions:
-    """Off, or (``--detector``) on every frame beside the passed detections."""
+    """Off, or (``--detector``) on every frame: beside the passed detections on the noise
+    input, on the frames alone on the rendered one."""
     if not cfg.detector:
         return DetectorOptions(mode="off")
+    mode = "always" if cfg.scene == "noise" else "auto"
     if cfg.detector_model is not None:
-        return DetectorOptions(mode="always", interval=1, model_path=cfg.detector_model)
-    return DetectorOptions(mode="always", interval=1)
+        return DetectorOptions(mode=mode, interval=1, model_path=cfg.detector_model)
+    return DetectorOptions(mode=mode, interval=1)
+
+
+def _tracker_options(cfg: BenchConfig, scene: _Scene, model: str) -> HandTrackerOptions:
+    """The tracker the bench times: the budget's shedding off (it would change the work)."""
+    return HandTrackerOptions(
+        detector=_detector_options(cfg),
+        model_path=_resolve(model),
+        rig=scene.rig,
+        threads=cfg.threads,
+        budget=BudgetSettings(budget_ms=cfg.budget_ms, enabled=False),
+        detection_free=not scene.noise,
+        min_confidence=0.0,
+    )
+
+
+def _frames(tracker, scene: _Scene, cfg: BenchConfig, count: int, start: int = 0):
+    """Tracks ``count`` frames of the scene (looped, the tracker reset at each loop start),
+    paced ``cfg.pace_ms`` apart; yields each frame's result."""
+    n = len(scene.frames)
+    due = time.perf_counter()
+    for i in range(start, start + count):
+        if cfg.pace_ms:
+            due += cfg.pace_ms / 1e3
+            time.sleep(max(due - time.perf_counter(), 0.0))
+        if not scene.noise and i % n == 0:
+            tracker.reset()
+        yield tracker.track(scene.frames[i % n], scene.detections[i % n], i / 30)
 
 
 def bench_model(model: str, cfg: BenchConfig) -> dict:
-    rig, frames, dets = _inputs(cfg.crops)
+    scene = _scene(cfg)
+    rig = scene.rig
     path = _resolve(model)
-    opts = HandTrackerOptions(
-        detector=_detector_options(cfg),
-        model_path=path,
-        rig=rig,
-        threads=cfg.threads,
-        budget=BudgetSettings(budget_ms=cfg.budget_ms, enabled=False),
-        detection_free=False,
-        min_confidence=0.0,
-    )
     rss0 = _rss_mb()
-    with HandTracker.create(opts) as tracker:
-        for i in range(cfg.warmup):
-            tracker.track(frames, dets, i / 30)
-        worst = _worst_candidates(rig, dets)
+    with HandTracker.create(_tracker_options(cfg, scene, model)) as tracker:
+        for _ in _frames(tracker, scene, cfg, cfg.warmup):
+            pass
+        worst = _worst_candidates(rig, _inputs(4)[2])
         verifier = None if tracker.detector is None else tracker.detector.verifier
         check = None if tracker.detector is None else tracker.detector.side_check
-        images = [frames[n] for n in rig.names]
         turns = [quarter_turns(rc.T_rig_cam) for rc in rig]
         cams = [rc.camera for rc in rig]
         rows = []
-        for i in range(cfg.frames):
-            r = tracker.track(frames, dets, (cfg.warmup + i) / 30).timings
+        crops = []
+        n = len(scene.frames)
+        for i, res in enumerate(_frames(tracker, scene, cfg, cfg.frames, cfg.warmup)):
+            r = res.timings
+            crops.append(r.crops)
+            images = [scene.frames[(cfg.warmup + i) % n][name] for name in rig.names]
             v = c = 0.0
-            if verifier is not None:  # its worst case, which noise frames never call for
+            if verifier is not None:  # its worst case, timed beside the frame
                 t0 = time.perf_counter()
                 verifier.refine(images, turns, worst)
                 v = (time.perf_counter() - t0) * 1e3
@@ -187,9 +274,10 @@ def bench_model(model: str, cfg: BenchConfig) -> dict:
                 t0 = time.perf_counter()
                 check.refine(images, cams, rig.rotations, worst)
                 c = (time.perf_counter() - t0) * 1e3
+            added = v if scene.noise else 0.0  # noise frames never call the verifier
             rows.append(
-                (r.total_ms + v, r.preprocess_ms, r.inference_ms, r.postprocess_ms,
-                 r.detector_ms + v, v, c)
+                (r.total_ms + added, r.preprocess_ms, r.inference_ms, r.postprocess_ms,
+                 r.detector_ms + added, v, c)
             )  # fmt: skip
         rss = _rss_mb()
         detector = tracker.detector
@@ -212,6 +300,10 @@ def bench_model(model: str, cfg: BenchConfig) -> dict:
         "model": model,
         "path": str(path),
         "size_bytes": path.stat().st_size,
+        "scene": cfg.scene,
+        "crops_per_frame": {
+            str(k): int(m) for k, m in enumerate(np.bincount(crops, minlength=5)) if m
+        },
         "end_to_end_ms": _stats(t[:, 0]),
         "end_to_end_new_hands_ms": new_hands,
         "stages_ms": stages,
@@ -227,7 +319,8 @@ def bench_model(model: str, cfg: BenchConfig) -> dict:
             else {
                 "path": str(detector.verifier.path),
                 "size_bytes": detector.verifier.path.stat().st_size,
-                "candidates_per_frame": sum(len(c) for c in worst),
+                "worst_case_candidates": sum(len(c) for c in worst),
+                "worst_case_in_end_to_end": scene.noise,
             },
             "side_check": None
             if detector.side_check is None
@@ -272,21 +365,14 @@ def bench_torch(cfg: BenchConfig) -> dict | None:
 
 
 def soak(cfg: BenchConfig, model: str) -> dict:
-    rig, frames, dets = _inputs(cfg.crops)
-    opts = HandTrackerOptions(
-        model_path=_resolve(model),
-        detector=_detector_options(cfg),
-        rig=rig,
-        threads=cfg.threads,
-        detection_free=False,
-        min_confidence=0.0,
-    )
+    scene = _scene(cfg)
+    opts = _tracker_options(cfg, scene, model)
     marks = []
     with HandTracker.create(opts) as tracker:
         chunk = max(cfg.soak // 10, 1)
         ms = []
-        for i in range(cfg.soak):
-            ms.append(tracker.track(frames, dets, i / 30).timings.total_ms)
+        for i, res in enumerate(_frames(tracker, scene, cfg, cfg.soak)):
+            ms.append(res.timings.total_ms)
             if (i + 1) % chunk == 0:
                 marks.append(
                     {
@@ -342,6 +428,9 @@ def run(cfg: BenchConfig) -> dict:
         first = results[0]
         out = {
             "crops": cfg.crops,
+            "scene": cfg.scene,
+            "pace_ms": cfg.pace_ms,
+            "crops_per_frame": first["crops_per_frame"],
             "detector": first["detector"],
             "model": first["model"],
             "end_to_end_ms": first["end_to_end_ms"],
@@ -394,6 +483,12 @@ def main(argv: list[str] | None = None) -> None:
         const="shipped",
         default=None,
         help="also run the built-in detector on every frame (optionally: its ONNX file)",
+    )
+    p.add_argument("--scene", choices=["rendered", "noise"], default=d.scene)
+    p.add_argument("--scene-frames", type=int, default=d.scene_frames)
+    p.add_argument("--scene-seed", type=int, default=d.scene_seed)
+    p.add_argument(
+        "--pace-ms", type=float, default=d.pace_ms, help="start frames this far apart (0: at once)"
     )
     a = p.parse_args(argv)
     try:

@@ -91,51 +91,17 @@ class DemoConfig:
             raise ValueError(f"boxes: expected 'detector' or 'simulated', got {self.boxes!r}")
 
 
-def _sequence(rng, model, n: int):
-    """Per-frame right-hand parameters of two hands moving between two sampled poses."""
-    from direg3d.handmodel import PoseSampler
-    from direg3d.handmodel.kinematics import matrix_to_rotvec, rodrigues
-
-    sampler = PoseSampler(model, int(rng.integers(1 << 30)))
-    out = []
-    for _ in range(2):
-        a, b = sampler.sample_hands(1), sampler.sample_hands(1)
-        for h in (a, b):  # keep the sequence in front, where both views see it often
-            h["transl"][0, 2] = np.clip(h["transl"][0, 2], 0.25, 0.5)
-            h["transl"][0, 0] = np.clip(h["transl"][0, 0], -0.05, 0.2)
-        b["shape"] = a["shape"]
-        ra, rb = rodrigues(a["global_orient"][0]), rodrigues(b["global_orient"][0])
-        rel = matrix_to_rotvec(ra.T @ rb)
-        seq = []
-        for t in np.linspace(0, 1, n):
-            s = 0.5 - 0.5 * np.cos(np.pi * t)
-            seq.append(
-                {
-                    "global_orient": matrix_to_rotvec(ra @ rodrigues(s * rel)),
-                    "pose": (1 - s) * a["pose"][0] + s * b["pose"][0],
-                    "shape": a["shape"][0],
-                    "transl": (1 - s) * a["transl"][0] + s * b["transl"][0],
-                }
-            )
-        out.append(seq)
-    return out
-
-
 def _track_sequence(config: DemoConfig, tracker, model, seed: int, picture: bool) -> dict:
     """Render and track one sequence; per-hand-frame errors (mm), timings and picture rows."""
     from direg3d.detector.metrics import detections_to_arrays
     from direg3d.detector.targets import labels_from_views
     from direg3d.handmodel import BONES
     from direg3d.runtime import Detection
-    from direg3d.synth.background import sample_background
-    from direg3d.synth.dataset import render_scene
-    from direg3d.synth.props import PropOptions
-    from direg3d.synth.render import Lighting, Skin, hand_texture
-    from direg3d.synth.scene import RIG_MIRROR, DetectorSimulation, Scene, SceneHand, hand_props
+    from direg3d.synth.scene import DetectorSimulation
+    from direg3d.synth.sequence import render_sequence
 
     rng = np.random.default_rng(seed)
     rig = tracker.options.rig
-    seqs = _sequence(rng, model, config.frames)
     # a detector that misses 30 % of the time: detection-free tracking fills those frames
     detector = DetectorSimulation(miss_p=0.3, truncate_p=0.0)
     out = {"mono": [], "stereo": [], "latency": [], "pre_post": [], "lost": 0, "tracking": 0}
@@ -144,30 +110,10 @@ def _track_sequence(config: DemoConfig, tracker, model, seed: int, picture: bool
     out.update(visible=0, from_detector=0, labels=[], scores=[], boxes=[], detector_ms=[])
     shots = []
     keep = set(np.linspace(0, config.frames - 1, config.strip).round().astype(int))
-    # one scene: lights, skins and background stay fixed while the hands move
-    lighting = Lighting.sample(rng)
-    texture = hand_texture(model)  # the hand's crease and nail coordinates, once
-    skins = [Skin.sample(rng) for _ in range(2)]
-    noise = [s.variation * rng.standard_normal(model.num_vertices) for s in skins]
-    cam0 = rig.cameras[0].camera
-    background, _ = sample_background(rng, cam0.width + 64, cam0.height + 16, "clutter")
     withheld = rig.names[1] if len(rig) > 1 else None
     mono_start = int(round(config.mono_from * config.frames))
-    for f in range(config.frames):
-        hands = []
-        for side, seq in zip(("right", "left"), seqs, strict=True):
-            verts, kps = model.forward(**seq[f])
-            if side == "left":
-                verts, kps = verts @ RIG_MIRROR, kps @ RIG_MIRROR
-            hands.append(SceneHand(side, seq[f], verts, kps))
-        # forearms (a sleeve at times) that keep their build over the sequence
-        props = [
-            p
-            for h, hand in enumerate(hands)
-            for p in hand_props(np.random.default_rng([seed, h]), model, hand, h, PropOptions())
-        ]
-        scene = Scene(rig, hands, props)
-        views = render_scene(scene, model, rng, lighting, skins, background, noise, texture)
+    # one scene (lights, skins, background, forearms) while the hands move
+    for f, (hands, views) in enumerate(render_sequence(rig, model, rng, seed, config.frames)):
         frames = {rc.name: v.image for rc, v in zip(rig, views, strict=True)}
         dets = []
         for rc, view in zip(rig, views, strict=True):

@@ -274,18 +274,30 @@ def detector_lines(a: argparse.Namespace) -> list[str]:
         ]
     if bench:
         e2e, det = bench["end_to_end_ms"], bench["stages_ms"]["detector"]
+        rendered = bench.get("scene") == "rendered"
+        what = (
+            "a rendered two-hand sequence tracked from its frames alone, the detector on both "
+            "frames of every frame, crops per frame "
+            + ", ".join(f"{k}: {v}" for k, v in bench.get("crops_per_frame", {}).items())
+            if rendered
+            else "noise frames, detection on both frames of every frame plus four crops"
+        )
         lines += [
             "",
-            f"`direg3d-bench --crops 4 --detector` (detection on both frames of every frame plus "
-            f"four crops, {bench['model']}): end to end p50 {e2e['p50']:.2f} / p99 "
-            f"{e2e['p99']:.2f} ms, detector stage p50 {det['p50']:.2f} / p99 {det['p99']:.2f} "
-            f"ms; on {bench.get('machine', {}).get('cpu', '?')}.",
+            f"`direg3d-bench --crops 4 --detector` ({what}; {bench['model']}): end to end p50 "
+            f"{e2e['p50']:.2f} / p99 {e2e['p99']:.2f} ms, detector stage p50 {det['p50']:.2f} / "
+            f"p99 {det['p99']:.2f} ms; on {bench.get('machine', {}).get('cpu', '?')}.",
         ]
         worst = bench["stages_ms"].get("verifier_worst_case")
         if worst:
+            how = (
+                "timed beside each frame (the frames' own candidates are in the figures above)"
+                if rendered
+                else "included in the detector stage and the end-to-end figure"
+            )
             lines[-1] += (
-                f" The detector stage and the end-to-end figure include the verifier's worst case "
-                f"(four candidates a camera), p50 {worst['p50']:.2f} / p99 {worst['p99']:.2f} ms."
+                f" The verifier's worst case (four candidates a camera), {how}: p50 "
+                f"{worst['p50']:.2f} / p99 {worst['p99']:.2f} ms."
             )
         check = bench["stages_ms"].get("side_check_worst_case")
         if check:

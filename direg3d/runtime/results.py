@@ -95,6 +95,7 @@ class FrameTimings:
     budget_ms: float = 0.0
     shed_level: int = 0
     detector_ms: float = 0.0  # the built-in detector (0 on frames it did not run)
+    crops: int = 0  # crops the hand model ran on (0: it did not run)
 
 
 @dataclass(frozen=True, eq=False)

@@ -761,7 +761,7 @@ class HandTracker:
         total = (t3 - t0) * 1e3
         self.budget.update(total, True)
         pre = (t1 - t0) * 1e3 - detector_ms
-        timings = self._timings(pre, (t2 - t1) * 1e3, (t3 - t2) * 1e3, total, detector_ms)
+        timings = self._timings(pre, (t2 - t1) * 1e3, (t3 - t2) * 1e3, total, detector_ms, n)
         return HandTrackerResult(
             timestamp, tuple(hands), timings, tuple(skipped), tuple(found), ran
         )
@@ -981,7 +981,13 @@ class HandTracker:
         return any(not s > 0 or abs(math.log(s) - ref) > gate for s in scales)
 
     def _timings(
-        self, pre: float, inf: float, post: float, total: float, detector: float = 0.0
+        self,
+        pre: float,
+        inf: float,
+        post: float,
+        total: float,
+        detector: float = 0.0,
+        crops: int = 0,
     ) -> FrameTimings:
         p50, p99 = self.budget.percentiles()
         return FrameTimings(
@@ -994,4 +1000,5 @@ class HandTracker:
             self.options.budget.budget_ms,
             self.budget.level,
             detector,
+            crops,
         )
