@@ -207,6 +207,7 @@ def fuse_views(
         for c, cam, t in zip(cands, cameras, transforms, strict=True)
     ]
     pairs: list[tuple[int, int, int, int]] = []
+    resize: list[dict[int, float]] = [{} for _ in range(n)]  # view -> candidate -> log factor
     for a in range(n):
         for b in range(a + 1, n):
             if rays[a] is None or rays[b] is None:
@@ -225,8 +226,12 @@ def fuse_views(
                 pairs.append((a, i, b, j))
                 if options.share_size:  # both boxes to the pair's mean metric size
                     half = 0.5 * log_ratio[i, j]
-                    boxes[a][i] = square_boxes(boxes[a][None, i], np.exp(half))[0]
-                    boxes[b][j] = square_boxes(boxes[b][None, j], np.exp(-half))[0]
+                    resize[a][i] = resize[a].get(i, 0.0) + half
+                    resize[b][j] = resize[b].get(j, 0.0) - half
+    for v, factors in enumerate(resize):  # each view's resized boxes in one call
+        if factors:
+            idx = np.array(list(factors))
+            boxes[v][idx] = square_boxes(boxes[v][idx], np.exp(np.array(list(factors.values()))))
     fused_score = [s.copy() for s in score]
     if options.lone_factor < 1 and n > 1:
         paired = {(a, i) for a, i, _, _ in pairs} | {(b, j) for _, _, b, j in pairs}

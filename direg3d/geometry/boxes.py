@@ -56,8 +56,9 @@ def _raise_box_error(boxes: np.ndarray, w: np.ndarray, h: np.ndarray, name: str,
     )
 
 
-def square_boxes(boxes: np.ndarray, scale: float = 1.0) -> np.ndarray:
-    """Square boxes (N, 4) about their centres with side ``scale * max(width, height)``."""
+def square_boxes(boxes: np.ndarray, scale: float | np.ndarray = 1.0) -> np.ndarray:
+    """Square boxes (N, 4) about their centres with side ``scale * max(width, height)``
+    (``scale`` a number or one per box, (N,))."""
     boxes = check_boxes(boxes)
     centre = 0.5 * (boxes[:, :2] + boxes[:, 2:])
     half = 0.5 * scale * np.maximum(boxes[:, 2] - boxes[:, 0], boxes[:, 3] - boxes[:, 1])
