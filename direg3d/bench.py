@@ -64,7 +64,7 @@ class BenchConfig:
     detector_model: Path | None = None  # default: the shipped int8 detector
     scene: str = "rendered"  # "rendered": a rendered two-hand sequence; "noise": noise frames
     scene_frames: int = 90  # frames of the rendered sequence (looped)
-    scene_seed: int = 11
+    scene_seed: int = 2  # a sequence whose two hands both cameras see on every frame
     pace_ms: float = 0.0  # a frame's start this long after the last one's (0: back to back)
 
     def __post_init__(self) -> None:

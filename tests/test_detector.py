@@ -209,6 +209,18 @@ def test_box_iou():
     assert box_iou([0, 0, 10, 10], [0, 0, 10, 10]) == 1
     assert box_iou([0, 0, 10, 10], [5, 0, 15, 10]) == pytest.approx(50 / 150)
     assert box_iou([0, 0, 10, 10], [20, 20, 30, 30]) == 0
+    # one pair (Python floats) gives exactly what the broadcast path gives, NaN and inf too
+    from direg3d.detector.decode import box_cover
+
+    rng = np.random.default_rng(4)
+    pairs = rng.uniform(-20, 120, (400, 2, 4))
+    pairs[::7, 1] = pairs[::7, 0] + rng.uniform(-3, 3, (len(pairs[::7]), 4))
+    pairs[::11, 0, 2] = np.nan
+    pairs[::13, 1, 3] = np.inf
+    for a, b in pairs:
+        for f in (box_iou, box_cover):
+            one, many = f(a, b), f(a[None], b[None])[0]
+            assert one == many or (np.isnan(one) and np.isnan(many))
 
 
 # ------------------------------------------------------------------ training, export, session

@@ -13,6 +13,7 @@ taken, so a confident hand can settle the side of a doubtful one.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -28,12 +29,28 @@ def _areas(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.nda
     """(intersection, area of a, area of b) of boxes (..., 4) (x0, y0, x1, y1), broadcast."""
     a = np.asarray(a, np.float64)
     b = np.asarray(b, np.float64)
+    if a.shape == b.shape == (4,):  # one pair, as the tracker asks many times a frame
+        pair = _pair_areas(*a.tolist(), *b.tolist())
+        if pair is not None:
+            return pair
     lo = np.maximum(a[..., :2], b[..., :2])
     hi = np.minimum(a[..., 2:], b[..., 2:])
-    inter = np.prod(np.clip(hi - lo, 0, None), axis=-1)
-    area_a = np.prod(np.clip(a[..., 2:] - a[..., :2], 0, None), axis=-1)
-    area_b = np.prod(np.clip(b[..., 2:] - b[..., :2], 0, None), axis=-1)
-    return inter, area_a, area_b
+    wh = np.maximum(hi - lo, 0.0)
+    da = np.maximum(a[..., 2:] - a[..., :2], 0.0)
+    db = np.maximum(b[..., 2:] - b[..., :2], 0.0)
+    return wh[..., 0] * wh[..., 1], da[..., 0] * da[..., 1], db[..., 0] * db[..., 1]
+
+
+def _pair_areas(ax0, ay0, ax1, ay1, bx0, by0, bx1, by1):
+    """:func:`_areas` of two boxes in Python floats (the same IEEE arithmetic, without NumPy's
+    per-call cost); None where a coordinate is NaN (NumPy's NaN rules then apply)."""
+    if math.isnan(ax0 + ay0 + ax1 + ay1 + bx0 + by0 + bx1 + by1):
+        return None
+    iw = max(min(ax1, bx1) - max(ax0, bx0), 0.0)
+    ih = max(min(ay1, by1) - max(ay0, by0), 0.0)
+    area_a = max(ax1 - ax0, 0.0) * max(ay1 - ay0, 0.0)
+    area_b = max(bx1 - bx0, 0.0) * max(by1 - by0, 0.0)
+    return np.float64(iw * ih), np.float64(area_a), np.float64(area_b)
 
 
 def box_iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:
