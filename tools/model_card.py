@@ -459,7 +459,18 @@ def write_card(a: argparse.Namespace) -> str:
                 f"{row['mono'][ratio]:.3f} | {row['stereo'][ratio]:.3f} |"
             )
     if bench:
-        lines += ["", "## Latency", "", "`direg3d-bench --crops 4` (two hands x two cameras):", ""]
+        scene = (
+            ", a rendered two-hand sequence with the hands' true boxes"
+            if bench.get("scene") == "rendered"
+            else ""
+        )
+        lines += [
+            "",
+            "## Latency",
+            "",
+            f"`direg3d-bench --crops 4` (two hands x two cameras{scene}):",
+            "",
+        ]
         for r in bench.get("models", []):
             e2e, inf = r["end_to_end_ms"], r["stages_ms"]["inference"]
             lines.append(
