@@ -15,6 +15,7 @@ user's two hands differ in size by a percent or two).
 
 from __future__ import annotations
 
+import statistics
 from collections import deque
 from dataclasses import dataclass
 
@@ -60,6 +61,7 @@ class MonoScaleCalibration:
     def __init__(self, settings: MonoScaleSettings | None = None) -> None:
         self.settings = settings or MonoScaleSettings()
         self._logs = {s: deque(maxlen=self.settings.window) for s in SIDES}
+        self._scales: dict[str, float | None] = {}  # scale() per side until the next sample
 
     def add(self, side: str, mono_virtual: np.ndarray, stereo_virtual: np.ndarray) -> bool:
         """One view of a stereo hand: its mono keypoints and the stereo keypoints (21, 3), both in
@@ -72,6 +74,7 @@ class MonoScaleCalibration:
         if not s > 0 or abs(np.log(s)) > self.settings.max_log_ratio:
             return False
         self._logs[side].append(float(np.log(s)))
+        self._scales.clear()  # a side may borrow the other's samples
         return True
 
     def samples(self, side: str) -> int:
@@ -82,13 +85,19 @@ class MonoScaleCalibration:
         ``min_samples``); None while there are too few samples or calibration is disabled."""
         if not self.settings.enabled:
             return None
+        if side not in self._scales:  # a median of up to `window` samples: once per sample
+            self._scales[side] = self._median_scale(side)
+        return self._scales[side]
+
+    def _median_scale(self, side: str) -> float | None:
         logs = list(self._logs[side])
         if len(logs) < self.settings.min_samples:
             logs = [v for s in SIDES for v in self._logs[s]]
         if len(logs) < self.settings.min_samples:
             return None
-        return float(np.exp(np.median(logs)))
+        return float(np.exp(statistics.median(logs)))  # np.median's value, a third the time
 
     def reset(self) -> None:
         for d in self._logs.values():
             d.clear()
+        self._scales.clear()

@@ -551,14 +551,15 @@ class HandTracker:
         """Each tracked hand's predicted box (raw px) by (camera, side), in the cameras with a
         frame (none without ``detection_free``)."""
         predicted: dict[tuple[int, str], np.ndarray] = {}
-        if self.options.detection_free:
-            for side, hand in self._last.items():
-                for k in range(len(self.cameras)):
-                    if images[k] is None:
-                        continue
-                    box = self._predict_box(k, hand)
-                    if box is not None:
-                        predicted[(k, side)] = box
+        if not self.options.detection_free or not self._last:
+            return predicted
+        hands = list(self._last.values())
+        cams = [k for k in range(len(self.cameras)) if images[k] is not None]
+        boxes = {k: self._predict_boxes(k, hands) for k in cams}  # one projection a camera
+        for j, side in enumerate(self._last):
+            for k in cams:
+                if boxes[k][j] is not None:
+                    predicted[(k, side)] = boxes[k][j]
         return predicted
 
     def _owner(self, d: Detection, predicted: dict) -> str:
@@ -651,22 +652,30 @@ class HandTracker:
         self._unconfirmed[side] = 0
         self._held[side] = 0
 
-    def _predict_box(self, k: int, hand: HandResult) -> np.ndarray | None:
-        """Next frame's box: the previous 3D hand projected into camera k."""
+    def _predict_boxes(self, k: int, hands: list[HandResult]) -> list[np.ndarray | None]:
+        """Next frame's boxes: the previous 3D hands projected into camera k (None for a hand
+        it does not see), in one projection."""
         t = self._t_rig_cam[k]
-        pc = (hand.keypoints - t[:3, 3]) @ t[:3, :3]
-        pix, valid = self.cameras[k].project(pc)
+        n = len(hands[0].keypoints)
+        pc = (np.concatenate([h.keypoints for h in hands]) - t[:3, 3]) @ t[:3, :3]
         cam = self.cameras[k]
+        pix, valid = cam.project(pc)
         inside = valid & cam.in_image(pix)
-        if inside.sum() < 10:
-            return None
-        p = pix[inside]
-        lo, hi = p.min(0), p.max(0)
-        c = 0.5 * (lo + hi)
-        if not cam.in_lens(c):  # no virtual camera for a centre past the valid angle
-            return None
-        half = 0.5 * self.options.tracking_padding * (hi - lo).max()
-        return np.array([c[0] - half, c[1] - half, c[0] + half, c[1] + half])
+        out: list[np.ndarray | None] = []
+        for j in range(len(hands)):
+            mine = inside[j * n : (j + 1) * n]
+            if mine.sum() < 10:
+                out.append(None)
+                continue
+            p = pix[j * n : (j + 1) * n][mine]
+            lo, hi = p.min(0), p.max(0)
+            c = 0.5 * (lo + hi)
+            if not cam.in_lens(c):  # no virtual camera for a centre past the valid angle
+                out.append(None)
+                continue
+            half = 0.5 * self.options.tracking_padding * (hi - lo).max()
+            out.append(np.array([c[0] - half, c[1] - half, c[0] + half, c[1] + half]))
+        return out
 
     # ------------------------------------------------------------------ one frame
     def track(
@@ -781,7 +790,7 @@ class HandTracker:
 
     def _views(self, crops: list[_Crop], skipped: list[str]):
         """``prepare_views`` of the crops; a box it refuses (a centre a rounding past the lens'
-        valid angle: _collect and _predict_box test the centre, not the mirrored one) is
+        valid angle: _collect and _predict_boxes test the centre, not the mirrored one) is
         skipped alone, and the frame's other hands go on. Returns (crops, views or None)."""
 
         def views_of(cs: list[_Crop]):
