@@ -7,8 +7,8 @@ RSS and model size, and a latency histogram PNG. ``--soak N`` instead runs N fra
 memory and p99 over time.
 
 The frames (``--scene``): ``rendered`` (default) is a rendered two-hand sequence through the
-default rig (``synth/sequence.py``, ``--scene-frames`` frames, looped, the tracker reset at each
-loop), what a user's camera gives: without ``--detector`` the tracker gets the hands' true boxes
+default rig (``synth/sequence.py``, ``--scene-frames`` frames played back and forth), what a
+user's camera gives: without ``--detector`` the tracker gets the hands' true boxes
 (at most ``--crops`` a frame: right hand in both cameras, then left), with ``--detector`` it gets
 the frames alone and its built-in detector runs on every frame, with its verifier and side check
 on the candidates the frames really give (its own stage, ``stages_ms.detector``). ``noise`` is
@@ -231,18 +231,26 @@ def _tracker_options(cfg: BenchConfig, scene: _Scene, model: str) -> HandTracker
     )
 
 
+def _frame_index(i: int, n: int) -> int:
+    """Frame ``i`` of a sequence of ``n`` played forward, back and forward again (the hands
+    reverse, as hands do, instead of jumping back to where they started)."""
+    period = max(2 * n - 2, 1)
+    j = i % period
+    return j if j < n else period - j
+
+
 def _frames(tracker, scene: _Scene, cfg: BenchConfig, count: int, start: int = 0):
-    """Tracks ``count`` frames of the scene (looped, the tracker reset at each loop start),
-    paced ``cfg.pace_ms`` apart; yields each frame's result."""
+    """Tracks frames ``start`` .. ``start + count - 1`` of the scene (played back and forth,
+    one tracker throughout: hands appear once, at the start), paced ``cfg.pace_ms`` apart;
+    yields each frame's result."""
     n = len(scene.frames)
     due = time.perf_counter()
     for i in range(start, start + count):
         if cfg.pace_ms:
             due += cfg.pace_ms / 1e3
             time.sleep(max(due - time.perf_counter(), 0.0))
-        if not scene.noise and i % n == 0:
-            tracker.reset()
-        yield tracker.track(scene.frames[i % n], scene.detections[i % n], i / 30)
+        k = _frame_index(i, n)
+        yield tracker.track(scene.frames[k], scene.detections[k], i / 30)
 
 
 def bench_model(model: str, cfg: BenchConfig) -> dict:
@@ -264,7 +272,7 @@ def bench_model(model: str, cfg: BenchConfig) -> dict:
         for i, res in enumerate(_frames(tracker, scene, cfg, cfg.frames, cfg.warmup)):
             r = res.timings
             crops.append(r.crops)
-            images = [scene.frames[(cfg.warmup + i) % n][name] for name in rig.names]
+            images = [scene.frames[_frame_index(cfg.warmup + i, n)][name] for name in rig.names]
             v = c = 0.0
             if verifier is not None:  # its worst case, timed beside the frame
                 t0 = time.perf_counter()
