@@ -359,8 +359,9 @@ def test_options_rejected_at_creation(setup):
 
 def test_budget_sheds_and_recovers():
     b = LatencyBudget(BudgetSettings(budget_ms=5.0, window=30, hold=30))
-    for _ in range(40):
-        b.update(8.0, True)
+    with pytest.warns(RuntimeWarning, match=r"over budget_ms 5, so the tracker sheds"):
+        for _ in range(40):
+            b.update(8.0, True)
     assert b.level == 1
     for _ in range(40):
         b.update(8.0, True)

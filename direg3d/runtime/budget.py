@@ -15,6 +15,7 @@ the old timings describe another workload.
 
 from __future__ import annotations
 
+import warnings
 from collections import deque
 from dataclasses import dataclass
 
@@ -50,6 +51,7 @@ class LatencyBudget:
         self.times: deque[float] = deque(maxlen=settings.window)
         self.level = 0
         self._since_change = 0
+        self._warned = False
 
     def percentiles(self) -> tuple[float, float]:
         """(p50, p99) of the window, nearest rank (a sort of <= window floats: microseconds)."""
@@ -70,6 +72,17 @@ class LatencyBudget:
             return
         _, p99 = self.percentiles()
         if p99 > s.budget_ms and self.level < MAX_SHED_LEVEL:
+            if not self._warned:  # once per tracker: shedding costs accuracy
+                self._warned = True
+                warnings.warn(
+                    f"latency budget: the last {len(self.times)} frames' p99 {p99:.1f} ms is "
+                    f"over budget_ms {s.budget_ms:g}, so the tracker sheds work (level "
+                    f"{self.level + 1}: no stereo head and no detector refresh while tracked; "
+                    "much less accurate). Set BudgetSettings(budget_ms=...) to your app's frame "
+                    "budget, or enabled=False.",
+                    RuntimeWarning,
+                    stacklevel=4,
+                )
             self._change(self.level + 1)
         elif p99 < s.recover_fraction * s.budget_ms and self.level > 0:
             self._change(self.level - 1)
