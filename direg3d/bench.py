@@ -38,7 +38,7 @@ import numpy as np
 from direg3d.configfile import from_namespace
 from direg3d.detector.decode import Candidates
 from direg3d.detector.frames import quarter_turns
-from direg3d.geometry import default_rig
+from direg3d.geometry import Rig, default_rig
 from direg3d.machine import cpu_description
 from direg3d.runtime.budget import BudgetSettings
 from direg3d.runtime.detector import DetectorOptions
@@ -63,7 +63,7 @@ class BenchConfig:
     detector: bool = False
     detector_model: Path | None = None  # default: the shipped int8 detector
     scene: str = "rendered"  # "rendered": a rendered two-hand sequence; "noise": noise frames
-    scene_frames: int = 90  # frames of the rendered sequence (looped)
+    scene_frames: int = 90  # frames of the rendered sequence (played back and forth)
     scene_seed: int = 2  # a sequence whose two hands both cameras see on every frame
     pace_ms: float = 0.0  # a frame's start this long after the last one's (0: back to back)
 
@@ -125,7 +125,7 @@ class _Scene:
     """The bench's input: a rig, frames by camera name per frame, the detections passed with
     each frame (None: the frames alone), and whether it is the noise input."""
 
-    rig: object
+    rig: Rig
     frames: list[dict[str, np.ndarray]]
     detections: list[list[Detection] | None]
     noise: bool
