@@ -83,19 +83,12 @@ def distinct(boxes: np.ndarray, order) -> list[int]:
     order = [int(k) for k in order]
     if len(order) < 2:
         return order
-    rows = np.asarray(boxes, np.float64).tolist()  # K <= a few: pairs in Python floats
+    b = np.asarray(boxes, np.float64)
     kept: list[int] = []
     for k in order:
-        if all(_pair_iou(rows[k], rows[j]) < SAME_HAND_IOU for j in kept):
+        if all(box_iou(b[k], b[j]) < SAME_HAND_IOU for j in kept):  # one pair: Python floats
             kept.append(k)
     return kept
-
-
-def _pair_iou(a: list[float], b: list[float]) -> float:
-    """:func:`box_iou` of two boxes given as lists of floats."""
-    pair = _pair_areas(*a, *b)
-    inter, area_a, area_b = pair if pair is not None else _areas(np.array(a), np.array(b))
-    return float(inter / np.maximum(area_a + area_b - inter, 1e-12))
 
 
 def _log_p(p: float) -> float:

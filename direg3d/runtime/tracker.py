@@ -47,6 +47,7 @@ import numpy as np
 from direg3d.detector.decode import box_cover, box_iou, sigmoid
 from direg3d.detector.verify import HandVerifier
 from direg3d.geometry import Rig, default_rig
+from direg3d.geometry.boxes import square_boxes
 from direg3d.geometry.mirror import MIRROR_CAMERA, mirror_transform
 from direg3d.geometry.ray_fusion import RayFusionSettings, fuse_frame
 from direg3d.geometry.stereo import stereo_extrinsics
@@ -396,8 +397,7 @@ class HandTracker:
             for i, c in enumerate(crops):
                 if c.from_detection:
                     continue
-                m, h = 0.5 * (c.box[:2] + c.box[2:]), 0.5 * f * (c.box[2:] - c.box[:2])
-                box = np.r_[m - h, m + h]
+                box = square_boxes(c.box, f)[0]
                 if all(
                     box_iou(box, o.box) <= 0.0
                     for o in crops
@@ -577,20 +577,20 @@ class HandTracker:
                     return s
         return d.side
 
-    def _occluded(self, found, ran: tuple[str, ...], detections, predicted: dict) -> set[str]:
+    def _occluded(self, owners, ran: tuple[str, ...], detections, predicted: dict) -> set[str]:
         """The tracked sides to hold this frame (``DetectorOptions.hold_occluded``): the
         detector ran and boxed no hand of theirs (``_owner``), nor was one passed, and in every
         camera it looked at where the track has a predicted box, at least ``HOLD_COVER`` of
         that box lies inside a detector box of another tracked side's hand (a box of an
         untracked side over it may be this hand mislabelled); a side held past the limit in a row
         is lost. While the detector does not run, a held side stays held (and counts). Held
-        sides are not counted as unconfirmed (``_expire_unconfirmed``) and get no crops."""
+        sides are not counted as unconfirmed (``_expire_unconfirmed``) and get no crops.
+        ``owners``: the frame's detector boxes with their ``_owner``."""
         limit = self.options.detector.hold_occluded
         held: set[str] = set()
         if not limit or not self._last:
             return held
         passed = {d.side for d in detections or ()}
-        owners = [(d, self._owner(d, predicted)) for d in found]
         for side in list(self._last):
             if side in passed:
                 under = False
@@ -626,7 +626,7 @@ class HandTracker:
                 held.add(side)
         return held
 
-    def _expire_unconfirmed(self, found, ran, detections, predicted: dict, held=()) -> None:
+    def _expire_unconfirmed(self, owners, ran, detections, held=()) -> None:
         """Drop a track that the detector has run past ``unconfirmed_frames`` times in a row
         without a box of its hand (nor a passed detection of it): its predicted boxes have
         drifted off the hand, or it was born on something else. A detector box is the hand
@@ -637,7 +637,7 @@ class HandTracker:
                 self._unconfirmed[side] = 0
         if not ran or not limit:
             return
-        boxed = {self._owner(d, predicted) for d in found} | {d.side for d in detections or ()}
+        boxed = {o for _, o in owners} | {d.side for d in detections or ()}
         for side in list(self._last):
             if side in held:  # under the other hand: held, its own limit
                 continue
@@ -733,8 +733,9 @@ class HandTracker:
         if ran and self.options.detector.verify_tracks:
             found = found + self._verified_tracks(images, found, ran, predicted)
         detector_ms = (time.perf_counter() - td) * 1e3 if ran else 0.0
-        held = self._occluded(found, ran, detections, predicted)
-        self._expire_unconfirmed(found, ran, detections, predicted, held)
+        owners = [(d, self._owner(d, predicted)) for d in found]  # once: both rules ask
+        held = self._occluded(owners, ran, detections, predicted)
+        self._expire_unconfirmed(owners, ran, detections, held)
         predicted = {
             key: b for key, b in predicted.items() if key[1] in self._last and key[1] not in held
         }
