@@ -387,7 +387,7 @@ def test_bad_timestamps_raise_and_leave_the_tracker_as_it_was(setup):
     with make(setup, **opts) as fresh, make(setup, **opts) as tracker:
         tracker.track(setup["frames"], setup["dets"], 0.0)
         fresh.track(setup["frames"], setup["dets"], 0.0)
-        for bad in (float("nan"), float("inf"), -1.0, None, "0.1", True):
+        for bad in (float("nan"), float("inf"), -1.0, "0.1", True):
             with pytest.raises(ValueError, match="timestamp"):
                 tracker.track(setup["frames"], setup["dets"], bad)
         a = tracker.track(setup["frames"], setup["dets"], 1 / 30)
@@ -396,6 +396,19 @@ def test_bad_timestamps_raise_and_leave_the_tracker_as_it_was(setup):
         for ha, hb in zip(a.hands, b.hands, strict=True):
             np.testing.assert_array_equal(ha.keypoints, hb.keypoints)
             assert np.isfinite(ha.keypoints).all()
+
+
+def test_no_timestamp_means_the_monotonic_clock_at_the_call(setup):
+    import time
+
+    with make(setup) as tracker:
+        before = time.monotonic()
+        first = tracker.track(setup["frames"], setup["dets"])
+        second = tracker.track(setup["frames"], setup["dets"])
+        assert before <= first.timestamp <= second.timestamp <= time.monotonic()
+        assert len(second.hands) > 0
+        with pytest.raises(ValueError, match="previous frame"):  # another clock, gone back
+            tracker.track(setup["frames"], setup["dets"], 0.0)
 
 
 def test_editing_a_result_does_not_move_the_track(setup):

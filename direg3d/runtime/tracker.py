@@ -689,8 +689,10 @@ class HandTracker:
         ``detections``: your detector's boxes, or None to let the built-in detector find the
         hands (``HandTrackerOptions.detector``).
 
-        ``timestamp``: seconds, finite and not before the previous frame's (``reset()`` starts
-        a new sequence). Bad input raises ``ValueError`` before anything changes, so the next
+        ``timestamp``: the frame's capture time in seconds, finite and not before the previous
+        frame's (``reset()`` starts a new sequence); None: ``time.monotonic()`` at the call,
+        for live frames tracked as they arrive (pass the camera's own timestamps for recorded
+        frames, and do not mix the two clocks in one sequence). Bad input raises ``ValueError`` before anything changes, so the next
         valid frame is tracked as if the bad one never came. One tracker serves one thread at a
         time: a call entered while another runs raises ``RuntimeError`` (use a tracker per
         thread, or serialise the calls).
@@ -714,6 +716,8 @@ class HandTracker:
         if self.model.session is None:
             raise ValueError("tracker: closed; create a new HandTracker")
         t0 = time.perf_counter()
+        if timestamp is None:
+            timestamp = time.monotonic()
         if isinstance(timestamp, bool) or not isinstance(timestamp, (int, float, np.number)):
             raise ValueError(f"timestamp: expected seconds as a number, got {timestamp!r}")
         if not math.isfinite(float(timestamp)):
