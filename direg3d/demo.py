@@ -29,6 +29,8 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
+import warnings
 from dataclasses import dataclass, replace
 from pathlib import Path
 
@@ -105,6 +107,7 @@ def _track_sequence(config: DemoConfig, tracker, model, seed: int, picture: bool
     # a detector that misses 30 % of the time: detection-free tracking fills those frames
     detector = DetectorSimulation(miss_p=0.3, truncate_p=0.0)
     out = {"mono": [], "stereo": [], "latency": [], "pre_post": [], "lost": 0, "tracking": 0}
+    out["shed"] = 0  # frames the latency budget shed work on
     out["other_hand"] = 0
     out["held"] = []  # errors of the hand-frames held under the other hand (mm)
     out.update(visible=0, from_detector=0, labels=[], scores=[], boxes=[], detector_ms=[])
@@ -141,6 +144,7 @@ def _track_sequence(config: DemoConfig, tracker, model, seed: int, picture: bool
             out["boxes"].append(boxes[ran])
             out["detector_ms"].append(res.timings.detector_ms)
         out["latency"].append(res.timings.total_ms)
+        out["shed"] += res.timings.shed_level > 0
         out["pre_post"].append(res.timings.preprocess_ms + res.timings.postprocess_ms)
         out["tracking"] += sum(not h.from_detection for h in res.hands)
         for hr in res.hands:
@@ -240,11 +244,16 @@ def run(config: DemoConfig) -> dict:
     if config.model is not None:
         opts = replace(opts, model_path=config.model)
     runs = []
-    for s in range(config.sequences):
-        # a fresh tracker per sequence (tracks, filters and latency budget): sequence k of N
-        # gives what a run of its own with seed + k gives
-        with HandTracker.create(opts) as tracker:
-            runs.append(_track_sequence(config, tracker, model, config.seed + s, s == 0))
+    with warnings.catch_warnings():
+        # the summary counts the frames shed (frames_shed): the tracker's warning of its first
+        # shed would otherwise come once per sequence, and at the default 60 frames it comes
+        # on the last frame, before a shed that no frame then runs at
+        warnings.filterwarnings("ignore", "latency budget", RuntimeWarning)
+        for s in range(config.sequences):
+            # a fresh tracker per sequence (tracks, filters and latency budget): sequence k of N
+            # gives what a run of its own with seed + k gives
+            with HandTracker.create(opts) as tracker:
+                runs.append(_track_sequence(config, tracker, model, config.seed + s, s == 0))
     config.out.mkdir(parents=True, exist_ok=True)
     path = config.out / "demo.png"
     strip = np.concatenate(runs[0]["shots"], axis=0)
@@ -287,6 +296,8 @@ def run(config: DemoConfig) -> dict:
             "p50": round(float(np.median(lat)), 2),
             "p99": round(float(np.percentile(lat, 99)), 2),
         },
+        "latency_budget_ms": tracker.options.budget.budget_ms,
+        "frames_shed": sum(r["shed"] for r in runs),
         "pre_plus_post_ms_p50": round(
             float(np.median([p for r in runs for p in r["pre_post"]])), 3
         ),
@@ -413,6 +424,13 @@ def main(argv: list[str] | None = None) -> None:
     except ValueError as exc:  # a missing or unreadable model names itself
         raise SystemExit(f"direg3d-demo: {exc}") from None
     print(json.dumps(summary, indent=1))
+    if summary["frames_shed"]:
+        print(
+            f"direg3d-demo: the latency budget ({summary['latency_budget_ms']:g} ms) shed work on "
+            f"{summary['frames_shed']} of {summary['frames'] * summary['sequences']} frames (no stereo "
+            "head, no detector refresh while tracked); the figures above include them",
+            file=sys.stderr,
+        )
 
 
 if __name__ == "__main__":

@@ -37,6 +37,7 @@ def test_summary_counts_and_picture(two_sequences):
     # the shipped model tracks the demo's hands to centimetres, not metres
     assert 0 < s["mkpe_mm"] < 100
     assert s["latency_ms"]["p50"] > 0
+    assert s["frames_shed"] == 0 and s["latency_budget_ms"] == 9.0  # 6 frames: never shed
 
 
 def test_overall_mkpe_pools_the_sequences_and_first_matches_a_single_run(two_sequences, tmp_path):

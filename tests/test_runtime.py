@@ -371,6 +371,18 @@ def test_budget_sheds_and_recovers():
     assert b.level == 0
 
 
+def test_a_frame_reports_the_shed_level_it_ran_at(setup):
+    budget = BudgetSettings(budget_ms=1e-3, window=10, hold=10)  # over budget on every frame
+    with make(setup, budget=budget) as tracker:
+        with pytest.warns(RuntimeWarning, match="sheds work"):
+            levels = [
+                tracker.track(setup["frames"], setup["dets"], i / 30).timings.shed_level
+                for i in range(12)
+            ]
+    # the 10th frame fills the window and raises the level: the 11th is the first shed one
+    assert levels == [0] * 10 + [1, 1]
+
+
 def test_one_euro_smooths_jitter_and_follows_motion():
     rng = np.random.default_rng(0)
     f = OneEuroFilter(OneEuroSettings())

@@ -93,7 +93,7 @@ class FrameTimings:
     rolling_p50_ms: float = 0.0
     rolling_p99_ms: float = 0.0
     budget_ms: float = 0.0
-    shed_level: int = 0
+    shed_level: int = 0  # the latency budget's level this frame ran at (runtime/budget.py)
     detector_ms: float = 0.0  # the built-in detector (0 on frames it did not run)
     crops: int = 0  # crops the hand model ran on (0: it did not run)
 

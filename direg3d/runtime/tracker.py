@@ -754,7 +754,7 @@ class HandTracker:
                 self._lose(side)
             hands = self._hold(held, [])
             total = (time.perf_counter() - t0) * 1e3
-            timings = self._timings(total - detector_ms, 0, 0, total, detector_ms)
+            timings = self._timings(level, total - detector_ms, 0, 0, total, detector_ms)
             return HandTrackerResult(
                 timestamp, tuple(hands), timings, tuple(skipped), tuple(found), ran
             )
@@ -775,7 +775,9 @@ class HandTracker:
         total = (t3 - t0) * 1e3
         self.budget.update(total, True)
         pre = (t1 - t0) * 1e3 - detector_ms
-        timings = self._timings(pre, (t2 - t1) * 1e3, (t3 - t2) * 1e3, total, detector_ms, n)
+        timings = self._timings(
+            level, pre, (t2 - t1) * 1e3, (t3 - t2) * 1e3, total, detector_ms, n
+        )
         return HandTrackerResult(
             timestamp, tuple(hands), timings, tuple(skipped), tuple(found), ran
         )
@@ -996,6 +998,7 @@ class HandTracker:
 
     def _timings(
         self,
+        level: int,
         pre: float,
         inf: float,
         post: float,
@@ -1012,7 +1015,7 @@ class HandTracker:
             p50,
             p99,
             self.options.budget.budget_ms,
-            self.budget.level,
+            level,
             detector,
             crops,
         )
