@@ -775,9 +775,7 @@ class HandTracker:
         total = (t3 - t0) * 1e3
         self.budget.update(total, True)
         pre = (t1 - t0) * 1e3 - detector_ms
-        timings = self._timings(
-            level, pre, (t2 - t1) * 1e3, (t3 - t2) * 1e3, total, detector_ms, n
-        )
+        timings = self._timings(level, pre, (t2 - t1) * 1e3, (t3 - t2) * 1e3, total, detector_ms, n)
         return HandTrackerResult(
             timestamp, tuple(hands), timings, tuple(skipped), tuple(found), ran
         )
