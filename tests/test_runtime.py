@@ -371,6 +371,19 @@ def test_budget_sheds_and_recovers():
     assert b.level == 0
 
 
+def test_budget_judges_a_full_window_so_one_slow_frame_does_not_shed():
+    b = LatencyBudget(BudgetSettings())  # 9 ms, 120 frames
+    b.update(20.0, True)  # a frame that started a track
+    for _ in range(200):
+        b.update(8.0, True)
+    assert b.level == 0
+    b = LatencyBudget(BudgetSettings())
+    with pytest.warns(RuntimeWarning):
+        for i in range(120):
+            b.update(10.0, True)
+            assert b.level == (1 if i == 119 else 0)  # judged once the window is full
+
+
 def test_a_frame_reports_the_shed_level_it_ran_at(setup):
     budget = BudgetSettings(budget_ms=1e-3, window=10, hold=10)  # over budget on every frame
     with make(setup, budget=budget) as tracker:

@@ -10,7 +10,11 @@ Policy (documented in docs/ARCHITECTURE.md). Shed levels, each cheaper than the 
 The level rises by one when the rolling p99 over the last ``window`` frames exceeds the budget
 and falls by one when the p99 is below ``recover_fraction`` of the budget, each at most once per
 ``hold`` frames so that the level does not flap. The window restarts on every change, because
-the old timings describe another workload.
+the old timings describe another workload, and the p99 is judged only on a full window: of
+fewer frames (nearest rank: 100 or fewer) it is their maximum, which one frame that starts a
+track (the side check's runs, about 1.7x a tracked frame) sets. Judged on the first 60 frames,
+a budget that the tracked frames met with room (p99 13-15 ms against 18 ms, the 2-core AVX2
+AMD EPYC) shed 127 and 180 of 1,200 frames for 2.1-2.3 mm of MKPE (``docs/experiments.md``).
 """
 
 from __future__ import annotations
@@ -68,7 +72,7 @@ class LatencyBudget:
         s = self.settings
         self.times.append(total_ms)
         self._since_change += 1
-        if not s.enabled or len(self.times) < min(s.window, 30) or self._since_change < s.hold:
+        if not s.enabled or len(self.times) < s.window or self._since_change < s.hold:
             return
         _, p99 = self.percentiles()
         if p99 > s.budget_ms and self.level < MAX_SHED_LEVEL:
