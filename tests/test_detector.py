@@ -892,3 +892,15 @@ def test_a_stereo_result_whose_views_disagree_in_scale_is_no_hand(scene):
     tracker._mono_scale = None
     tracker.options = replace(tracker.options, stereo_scale_gate=None)
     assert not tracker._scale_disagrees("right", scales(1.0, 2.0))
+
+
+@pytest.mark.parametrize("size", [(640, 480), (640, 512), (1280, 1024), (720, 540)])
+def test_area_shrink_gives_opencvs_one_area_resize(size):
+    from direg3d.detector.frames import _shrunk_size, area_shrink
+
+    rng = np.random.default_rng(sum(size))
+    image = rng.integers(0, 256, size[::-1], dtype=np.uint8)
+    image[:8, :8] = np.arange(64).reshape(8, 8) % 2 * 255  # blocks whose mean is a tie
+    w, h = _shrunk_size(*size, 160)
+    expected = cv2.resize(image, (w, h), interpolation=cv2.INTER_AREA)
+    np.testing.assert_array_equal(area_shrink(image, w, h), expected)

@@ -83,6 +83,23 @@ def detector_view(
     return canvas, canvas_affine(image.shape[1], image.shape[0], turns, size)
 
 
+def area_shrink(image: np.ndarray, width: int, height: int) -> np.ndarray:
+    """``image`` (h, w) uint8 area-averaged down to (height, width), as one OpenCV area resize.
+
+    OpenCV's area resize has a vectorised path for a factor of 2 alone and runs a factor of 4
+    slower, so where both sides shrink by 4 (640x480 -> 160x120, 640x512 -> 160x128) it halves
+    twice in float32 and rounds once, half to even, as the one resize does: the same grey
+    levels, 0.14 -> 0.10 ms here (the 2-core AVX2 AMD EPYC). At 8x (1280x1024) the float32 copy
+    costs what it saves; halving in uint8 would save 0.3 ms a camera there but rounds at every
+    step (a pixel one grey level off; the Quest-3-like rig's detector AP50 0.003 lower)."""
+    h, w = image.shape
+    if w != 4 * width or h != 4 * height:
+        return cv2.resize(image, (width, height), interpolation=cv2.INTER_AREA)
+    x = cv2.resize(image.astype(np.float32), (2 * width, 2 * height), interpolation=cv2.INTER_AREA)
+    x = cv2.resize(x, (width, height), interpolation=cv2.INTER_AREA)
+    return np.rint(x).astype(np.uint8)
+
+
 def fill_canvas(
     image: np.ndarray, turns: int = 0, size: int = DETECTOR_SIZE, out: np.ndarray | None = None
 ) -> np.ndarray:
@@ -94,7 +111,7 @@ def fill_canvas(
             f"of shape {getattr(image, 'shape', None)}"
         )
     nw, nh = _shrunk_size(image.shape[1], image.shape[0], size)
-    small = turn_image(cv2.resize(image, (nw, nh), interpolation=cv2.INTER_AREA), turns)
+    small = turn_image(area_shrink(image, nw, nh), turns)
     if out is None:
         out = np.zeros((size, size), np.uint8)
     else:
