@@ -1,5 +1,5 @@
 """``direg3d-bench --crops 4 [--detector [PATH]] [--model int8|fp32|PATH ...] [--threads N]
-[--frames N] [--scene rendered|noise] [--pace-ms MS] [--json F]``.
+[--frames N] [--scene rendered|noise] [--rig FILE] [--pace-ms MS] [--json F]``.
 
 End-to-end ``HandTracker.track`` latency, per stage p50/p90/p99/max, the share of frames within
 the budget, fp32 and int8 (and torch eager where torch is installed) side by side in one run,
@@ -7,7 +7,8 @@ RSS and model size, and a latency histogram PNG. ``--soak N`` instead runs N fra
 memory and p99 over time.
 
 The frames (``--scene``): ``rendered`` (default) is a rendered two-hand sequence through the
-default rig (``synth/sequence.py``, ``--scene-frames`` frames played back and forth), what a
+default rig or ``--rig FILE`` (your headset's: its cameras' resolution sets the detector's and
+the verifier's cost; ``synth/sequence.py``, ``--scene-frames`` frames played back and forth), what a
 user's camera gives: without ``--detector`` the tracker gets the hands' true boxes
 (at most ``--crops`` a frame: right hand in both cameras, then left), with ``--detector`` it gets
 the frames alone and its built-in detector runs on every frame, with its verifier and side check
@@ -66,10 +67,16 @@ class BenchConfig:
     scene_frames: int = 90  # frames of the rendered sequence (played back and forth)
     scene_seed: int = 2  # a sequence whose two hands both cameras see on every frame
     pace_ms: float = 0.0  # a frame's start this long after the last one's (0: back to back)
+    rig: Path | None = None  # the rendered scene's rig (JSON or Kalibr camchain; default rig)
 
     def __post_init__(self) -> None:
         if self.scene not in ("rendered", "noise"):
             raise ValueError(f"scene: expected 'rendered' or 'noise', got {self.scene!r}")
+        if self.rig is not None and self.scene == "noise":
+            raise ValueError(
+                "rig: a rig is for the rendered scene (the noise scene's boxes are the default "
+                "rig's)"
+            )
         if self.scene_frames < 2:
             raise ValueError(f"scene_frames: expected >= 2, got {self.scene_frames}")
         if not self.pace_ms >= 0:
@@ -146,7 +153,7 @@ def _scene(cfg: BenchConfig) -> _Scene:
             "--scene noise needs only the runtime"
         ) from None
 
-    rig = default_rig()
+    rig = default_rig() if cfg.rig is None else Rig.read(cfg.rig)
     model = HandModel.default()
     rng = np.random.default_rng(cfg.scene_seed)
     n = min(cfg.scene_frames, cfg.warmup + max(cfg.frames, cfg.soak))
@@ -309,6 +316,10 @@ def bench_model(model: str, cfg: BenchConfig) -> dict:
         "path": str(path),
         "size_bytes": path.stat().st_size,
         "scene": cfg.scene,
+        "rig": {
+            "name": rig.name,
+            "cameras": {rc.name: [rc.camera.width, rc.camera.height] for rc in rig},
+        },
         "crops_per_frame": {
             str(k): int(m) for k, m in enumerate(np.bincount(crops, minlength=5)) if m
         },
@@ -437,6 +448,7 @@ def run(cfg: BenchConfig) -> dict:
         out = {
             "crops": cfg.crops,
             "scene": cfg.scene,
+            "rig": first["rig"],
             "pace_ms": cfg.pace_ms,
             "crops_per_frame": first["crops_per_frame"],
             "detector": first["detector"],
@@ -497,6 +509,13 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--scene-seed", type=int, default=d.scene_seed)
     p.add_argument(
         "--pace-ms", type=float, default=d.pace_ms, help="start frames this far apart (0: at once)"
+    )
+    p.add_argument(
+        "--rig",
+        type=Path,
+        default=None,
+        help="render the scene through this rig (direg3d JSON or Kalibr camchain); default: the "
+        "default rig",
     )
     a = p.parse_args(argv)
     try:

@@ -34,7 +34,22 @@ def test_bench_detector_on_noise_frames_adds_the_verifiers_worst_case(tmp_path, 
     assert stages["detector"]["p50"] >= stages["verifier_worst_case"]["p50"] > 0
 
 
-@pytest.mark.parametrize("bad", [{"scene": "video"}, {"scene_frames": 1}, {"pace_ms": -1.0}])
+def test_bench_renders_through_a_given_rig(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    quest = Path(__file__).parent / "fixtures" / "quest3-like-rig-1280x1024.json"
+    cfg = BenchConfig(
+        crops=4, frames=3, warmup=1, scene_frames=4, models=("int8",), torch_eager=False,
+        detector=True, rig=quest,
+    )  # fmt: skip
+    out = run(cfg)
+    assert out["rig"]["cameras"] == {"left": [1280, 1024], "right": [1280, 1024]}
+    assert sum(out["crops_per_frame"].values()) == 3 and out["stages_ms"]["detector"]["p50"] > 0
+
+
+@pytest.mark.parametrize(
+    "bad",
+    [{"scene": "video"}, {"scene_frames": 1}, {"pace_ms": -1.0}, {"rig": Path("r.json")}],
+)
 def test_bench_config_names_the_bad_argument(bad):
     with pytest.raises(ValueError, match=next(iter(bad))):
-        BenchConfig(**bad)
+        BenchConfig(**({"scene": "noise"} if "rig" in bad else {}), **bad)

@@ -202,6 +202,19 @@ class Rig:
             raise ValueError(f"{path}: expected a JSON object at the top level")
         return cls.from_dict(data, str(path))
 
+    @classmethod
+    def read(cls, path: str | Path) -> Rig:
+        """A rig file of either kind: a Kalibr camchain (``.yaml`` / ``.yml`` with ``cam0``,
+        :meth:`from_kalibr`) or direg3d JSON (:meth:`load`); an unreadable one raises
+        ``ValueError`` naming the file."""
+        path = Path(path)
+        try:
+            if path.suffix in (".yaml", ".yml") and "cam0" in path.read_text():
+                return cls.from_kalibr(path)
+            return cls.load(path)
+        except (OSError, UnicodeDecodeError, KeyError, TypeError) as exc:
+            raise ValueError(f"rig {path}: cannot read it ({type(exc).__name__}: {exc})") from None
+
     # ----------------------------------------------------------------- Kalibr
     @classmethod
     def from_kalibr(

@@ -84,22 +84,13 @@ def _range(text: str) -> tuple[float, ...]:
         raise argparse.ArgumentTypeError(f"expected two numbers LOW,HIGH, got {text!r}") from None
 
 
-def _load_rig(path: Path) -> Rig:
-    try:
-        if path.suffix in (".yaml", ".yml") and "cam0" in path.read_text():
-            return Rig.from_kalibr(path)
-        return Rig.load(path)
-    except (OSError, UnicodeDecodeError, KeyError, TypeError) as exc:
-        raise ValueError(f"rig {path}: cannot read it ({type(exc).__name__}: {exc})") from None
-
-
 def _work(args) -> dict:
     out, shard, config = args
     return generate_shard(out, shard, config)
 
 
 def run(cmd: SynthCommand) -> dict:
-    rigs = tuple(_load_rig(p) for p in cmd.rigs)
+    rigs = tuple(Rig.read(p) for p in cmd.rigs)
     rig_distribution = RigDistribution()
     if cmd.baseline_mm is not None:
         rig_distribution = replace(
