@@ -53,6 +53,15 @@ def test_kalibr_import(fixtures_dir):
     np.testing.assert_allclose(t_c1_c0[:3, 3], [0.0893, -0.0004, -0.0241])
 
 
+def test_read_takes_either_kind_of_rig_file(tmp_path, fixtures_dir):
+    kalibr = Rig.read(fixtures_dir / "kalibr-camchain-stereo-fisheye.yaml")
+    assert_rigs_equal(kalibr, Rig.from_kalibr(fixtures_dir / "kalibr-camchain-stereo-fisheye.yaml"))
+    default_rig().save(tmp_path / "rig.json")
+    assert Rig.read(tmp_path / "rig.json").names == default_rig().names
+    with pytest.raises(ValueError, match="nope.yaml"):
+        Rig.read(tmp_path / "nope.yaml")
+
+
 def test_kalibr_round_trip(tmp_path, fixtures_dir):
     rig = Rig.from_kalibr(fixtures_dir / "kalibr-camchain-stereo-fisheye.yaml")
     rig.to_kalibr(tmp_path / "out.yaml")
