@@ -12,8 +12,9 @@ JSON schema (``format: direg3d-rig``, ``version: 1``)::
       ]
     }
 
-Translations are in metres. Importers: Kalibr camchains (``pinhole`` + ``equidistant``) and
-OpenCV FileStorage files as ``cv2.fisheye.calibrate`` tools write them. Errors name the file,
+Translations are in metres. Importers: Kalibr camchains (``pinhole`` + ``equidistant``, and
+double sphere or ``pinhole`` + ``radtan`` lenses fitted by a Kannala-Brandt one,
+``geometry/lens_fit.py``) and OpenCV FileStorage files as ``cv2.fisheye.calibrate`` tools write them. Errors name the file,
 the key and the bad value.
 """
 
@@ -32,6 +33,12 @@ import yaml
 
 from direg3d.geometry._checks import check_rotation
 from direg3d.geometry.fisheye import FisheyeCamera
+from direg3d.geometry.lens_fit import (
+    MAX_FIT_ERROR_PX,
+    double_sphere_unproject,
+    fit_kannala_brandt,
+    pinhole_unproject,
+)
 from direg3d.geometry.transforms import invert_transform, make_transform, rotation_x, rotation_y
 
 RIG_FORMAT = "direg3d-rig"
@@ -218,9 +225,17 @@ class Rig:
     # ----------------------------------------------------------------- Kalibr
     @classmethod
     def from_kalibr(
-        cls, path: str | Path, names: tuple[str, ...] | None = None, T_rig_cam0=None
-    ) -> Rig:  # noqa: N803
-        """Import a Kalibr camchain (``pinhole`` camera model, ``equidistant`` distortion).
+        cls,
+        path: str | Path,
+        names: tuple[str, ...] | None = None,
+        T_rig_cam0=None,  # noqa: N803
+        max_fit_error_px: float = MAX_FIT_ERROR_PX,
+    ) -> Rig:
+        """Import a Kalibr camchain: ``pinhole`` cameras with ``equidistant`` distortion (the
+        runtime's lens model), or double sphere (``ds``, distortion ``none``) and ``pinhole``
+        with ``radtan`` distortion, each fitted once by a Kannala-Brandt lens
+        (``geometry/lens_fit.py``) and refused where the fit is off by more than
+        ``max_fit_error_px`` anywhere on the image.
 
         Kalibr's ``T_cn_cnm1`` maps camera n-1 coordinates to camera n coordinates. The rig
         frame is cam0's frame unless ``T_rig_cam0`` (4, 4) is given. Nearly orthonormal
@@ -248,17 +263,8 @@ class Rig:
             cam = data[key]
             if not isinstance(cam, Mapping):
                 reader.fail(key, cam, "expected a mapping")
-            model = reader.get(cam, "camera_model", str, key)
-            if model != "pinhole":
-                reader.fail(f"{key}.camera_model", model, "expected 'pinhole'")
-            dist = reader.get(cam, "distortion_model", str, key)
-            if dist != "equidistant":
-                reader.fail(f"{key}.distortion_model", dist, "expected 'equidistant' (fisheye)")
-            fu, fv, pu, pv = reader.floats(cam, "intrinsics", 4, key)
-            k = reader.floats(cam, "distortion_coeffs", 4, key)
-            w, h = reader.floats(cam, "resolution", 2, key)
             with reader.context(key):
-                camera = FisheyeCamera(fu, fv, pu, pv, tuple(k), int(w), int(h))
+                camera = _kalibr_camera(reader, cam, key, max_fit_error_px)
             if i == 0:
                 t_rig_cam = t_rig_prev
             else:
@@ -304,6 +310,41 @@ class Rig:
             ),
             name=name,
         )
+
+
+_KALIBR_LENSES = "pinhole + equidistant, ds + none, pinhole + radtan"
+
+
+def _kalibr_camera(reader: _Reader, cam: Mapping, key: str, max_error_px: float) -> FisheyeCamera:
+    """One Kalibr camera as a ``FisheyeCamera``: as it is, or fitted (``Rig.from_kalibr``)."""
+    model = reader.get(cam, "camera_model", str, key)
+    dist = reader.get(cam, "distortion_model", str, key)
+    w, h = (int(v) for v in reader.floats(cam, "resolution", 2, key))
+    if (model, dist) == ("pinhole", "equidistant"):
+        fu, fv, pu, pv = reader.floats(cam, "intrinsics", 4, key)
+        k = reader.floats(cam, "distortion_coeffs", 4, key)
+        return FisheyeCamera(fu, fv, pu, pv, tuple(k), w, h)
+    if (model, dist) == ("ds", "none"):
+        xi, alpha, fu, fv, pu, pv = reader.floats(cam, "intrinsics", 6, key)
+        fit = fit_kannala_brandt(
+            lambda px: double_sphere_unproject(px, fu, fv, pu, pv, xi, alpha), w, h, fu, fv, pu, pv
+        )
+    elif (model, dist) == ("pinhole", "radtan"):
+        fu, fv, pu, pv = reader.floats(cam, "intrinsics", 4, key)
+        d = np.array(reader.floats(cam, "distortion_coeffs", 4, key))
+        k = np.array([[fu, 0.0, pu], [0.0, fv, pv], [0.0, 0.0, 1.0]])
+        fit = fit_kannala_brandt(lambda px: pinhole_unproject(px, k, d), w, h, fu, fv, pu, pv)
+    else:
+        reader.fail(f"{key}.camera_model", f"{model} + {dist}", f"expected {_KALIBR_LENSES}")
+    if not fit.max_px <= max_error_px or fit.uncovered:
+        reader.fail(
+            f"{key}.camera_model",
+            f"{model} + {dist}",
+            f"its Kannala-Brandt fit is {fit.max_px:.2f} px off at worst (rms {fit.rms_px:.2f}, "
+            f"{fit.uncovered} of {fit.samples} grid pixels without a ray), over "
+            f"max_fit_error_px {max_error_px:g}",
+        )
+    return fit.camera
 
 
 def load_opencv_camera(path: str | Path) -> FisheyeCamera:
