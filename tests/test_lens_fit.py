@@ -122,3 +122,35 @@ def test_kalibr_lens_the_fit_cannot_follow_is_refused(tmp_path):
     assert Rig.from_kalibr(_camchain(tmp_path, skewed), max_fit_error_px=50.0)["cam0"]
     with pytest.raises(ValueError, match="expected pinhole \\+ equidistant, ds \\+ none"):
         Rig.from_kalibr(_camchain(tmp_path, dict(skewed, camera_model="omni")))
+
+
+def _opencv_file(path, k, d, fisheye_flag=None):
+    fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_WRITE)
+    fs.write("image_width", 640)
+    fs.write("image_height", 480)
+    fs.write("camera_matrix", k)
+    fs.write("distortion_coefficients", np.asarray(d, np.float64).reshape(-1, 1))
+    if fisheye_flag is not None:
+        fs.write("fisheye_model", fisheye_flag)
+    fs.release()
+    return path
+
+
+def test_opencv_pinhole_files_are_fitted_and_four_coefficients_stay_fisheye(tmp_path):
+    from direg3d.geometry import load_opencv_camera
+
+    k = np.array([[420.0, 0, 320.0], [0, 421.0, 240.0], [0, 0, 1]])
+    rational = [-0.05, 0.004, 0.0, 0.0, 0.0, 0.01, 0.0, 0.0]
+    cam = load_opencv_camera(_opencv_file(tmp_path / "r.yml", k, rational))
+    px = _pixels(seed=5)
+    rays, _ = pinhole_unproject(px, k, np.array(rational))
+    fitted, ok = cam.project(rays)
+    assert ok.all() and np.abs(fitted - px).max() < 0.5
+    flagged = load_opencv_camera(_opencv_file(tmp_path / "p.yml", k, rational[:4], 0))
+    assert flagged.k != tuple(rational[:4])  # fitted, not read as fisheye coefficients
+    fisheye = load_opencv_camera(_opencv_file(tmp_path / "f.yml", k, [0.02, -0.004, 0.0, 0.0]))
+    assert fisheye.k == (0.02, -0.004, 0.0, 0.0) and fisheye.fx == 420.0
+    skewed = [-0.25, 0.07, 0.004, -0.003, 0.0]
+    with pytest.raises(ValueError, match="distortion_coefficients.*px off at worst"):
+        wide = np.array([[260.0, 0, 320.0], [0, 260.0, 240.0], [0, 0, 1]])
+        load_opencv_camera(_opencv_file(tmp_path / "s.yml", wide, skewed))

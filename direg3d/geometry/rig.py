@@ -302,7 +302,8 @@ class Rig:
     def from_opencv(
         cls, cameras: Mapping[str, tuple[str | Path, np.ndarray]], name: str = "rig"
     ) -> Rig:
-        """Rig from OpenCV fisheye calibration files: ``{name: (path, T_rig_cam)}``."""
+        """Rig from OpenCV calibration files (fisheye, or pinhole fitted: ``load_opencv_camera``):
+        ``{name: (path, T_rig_cam)}``."""
         return cls(
             tuple(
                 RigCamera(cam_name, load_opencv_camera(p), np.asarray(t, float))
@@ -347,9 +348,17 @@ def _kalibr_camera(reader: _Reader, cam: Mapping, key: str, max_error_px: float)
     return fit.camera
 
 
-def load_opencv_camera(path: str | Path) -> FisheyeCamera:
-    """Read ``camera_matrix``, ``distortion_coefficients`` (4), ``image_width``/``image_height``
-    from an OpenCV FileStorage file (YAML or XML) written by a ``cv2.fisheye.calibrate`` tool."""
+def load_opencv_camera(
+    path: str | Path, max_fit_error_px: float = MAX_FIT_ERROR_PX
+) -> FisheyeCamera:
+    """Read ``camera_matrix``, ``distortion_coefficients``, ``image_width``/``image_height``
+    from an OpenCV FileStorage file (YAML or XML).
+
+    Four coefficients are a ``cv2.fisheye.calibrate`` lens (k1..k4), unless the file says
+    ``fisheye_model: 0`` (as OpenCV's calibration sample writes); 5, 8, 12 or 14 are a pinhole
+    lens (``cv2.calibrateCamera``: k1 k2 p1 p2 k3 ..., the rational model included), which is
+    fitted by a Kannala-Brandt lens (``geometry/lens_fit.py``) and refused where the fit is
+    more than ``max_fit_error_px`` off anywhere on the image."""
     path = Path(path)
     if not path.is_file():
         raise ValueError(f"{path}: no such calibration file")
@@ -387,7 +396,11 @@ def load_opencv_camera(path: str | Path) -> FisheyeCamera:
             return int(node.real())
 
         kmat = mat("camera_matrix", (3, 3))
-        dist = mat("distortion_coefficients", (4,))
+        node = fs.getNode("distortion_coefficients")
+        count = 0 if node.empty() or node.mat() is None else node.mat().size
+        flag = fs.getNode("fisheye_model")
+        pinhole = count in (5, 8, 12, 14) or (count == 4 and not flag.empty() and not flag.real())
+        dist = mat("distortion_coefficients", (count if pinhole else 4,))
         w, h = integer("image_width"), integer("image_height")
     finally:
         fs.release()
@@ -396,8 +409,19 @@ def load_opencv_camera(path: str | Path) -> FisheyeCamera:
             f"{path}: key 'camera_matrix': expected [[fx, 0, cx], [0, fy, cy], [0, 0, 1]] "
             f"(no skew), got {kmat.tolist()}"
         )
+    fx, fy, cx, cy = kmat[0, 0], kmat[1, 1], kmat[0, 2], kmat[1, 2]
+    if pinhole:
+        fit = fit_kannala_brandt(lambda px: pinhole_unproject(px, kmat, dist), w, h, fx, fy, cx, cy)
+        if not fit.max_px <= max_fit_error_px or fit.uncovered:
+            raise ValueError(
+                f"{path}: key 'distortion_coefficients': a pinhole lens whose Kannala-Brandt fit "
+                f"is {fit.max_px:.2f} px off at worst (rms {fit.rms_px:.2f}, {fit.uncovered} of "
+                f"{fit.samples} grid pixels without a ray), over max_fit_error_px "
+                f"{max_fit_error_px:g}"
+            )
+        return fit.camera
     try:
-        return FisheyeCamera(kmat[0, 0], kmat[1, 1], kmat[0, 2], kmat[1, 2], tuple(dist), w, h)
+        return FisheyeCamera(fx, fy, cx, cy, tuple(dist), w, h)
     except ValueError as exc:
         raise ValueError(f"{path}: {exc}") from None
 
