@@ -20,8 +20,10 @@
 # LR 3e-3, seeds 2641/2642 (the shipped verifier trained on 2631/2632; the one before on 2611/2612). CPU smoke: add
 # NET=verifier WIDTHS="4 8 8 8".
 #
-# Not yet run on a GPU (no session so far was lent one): the widths (about 2x the shipped
-# network's channels, 4x its multiply-adds), BATCH and LR below are a guess; the log's steps/s
+# Not yet run on a GPU (no session so far was lent one): the widths (4/3 of the shipped
+# network's channels: 108 against 57 M multiply-adds a canvas; fp32 ONNX, a pair of canvases on
+# the 2-core AVX2 AMD EPYC: p50 2.65 against 1.52 ms, so +1.1 ms a frame), BATCH and LR below
+# are a guess; the log's steps/s
 # and held-out figures say whether to change them. The seeds are new: the shipped detector
 # trained on 2501/2502, its threshold set is 2595/2596 and its test set 2599/2598. Knobs, with
 # their defaults:
