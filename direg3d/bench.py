@@ -8,8 +8,8 @@ memory and p99 over time.
 
 The frames (``--scene``): ``rendered`` (default) is a rendered two-hand sequence through the
 default rig or ``--rig FILE`` (your headset's: its cameras' resolution sets the detector's and
-the verifier's cost; ``synth/sequence.py``, ``--scene-frames`` frames played back and forth), what a
-user's camera gives: without ``--detector`` the tracker gets the hands' true boxes
+the verifier's cost; ``synth/sequence.py``, ``--scene-frames`` frames played back and forth),
+what a user's camera gives: without ``--detector`` the tracker gets the hands' true boxes
 (at most ``--crops`` a frame: right hand in both cameras, then left), with ``--detector`` it gets
 the frames alone and its built-in detector runs on every frame, with its verifier and side check
 on the candidates the frames really give (its own stage, ``stages_ms.detector``). ``noise`` is

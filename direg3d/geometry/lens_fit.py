@@ -6,10 +6,10 @@ come in others: the double sphere model (Kalibr's ``ds``, as Basalt and Monado c
 headset cameras) and the pinhole model with radial-tangential or rational distortion (Kalibr's
 ``radtan``, OpenCV's 4-14 coefficients). Such a lens is fitted once: pixels on a grid over the
 image are unprojected through the source model, and f theta_d(theta) = f (theta + k1 theta^3 +
-k2 theta^5 + k3 theta^7 + k4 theta^9) at the source's own principal point, linear in f and f k1..
-f k4 (f a scale of the source's fx and fy: a double sphere's focal length is not the angle's
-slope at the centre), is solved by least squares in pixels. The fit reports its reprojection error over the grid; a
-lens that it cannot follow (tangential distortion, a lens that is not rotationally symmetric)
+k2 theta^5 + k3 theta^7 + k4 theta^9) about a principal point, linear in f, f k1..f k4 (f a
+scale of the source's fx and fy: a double sphere's focal length is not the angle's slope at the
+centre) and the principal point's shift, is solved by least squares in pixels. The fit reports
+its reprojection error over the grid; a lens that it cannot follow (tangential distortion, a lens that is not rotationally symmetric)
 shows there, and importers refuse it above a tolerance.
 """
 

@@ -14,8 +14,8 @@ JSON schema (``format: direg3d-rig``, ``version: 1``)::
 
 Translations are in metres. Importers: Kalibr camchains (``pinhole`` + ``equidistant``, and
 double sphere or ``pinhole`` + ``radtan`` lenses fitted by a Kannala-Brandt one,
-``geometry/lens_fit.py``) and OpenCV FileStorage files as ``cv2.fisheye.calibrate`` tools write them. Errors name the file,
-the key and the bad value.
+``geometry/lens_fit.py``) and OpenCV FileStorage files (``cv2.fisheye.calibrate``'s, and
+pinhole ones fitted the same way). Errors name the file, the key and the bad value.
 """
 
 from __future__ import annotations
