@@ -9,8 +9,9 @@ image are unprojected through the source model, and f theta_d(theta) = f (theta 
 k2 theta^5 + k3 theta^7 + k4 theta^9) about a principal point, linear in f, f k1..f k4 (f a
 scale of the source's fx and fy: a double sphere's focal length is not the angle's slope at the
 centre) and the principal point's shift, is solved by least squares in pixels. The fit reports
-its reprojection error over the grid; a lens that it cannot follow (tangential distortion, a lens that is not rotationally symmetric)
-shows there, and importers refuse it above a tolerance.
+its reprojection error over the grid; a lens that it cannot follow (tangential distortion, a
+lens that is not rotationally symmetric) shows there, and importers refuse it above a
+tolerance.
 """
 
 from __future__ import annotations
