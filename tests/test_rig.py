@@ -62,6 +62,17 @@ def test_read_takes_either_kind_of_rig_file(tmp_path, fixtures_dir):
         Rig.read(tmp_path / "nope.yaml")
 
 
+def test_subset_keeps_the_named_cameras_in_order():
+    rig = default_rig()
+    sub = rig.subset(["right"])
+    assert sub.names == ("right",) and sub["right"] is rig["right"]
+    assert rig.subset(("right", "left")).names == ("right", "left")
+    with pytest.raises(KeyError, match="nope"):
+        rig.subset(("nope",))
+    with pytest.raises(ValueError, match="distinct"):
+        rig.subset(("left", "left"))
+
+
 def test_kalibr_round_trip(tmp_path, fixtures_dir):
     rig = Rig.from_kalibr(fixtures_dir / "kalibr-camchain-stereo-fisheye.yaml")
     rig.to_kalibr(tmp_path / "out.yaml")

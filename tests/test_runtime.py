@@ -1,9 +1,11 @@
 """HandTracker (issue 7): against the torch model, mirroring, stereo, bad input, budget."""
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
-from direg3d.geometry import default_rig
+from direg3d.geometry import Rig, default_rig
 from direg3d.runtime import (
     BudgetSettings,
     Detection,
@@ -355,6 +357,11 @@ def test_options_rejected_at_creation(setup):
         HandTracker.create(model_path=setup["root"] / "nope.onnx")
     with pytest.raises(ValueError, match="either an options object or keyword"):
         HandTracker.create(HandTrackerOptions(model_path=setup["fp32"]), threads=2)
+    rig = default_rig()
+    three = Rig((*rig.cameras, replace(rig["left"], name="side")))
+    with pytest.raises(ValueError, match=r"at most two views.*rig.subset"):
+        HandTrackerOptions(model_path=setup["fp32"], rig=three)
+    assert HandTrackerOptions(model_path=setup["fp32"], rig=three.subset(("left", "side")))
 
 
 def test_budget_sheds_and_recovers():

@@ -138,6 +138,14 @@ class Rig:
         """R_rig_cam of every camera, (K, 3, 3): what upright crops need (``prepare_views``)."""
         return np.stack([c.T_rig_cam[:3, :3] for c in self.cameras])
 
+    def subset(self, names: tuple[str, ...] | list[str]) -> Rig:
+        """The rig of the cameras ``names``, in that order, with their frames as they are (a
+        headset with four tracking cameras gives the tracker the two that see the hands)."""
+        names = tuple(names)
+        if not names or len(set(names)) != len(names):
+            raise ValueError(f"names: expected distinct camera names, got {names}")
+        return Rig(tuple(self[n] for n in names), name=f"{self.name}-{'-'.join(names)}")
+
     def rolled(self, degrees: float) -> Rig:
         """The rig with every camera turned about its own optical axis by ``degrees`` (image
         content turns the other way); the camera centres and lenses stay."""

@@ -183,7 +183,8 @@ class HandTrackerOptions:
         if len(self.rig) > 2:
             raise ValueError(
                 f"rig: the network fuses at most two views; got {len(self.rig)} cameras "
-                f"({list(self.rig.names)}): pass a two-camera rig"
+                f"({list(self.rig.names)}): pass a two-camera rig, e.g. rig.subset(('left', "
+                "'right')) of the two that see the hands"
             )
 
 
