@@ -64,8 +64,10 @@ def test_fit_follows_a_double_sphere_fisheye_over_the_whole_image():
         return double_sphere_unproject(px, d["fx"], d["fy"], d["cx"], d["cy"], d["xi"], d["alpha"])
 
     fit = fit_kannala_brandt(source, 640, 480, d["fx"], d["fy"], d["cx"], d["cy"])
-    assert fit.samples == 80 * 60 and fit.uncovered == 0 and fit.max_px < 0.05
+    assert fit.samples == 81 * 61 and fit.uncovered == 0 and fit.max_px < 0.05
     assert np.degrees(fit.camera.max_theta) > 110  # the corners see past 90 degrees
+    corners = np.array([[-0.5, -0.5], [639.49, -0.5], [-0.5, 479.49], [639.49, 479.49]])
+    assert fit.camera.unproject(corners)[1].all()  # the fitted lens reaches the image's corners
     # off the fit's grid: the fitted camera, and OpenCV's fisheye model with its coefficients
     # (which takes rays in front of the camera only: theta < 90 degrees)
     px = _pixels(seed=3)

@@ -126,8 +126,10 @@ def fit_kannala_brandt(
     over a grid of pixels ``step_px`` apart (the module docstring)."""
     if not (width > 0 and height > 0 and step_px > 0):
         raise ValueError(f"width, height, step_px: expected > 0, got {width}, {height}, {step_px}")
-    us = np.arange(0.0, width, step_px)
-    vs = np.arange(0.0, height, step_px)
+    # edge to edge (pixel centres are whole numbers: the image spans -0.5 .. size - 0.5), so
+    # that the fitted lens' valid angle reaches the image's corners
+    us = np.linspace(-0.5, width - 0.5, int(np.ceil(width / step_px)) + 1)
+    vs = np.linspace(-0.5, height - 0.5, int(np.ceil(height / step_px)) + 1)
     px = np.stack(np.meshgrid(us, vs), axis=-1).reshape(-1, 2)
     rays, valid = unproject(px)
     rays, px = np.asarray(rays, np.float64)[valid], px[valid]
