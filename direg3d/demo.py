@@ -1,8 +1,9 @@
 """``direg3d-demo``: the README's main job.
 
-Renders a synthetic stereo sequence of two moving hands with the default rig, tracks it with
-``HandTracker`` from the frames alone (the shipped int8 model and the built-in hand detector,
-which runs where the tracker has no hand: detection-free tracking does the rest), prints MKPE,
+Renders a synthetic stereo sequence of two moving hands with the default rig (or ``--rig FILE``,
+your headset's), tracks it with ``HandTracker`` from the frames alone (the shipped int8 model and
+the built-in hand detector, which runs where the tracker has no hand: detection-free tracking
+does the rest), prints MKPE,
 missed hand-frames, the detector's figures and latency, and writes a PNG strip of both views
 with predicted (red) and true (green) skeletons and the detector's boxes (magenta).
 ``--boxes simulated`` passes boxes simulated from the true masks instead (a detector that
@@ -38,7 +39,7 @@ import cv2
 import numpy as np
 
 from direg3d.configfile import from_namespace
-from direg3d.geometry import default_rig
+from direg3d.geometry import Rig, default_rig
 
 
 @dataclass(frozen=True)
@@ -64,6 +65,7 @@ class DemoConfig:
     verifier: str = "shipped"
     verify_tracks: bool = False  # DetectorOptions.verify_tracks
     side_check: bool = True  # DetectorOptions.side_check
+    rig: Path | None = None  # the rig rendered and tracked (JSON or Kalibr camchain; default rig)
     json: Path | None = None  # also write the summary here
 
     def __post_init__(self) -> None:
@@ -215,7 +217,7 @@ def run(config: DemoConfig) -> dict:
     from direg3d.handmodel import HandModel
     from direg3d.runtime import HandTracker, HandTrackerOptions, MonoScaleSettings
 
-    rig = default_rig()
+    rig = default_rig() if config.rig is None else Rig.read(config.rig)
     model = HandModel.default()
     from direg3d.runtime.detector import DetectorOptions
 
@@ -267,6 +269,7 @@ def run(config: DemoConfig) -> dict:
     summary = {
         "frames": config.frames,
         "sequences": config.sequences,
+        "rig": rig.name,
         "model": str(tracker.options.model_path),
         "mono_from": config.mono_from,
         "mono_scale": config.mono_scale,
@@ -404,6 +407,13 @@ def main(argv: list[str] | None = None) -> None:
         action="store_true",
         help="a new hand's side from the detector alone, without the hand model's side check "
         "(DetectorOptions.side_check)",
+    )
+    p.add_argument(
+        "--rig",
+        type=Path,
+        default=None,
+        help="render and track through this rig (direg3d JSON or Kalibr camchain; default: the "
+        "default rig)",
     )
     p.add_argument("--json", type=Path, default=None, help="also write the summary to this file")
     a = p.parse_args(argv)

@@ -90,6 +90,20 @@ def test_no_detector_stereo_flag_reaches_the_tracker(tmp_path, capsys, monkeypat
     assert seen == [None]
 
 
+def test_rig_flag_renders_and_tracks_through_that_rig(tmp_path, capsys):
+    pytest.importorskip("numba")
+    from pathlib import Path
+
+    quest = Path(__file__).parent / "fixtures" / "quest3-like-rig-1280x1024.json"
+    main(["--out", str(tmp_path), "--frames", "3", "--seed", "2", "--rig", str(quest)])
+    s = json.loads(capsys.readouterr().out)
+    assert s["rig"] == "quest3-like-1280x1024" and s["hands_tracked"] > 0
+    img = cv2.imread(s["picture"])  # both 1280x1024 views side by side, halved
+    assert img.shape[1] == 1280
+    with pytest.raises(SystemExit, match="nope.json"):
+        main(["--out", str(tmp_path), "--frames", "3", "--rig", str(tmp_path / "nope.json")])
+
+
 def test_simulated_boxes_leave_the_detector_off(tmp_path):
     pytest.importorskip("numba")
     s = run(DemoConfig(out=tmp_path, frames=4, seed=5, strip=2, boxes="simulated"))
