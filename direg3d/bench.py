@@ -249,7 +249,7 @@ def _frame_index(i: int, n: int) -> int:
 def _frames(tracker, scene: _Scene, cfg: BenchConfig, count: int, start: int = 0):
     """Tracks frames ``start`` .. ``start + count - 1`` of the scene (played back and forth,
     one tracker throughout: hands appear once, at the start), paced ``cfg.pace_ms`` apart;
-    yields each frame's result."""
+    yields each frame's index into ``scene.frames`` and its result."""
     n = len(scene.frames)
     due = time.perf_counter()
     for i in range(start, start + count):
@@ -257,7 +257,7 @@ def _frames(tracker, scene: _Scene, cfg: BenchConfig, count: int, start: int = 0
             due += cfg.pace_ms / 1e3
             time.sleep(max(due - time.perf_counter(), 0.0))
         k = _frame_index(i, n)
-        yield tracker.track(scene.frames[k], scene.detections[k], i / 30)
+        yield k, tracker.track(scene.frames[k], scene.detections[k], i / 30)
 
 
 def bench_model(model: str, cfg: BenchConfig) -> dict:
@@ -275,11 +275,10 @@ def bench_model(model: str, cfg: BenchConfig) -> dict:
         cams = [rc.camera for rc in rig]
         rows = []
         crops = []
-        n = len(scene.frames)
-        for i, res in enumerate(_frames(tracker, scene, cfg, cfg.frames, cfg.warmup)):
+        for k, res in _frames(tracker, scene, cfg, cfg.frames, cfg.warmup):
             r = res.timings
             crops.append(r.crops)
-            images = [scene.frames[_frame_index(cfg.warmup + i, n)][name] for name in rig.names]
+            images = [scene.frames[k][name] for name in rig.names]
             v = c = 0.0
             if verifier is not None:  # its worst case, timed beside the frame
                 t0 = time.perf_counter()
@@ -390,7 +389,7 @@ def soak(cfg: BenchConfig, model: str) -> dict:
     with HandTracker.create(opts) as tracker:
         chunk = max(cfg.soak // 10, 1)
         ms = []
-        for i, res in enumerate(_frames(tracker, scene, cfg, cfg.soak)):
+        for i, (_, res) in enumerate(_frames(tracker, scene, cfg, cfg.soak)):
             ms.append(res.timings.total_ms)
             if (i + 1) % chunk == 0:
                 marks.append(

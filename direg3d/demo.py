@@ -437,8 +437,8 @@ def main(argv: list[str] | None = None) -> None:
     if summary["frames_shed"]:
         print(
             f"direg3d-demo: the latency budget ({summary['latency_budget_ms']:g} ms) shed work on "
-            f"{summary['frames_shed']} of {summary['frames'] * summary['sequences']} frames (no stereo "
-            "head, no detector refresh while tracked); the figures above include them",
+            f"{summary['frames_shed']} of {summary['frames'] * summary['sequences']} frames "
+            "(runtime/budget.py says what); the figures above include them",
             file=sys.stderr,
         )
 

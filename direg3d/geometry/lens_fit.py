@@ -96,11 +96,11 @@ def pinhole_unproject(
 class LensFit:
     """A Kannala-Brandt camera fitted to another lens (:func:`fit_kannala_brandt`).
 
-    camera: the fitted ``FisheyeCamera`` (the source's cx, cy and size, its fx and fy scaled by
-    one fitted factor, k1..k4 fitted;
-    ``max_theta`` the widest angle the source has a ray for on the image). rms_px, max_px: its
-    reprojection error (px) over the grid's pixels it covers. samples: the grid's pixels with a
-    ray in the source model; uncovered: how many of them the fitted camera has no pixel for.
+    camera: the fitted ``FisheyeCamera`` (the source's size; its fx and fy scaled by one fitted
+    factor, its principal point shifted, k1..k4 fitted; ``max_theta`` the widest angle the source
+    has a ray for on the image). rms_px, max_px: its reprojection error (px) over the grid's
+    pixels it covers. samples: the grid's pixels with a ray in the source model; uncovered: how
+    many of them the fitted camera has no pixel for.
     """
 
     camera: FisheyeCamera
@@ -108,6 +108,17 @@ class LensFit:
     max_px: float
     samples: int
     uncovered: int
+
+    def refusal(self, max_error_px: float) -> str | None:
+        """Why an importer refuses this fit at a tolerance of ``max_error_px`` (None: it
+        does not): off by more than that anywhere, or pixels left without a ray."""
+        if self.max_px <= max_error_px and not self.uncovered:
+            return None
+        return (
+            f"its Kannala-Brandt fit is {self.max_px:.2f} px off at worst (rms {self.rms_px:.2f}, "
+            f"{self.uncovered} of {self.samples} grid pixels without a ray), over "
+            f"max_fit_error_px {max_error_px:g}"
+        )
 
 
 def fit_kannala_brandt(
@@ -120,10 +131,10 @@ def fit_kannala_brandt(
     cy: float,
     step_px: float = 8.0,
 ) -> LensFit:
-    """Fit a Kannala-Brandt camera (principal point cx, cy, focal lengths a common multiple of fx,
-    fy, ``width`` x ``height``) to the
-    lens whose ``unproject`` maps pixels (N, 2) to camera-frame rays (N, 3) and valid (N,),
-    over a grid of pixels ``step_px`` apart (the module docstring)."""
+    """Fit a Kannala-Brandt camera (``width`` x ``height``; focal lengths a common multiple of
+    fx, fy; the principal point cx, cy shifted) to the lens whose ``unproject`` maps pixels
+    (N, 2) to camera-frame rays (N, 3) and valid (N,), over a grid of pixels ``step_px`` apart
+    (the module docstring)."""
     if not (width > 0 and height > 0 and step_px > 0):
         raise ValueError(f"width, height, step_px: expected > 0, got {width}, {height}, {step_px}")
     # edge to edge (pixel centres are whole numbers: the image spans -0.5 .. size - 0.5), so
@@ -163,4 +174,25 @@ def fit_kannala_brandt(
         float(err.max()) if len(err) else float("inf"),
         int(len(px)),
         int((~ok).sum()),
+    )
+
+
+def fit_double_sphere(
+    fx: float, fy: float, cx: float, cy: float, xi: float, alpha: float, width: int, height: int
+) -> LensFit:
+    """:func:`fit_kannala_brandt` of a double sphere camera."""
+    return fit_kannala_brandt(
+        lambda px: double_sphere_unproject(px, fx, fy, cx, cy, xi, alpha),
+        width, height, fx, fy, cx, cy,
+    )  # fmt: skip
+
+
+def fit_pinhole(
+    camera_matrix: np.ndarray, distortion: np.ndarray, width: int, height: int
+) -> LensFit:
+    """:func:`fit_kannala_brandt` of an OpenCV pinhole camera (``pinhole_unproject``)."""
+    k = np.asarray(camera_matrix, np.float64).reshape(3, 3)
+    d = np.asarray(distortion, np.float64).reshape(-1)
+    return fit_kannala_brandt(
+        lambda px: pinhole_unproject(px, k, d), width, height, k[0, 0], k[1, 1], k[0, 2], k[1, 2]
     )

@@ -33,12 +33,7 @@ import yaml
 
 from direg3d.geometry._checks import check_rotation
 from direg3d.geometry.fisheye import FisheyeCamera
-from direg3d.geometry.lens_fit import (
-    MAX_FIT_ERROR_PX,
-    double_sphere_unproject,
-    fit_kannala_brandt,
-    pinhole_unproject,
-)
+from direg3d.geometry.lens_fit import MAX_FIT_ERROR_PX, fit_double_sphere, fit_pinhole
 from direg3d.geometry.transforms import invert_transform, make_transform, rotation_x, rotation_y
 
 RIG_FORMAT = "direg3d-rig"
@@ -335,24 +330,16 @@ def _kalibr_camera(reader: _Reader, cam: Mapping, key: str, max_error_px: float)
         return FisheyeCamera(fu, fv, pu, pv, tuple(k), w, h)
     if (model, dist) == ("ds", "none"):
         xi, alpha, fu, fv, pu, pv = reader.floats(cam, "intrinsics", 6, key)
-        fit = fit_kannala_brandt(
-            lambda px: double_sphere_unproject(px, fu, fv, pu, pv, xi, alpha), w, h, fu, fv, pu, pv
-        )
+        fit = fit_double_sphere(fu, fv, pu, pv, xi, alpha, w, h)
     elif (model, dist) == ("pinhole", "radtan"):
         fu, fv, pu, pv = reader.floats(cam, "intrinsics", 4, key)
-        d = np.array(reader.floats(cam, "distortion_coeffs", 4, key))
-        k = np.array([[fu, 0.0, pu], [0.0, fv, pv], [0.0, 0.0, 1.0]])
-        fit = fit_kannala_brandt(lambda px: pinhole_unproject(px, k, d), w, h, fu, fv, pu, pv)
+        d = reader.floats(cam, "distortion_coeffs", 4, key)
+        fit = fit_pinhole(np.array([[fu, 0.0, pu], [0.0, fv, pv], [0.0, 0.0, 1.0]]), d, w, h)
     else:
         reader.fail(f"{key}.camera_model", f"{model} + {dist}", f"expected {_KALIBR_LENSES}")
-    if not fit.max_px <= max_error_px or fit.uncovered:
-        reader.fail(
-            f"{key}.camera_model",
-            f"{model} + {dist}",
-            f"its Kannala-Brandt fit is {fit.max_px:.2f} px off at worst (rms {fit.rms_px:.2f}, "
-            f"{fit.uncovered} of {fit.samples} grid pixels without a ray), over "
-            f"max_fit_error_px {max_error_px:g}",
-        )
+    why = fit.refusal(max_error_px)
+    if why:
+        reader.fail(f"{key}.camera_model", f"{model} + {dist}", why)
     return fit.camera
 
 
@@ -404,8 +391,8 @@ def load_opencv_camera(
             return int(node.real())
 
         kmat = mat("camera_matrix", (3, 3))
-        node = fs.getNode("distortion_coefficients")
-        count = 0 if node.empty() or node.mat() is None else node.mat().size
+        raw = fs.getNode("distortion_coefficients").mat()  # None where missing
+        count = 0 if raw is None else raw.size
         flag = fs.getNode("fisheye_model")
         pinhole = count in (5, 8, 12, 14) or (count == 4 and not flag.empty() and not flag.real())
         dist = mat("distortion_coefficients", (count if pinhole else 4,))
@@ -419,14 +406,10 @@ def load_opencv_camera(
         )
     fx, fy, cx, cy = kmat[0, 0], kmat[1, 1], kmat[0, 2], kmat[1, 2]
     if pinhole:
-        fit = fit_kannala_brandt(lambda px: pinhole_unproject(px, kmat, dist), w, h, fx, fy, cx, cy)
-        if not fit.max_px <= max_fit_error_px or fit.uncovered:
-            raise ValueError(
-                f"{path}: key 'distortion_coefficients': a pinhole lens whose Kannala-Brandt fit "
-                f"is {fit.max_px:.2f} px off at worst (rms {fit.rms_px:.2f}, {fit.uncovered} of "
-                f"{fit.samples} grid pixels without a ray), over max_fit_error_px "
-                f"{max_fit_error_px:g}"
-            )
+        fit = fit_pinhole(kmat, dist, w, h)
+        why = fit.refusal(max_fit_error_px)
+        if why:
+            raise ValueError(f"{path}: key 'distortion_coefficients': a pinhole lens: {why}")
         return fit.camera
     try:
         return FisheyeCamera(fx, fy, cx, cy, tuple(dist), w, h)

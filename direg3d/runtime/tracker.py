@@ -694,9 +694,9 @@ class HandTracker:
         frame's (``reset()`` starts a new sequence); None: ``time.monotonic()`` at the call,
         for live frames tracked as they arrive (pass the camera's own timestamps for recorded
         frames, and do not mix the two clocks in one sequence). Bad input raises ``ValueError``
-        before anything changes, so the next valid frame is tracked as if the bad one never came. One tracker serves one thread at a
-        time: a call entered while another runs raises ``RuntimeError`` (use a tracker per
-        thread, or serialise the calls).
+        before anything changes, so the next valid frame is tracked as if the bad one never came.
+        One tracker serves one thread at a time: a call entered while another runs raises
+        ``RuntimeError`` (use a tracker per thread, or serialise the calls).
         """
         if not self._busy.acquire(blocking=False):
             raise RuntimeError(
