@@ -16,8 +16,9 @@ on the candidates the frames really give (its own stage, ``stages_ms.detector``)
 the older worst-case input: noise frames and ``--crops`` fixed boxes, where the detector finds
 nothing, so its verifier's worst case (four candidates in each camera) is timed on every frame
 and added to the detector stage and the end-to-end figure. Either way, the verifier's and the
-side check's worst cases (``stages_ms.verifier_worst_case``; two new candidates in each camera,
-each run both ways: ``stages_ms.side_check_worst_case``) are timed beside every frame, and
+side check's worst cases (``stages_ms.verifier_worst_case``, with the most boxes the cameras
+propose to each other; two new candidates in each camera, each run both ways:
+``stages_ms.side_check_worst_case``) are timed beside every frame, and
 ``end_to_end_new_hands_ms`` is the end-to-end figure with the side check's worst case added.
 ``crops_per_frame`` counts the crops the tracker ran.
 
@@ -270,6 +271,11 @@ def bench_model(model: str, cfg: BenchConfig) -> dict:
             pass
         worst = _worst_candidates(rig, _inputs(4)[2])
         verifier = None if tracker.detector is None else tracker.detector.verifier
+        stereo = None if tracker.detector is None else tracker.detector.stereo
+        proposed = []  # and, where the cameras propose boxes to each other, the most they do
+        if stereo is not None and stereo.propose_from is not None:
+            n = stereo.max_proposals
+            proposed = [(v, c.box[j]) for v, c in enumerate(worst) for j in range(min(n, len(c)))]
         check = None if tracker.detector is None else tracker.detector.side_check
         turns = [quarter_turns(rc.T_rig_cam) for rc in rig]
         cams = [rc.camera for rc in rig]
@@ -282,7 +288,7 @@ def bench_model(model: str, cfg: BenchConfig) -> dict:
             v = c = 0.0
             if verifier is not None:  # its worst case, timed beside the frame
                 t0 = time.perf_counter()
-                verifier.refine(images, turns, worst)
+                verifier.propose(images, turns, verifier.refine(images, turns, worst), proposed)
                 v = (time.perf_counter() - t0) * 1e3
             if check is not None:  # a frame where both hands appear in both cameras
                 t0 = time.perf_counter()

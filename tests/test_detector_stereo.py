@@ -8,7 +8,13 @@ import pytest
 
 from direg3d.detector.decode import Candidates, decode
 from direg3d.detector.frames import canvas_affine, invert_affine, transform_boxes
-from direg3d.detector.stereo import StereoOptions, decode_views, fuse_views, pair_costs
+from direg3d.detector.stereo import (
+    StereoOptions,
+    decode_views,
+    fuse_views,
+    pair_costs,
+    proposals,
+)
 from direg3d.geometry import default_rig
 from direg3d.geometry.boxes import square_boxes
 
@@ -202,3 +208,62 @@ def test_a_lone_candidate_outside_the_other_cameras_view_keeps_its_score():
     )
     assert pairs == [] and fused[0].score[0] == pytest.approx(0.6)
     assert fused[1].score[0] == pytest.approx(0.7 * StereoOptions().lone_factor)
+
+
+def _centre_and_side(box):
+    box = np.asarray(box, float)
+    return 0.5 * (box[:2] + box[2:]), box[2] - box[0]
+
+
+@pytest.mark.parametrize("point", [(-0.15, 0.2, 0.35), (0.1, 0.25, 0.6), (0.02, 0.1, 0.9)])
+def test_a_hand_one_camera_found_is_proposed_where_the_other_sees_it(point):
+    rig = default_rig()
+    a, b = rig[rig.names[0]], rig[rig.names[1]]
+    opt = StereoOptions()
+    cams, ts = [a.camera, b.camera], [a.T_rig_cam, b.T_rig_cam]
+    empty = Candidates(np.zeros(0), np.zeros(0), np.zeros((0, 4)))
+    for size, tol in ((opt.proposal_size_m, 0.03), (1.25 * opt.proposal_size_m, 0.15)):
+        found = Candidates(np.array([0.8]), np.array([0.3]), _box_of(a, point, size)[None])
+        got = proposals([found, empty], cams, ts, opt)
+        assert [v for v, _ in got] == [1]
+        (c, side), (c_true, side_true) = (
+            _centre_and_side(got[0][1]),
+            _centre_and_side(_box_of(b, point, size)),
+        )
+        # at the assumed size it lands on the hand; a hand 1.25 x larger is nearer than its
+        # box says, yet the disparity (baseline / hand size) moves it by a fraction of a box
+        assert np.linalg.norm(c - c_true) <= tol * side_true
+        assert side == pytest.approx(side_true, rel=0.05)
+        # proposed the other way round, from camera b
+        back = proposals([empty, replace_box(found, _box_of(b, point, size))], cams, ts, opt)
+        assert [v for v, _ in back] == [0]
+
+
+def replace_box(c, box):
+    return Candidates(c.score, c.p_left, np.asarray(box, float)[None])
+
+
+def test_nothing_is_proposed_for_a_paired_weak_or_unseen_candidate():
+    rig = default_rig()
+    a, b = rig[rig.names[0]], rig[rig.names[1]]
+    opt = StereoOptions()
+    cams, ts = [a.camera, b.camera], [a.T_rig_cam, b.T_rig_cam]
+    p = (0.05, 0.2, 0.45)
+    box_a, box_b = _box_of(a, p, 0.18), _box_of(b, p, 0.18)
+    hand_a = Candidates(np.array([0.8]), np.array([0.5]), box_a[None])
+    hand_b = Candidates(np.array([0.7]), np.array([0.5]), box_b[None])
+    assert proposals([hand_a, hand_b], cams, ts, opt) == []  # each camera has the hand
+    weak = Candidates(np.array([opt.propose_from - 0.05]), np.array([0.5]), box_a[None])
+    empty = Candidates(np.zeros(0), np.zeros(0), np.zeros((0, 4)))
+    assert proposals([weak, empty], cams, ts, opt) == []  # under propose_from
+    assert proposals([hand_a, empty], cams, ts, StereoOptions(propose_from=None)) == []
+    # far to the left camera's side: the right camera does not see where it would be
+    side = Candidates(np.array([0.9]), np.array([0.5]), _box_of(a, (-0.6, 0.1, 0.25), 0.18)[None])
+    assert proposals([side, empty], cams, ts, opt) == []
+    # at most max_proposals of a view, best first
+    three = Candidates(np.array([0.9, 0.8, 0.7]), np.full(3, 0.5), np.stack([box_a] * 3))
+    assert len(proposals([three, empty], cams, ts, StereoOptions(max_proposals=2))) == 2
+    with pytest.raises(ValueError, match="propose_from"):
+        StereoOptions(propose_from=1.5)
+    with pytest.raises(ValueError, match="max_proposals"):
+        StereoOptions(max_proposals=0)

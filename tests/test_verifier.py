@@ -256,6 +256,36 @@ def test_refine_combines_scores_and_sides_moves_boxes_and_drops_duplicates(
     assert len(HandVerifier(path, 1).refine([image], [0], [empty])[0]) == 0
 
 
+def test_a_proposed_box_becomes_a_candidate_where_the_verifier_sees_a_hand(
+    tmp_path, constant_verifier
+):
+    from direg3d.detector.verify import HandVerifier, VerifierOptions
+
+    image = np.zeros((480, 640), np.uint8)
+    found = Candidates(np.array([0.8]), np.array([0.3]), np.array([[100.0, 100.0, 150.0, 150.0]]))
+    empty = Candidates(np.zeros(0), np.zeros(0), np.zeros((0, 4)))
+    proposed = [(1, np.array([300.0, 200.0, 360.0, 260.0]))]
+    opts = VerifierOptions(score_weight=0.5, proposal_prior=0.4)
+    yes = HandVerifier(constant_verifier(tmp_path, 4.0, -6.0, (0.1, 0.0, 0.0)), 1, opts)
+    got = yes.propose([image, image], [0, 0], [found, empty], proposed)
+    assert got[0] is found and len(got[1]) == 1
+    expect = 1 / (1 + np.exp(-(0.5 * np.log(0.4 / 0.6) + 0.5 * 4.0)))
+    assert got[1].score[0] == pytest.approx(expect)
+    assert got[1].p_left[0] == pytest.approx(1 / (1 + np.exp(6.0)))  # the verifier's side alone
+    assert got[1].box[0][0] == pytest.approx(300.0 + 0.1 * 60.0, abs=0.6)  # its box
+    # proposed again onto that candidate: the hand is there already
+    again = yes.propose([image, image], [0, 0], got, proposed)
+    assert len(again[1]) == 1
+    # a verifier that sees no hand there adds nothing, nor does a keep above the score
+    (tmp_path / "no").mkdir()
+    no = HandVerifier(constant_verifier(tmp_path / "no", -4.0, 0.0), 1, opts)
+    assert len(no.propose([image, image], [0, 0], [found, empty], proposed)[1]) == 0
+    strict = HandVerifier(yes.path, 1, VerifierOptions(score_weight=0.5, proposal_keep=0.95))
+    assert len(strict.propose([image, image], [0, 0], [found, empty], proposed)[1]) == 0
+    with pytest.raises(ValueError, match="proposal_keep"):
+        VerifierOptions(proposal_keep=1.0)
+
+
 def test_a_verifier_that_says_no_hand_silences_the_detector(
     tmp_path, small_verifier, constant_verifier
 ):

@@ -84,7 +84,7 @@ def decode_dataset(
         views = [data.camera(f, k) for k in range(k_n)]
         cams = views if stereo is not None else [None] * k_n
         to_raw = np.stack([invert_affine(affine[f, k]) for k in range(k_n)])
-        refine = None
+        refine = propose = None
         if verifier is not None or side_check is not None:
             from direg3d.runtime.detector import refine_candidates
 
@@ -98,8 +98,10 @@ def decode_dataset(
                 views,
                 t_rig_cam[f, :, :3, :3],
             )
+            if verifier is not None:
+                propose = partial(verifier.propose, images, turns)
         scores[f], boxes[f] = decode_views(
-            maps[f], to_raw, cams, t_rig_cam[f], floor, stereo, refine=refine
+            maps[f], to_raw, cams, t_rig_cam[f], floor, stereo, refine=refine, propose=propose
         )
     return scores.reshape(-1, 2), boxes.reshape(-1, 2, 4)
 

@@ -29,6 +29,10 @@ A candidate that no other camera's candidate pairs with, though every other came
 from 0.2 to 0.8 m, scores ``lone_factor`` x its own: most phantoms are such (clutter in one
 view), while most hands are found in both views.
 
+A hand one camera found and the other did not is proposed to the other camera
+(:func:`proposals`): where a verifier runs, it looks at that box before the fusion
+(``decode_views``' ``propose``), and a hand it sees there joins that camera's candidates.
+
 Rig cameras and transforms come from the ``Rig`` at run time, and from each frame's stored
 cameras in an evaluation, so both take the same path (``decode_views``).
 """
@@ -63,6 +67,11 @@ class StereoOptions:
     sees its ray (0.2-0.8 m) yet none of their candidates pairs with it (1: not at all).
     floor: the least score of a candidate that takes part (decoding at a lower threshold, for
     a precision-recall curve, then fuses what the runtime fuses).
+    propose_from: the least (refined) score of a candidate that no other camera's candidate pairs
+    with whose box is proposed in those cameras, for the hand verifier to look at (None: none;
+    only where a verifier runs, ``decode_views``' ``propose``); proposal_size_m: the metric box
+    side (m) that places it at a depth along its ray; max_proposals: the most candidates of a
+    view proposed (best first).
     """
 
     max_epipolar: float = 0.3
@@ -73,6 +82,9 @@ class StereoOptions:
     share_size: bool = True
     lone_factor: float = 0.9
     floor: float = 0.2
+    propose_from: float | None = 0.3
+    proposal_size_m: float = 0.2
+    max_proposals: int = 2
 
     def __post_init__(self) -> None:
         if not self.max_epipolar > 0:
@@ -88,6 +100,13 @@ class StereoOptions:
             raise ValueError(f"lone_factor: expected in (0, 1], got {self.lone_factor!r}")
         if not 0 < self.floor < 1:
             raise ValueError(f"floor: expected in (0, 1), got {self.floor!r}")
+        if self.propose_from is not None and not 0 < self.propose_from < 1:
+            raise ValueError(f"propose_from: expected in (0, 1) or None, got {self.propose_from!r}")
+        if not self.proposal_size_m > 0:
+            raise ValueError(f"proposal_size_m: expected > 0 m, got {self.proposal_size_m!r}")
+        m = self.max_proposals
+        if isinstance(m, bool) or not isinstance(m, int) or m < 1:
+            raise ValueError(f"max_proposals: expected a whole number >= 1, got {m!r}")
 
 
 @dataclass(frozen=True)
@@ -186,14 +205,48 @@ def _seen_by(r: _Rays, idx: np.ndarray, camera: FisheyeCamera, t_rig_cam) -> np.
     return ok.reshape(len(idx), -1).all(1) & r.ok[idx]
 
 
+@dataclass(frozen=True)
+class _Geometry:
+    """One frame's candidates as rays (``rays`` per view, None without candidates) and the
+    :func:`_costs` of each two views ``costs[(a, b)]``, a < b, both with rays: what
+    :func:`proposals` and :func:`fuse_views` share within a frame."""
+
+    rays: list[_Rays | None]
+    costs: dict[tuple[int, int], tuple[np.ndarray, np.ndarray]]
+
+    def cost(self, a: int, b: int) -> np.ndarray | None:
+        """(Ka, Kb) pair costs of views a and b (either order); None where one has no rays."""
+        if a < b:
+            pair = self.costs.get((a, b))
+            return None if pair is None else pair[0]
+        pair = self.costs.get((b, a))
+        return None if pair is None else pair[0].T
+
+
+def _geometry(cands, cameras, transforms, options: StereoOptions) -> _Geometry:
+    rays = [
+        _view_rays(c, cam, t, options) if len(c) else None
+        for c, cam, t in zip(cands, cameras, transforms, strict=True)
+    ]
+    costs = {
+        (a, b): _costs(rays[a], rays[b], options)
+        for a in range(len(rays))
+        for b in range(a + 1, len(rays))
+        if rays[a] is not None and rays[b] is not None
+    }
+    return _Geometry(rays, costs)
+
+
 def fuse_views(
     cands: Sequence[Candidates],
     cameras: Sequence[FisheyeCamera],
     transforms: Sequence[np.ndarray],
     options: StereoOptions,
+    geometry: _Geometry | None = None,
 ) -> tuple[list[Candidates], list[tuple[int, int, int, int]]]:
     """The candidates of one frame's views (raw-pixel boxes; ``cameras`` and ``transforms``
-    T_rig_cam (4, 4) per view) with each pair's evidence shared (module docstring).
+    T_rig_cam (4, 4) per view) with each pair's evidence shared (module docstring);
+    ``geometry``: their ``_geometry`` where already computed.
 
     Returns the fused candidates per view and the pairs ``(view a, candidate, view b,
     candidate)`` found.
@@ -202,17 +255,15 @@ def fuse_views(
     score = [np.array(c.score, np.float64) for c in cands]
     logit = [to_logit(c.p_left, SIDE_LOGIT_CLIP) for c in cands]
     boxes = [np.array(c.box, np.float64) for c in cands]
-    rays = [
-        _view_rays(c, cam, t, options) if len(c) else None
-        for c, cam, t in zip(cands, cameras, transforms, strict=True)
-    ]
+    geometry = geometry or _geometry(cands, cameras, transforms, options)
+    rays = geometry.rays
     pairs: list[tuple[int, int, int, int]] = []
     resize: list[dict[int, float]] = [{} for _ in range(n)]  # view -> candidate -> log factor
     for a in range(n):
         for b in range(a + 1, n):
-            if rays[a] is None or rays[b] is None:
+            if (a, b) not in geometry.costs:
                 continue
-            cost, log_ratio = _costs(rays[a], rays[b], options)
+            cost, log_ratio = geometry.costs[(a, b)]
             ia, ib = np.nonzero(np.isfinite(cost))
             order = np.argsort(cost[ia, ib], kind="stable")
             used_a: set[int] = set()
@@ -262,6 +313,72 @@ def fuse_views(
     return out, pairs
 
 
+def proposals(
+    cands: Sequence[Candidates],
+    cameras: Sequence[FisheyeCamera],
+    transforms: Sequence[np.ndarray],
+    options: StereoOptions,
+    geometry: _Geometry | None = None,
+) -> list[tuple[int, np.ndarray]]:
+    """Where another camera should look for a hand one camera found: for each view's candidates
+    (score >= ``options.propose_from``, at most ``max_proposals``, best first) that no candidate
+    of another view pairs with (:func:`pair_costs`' tests), the box the hand would have in that
+    view, if its centre falls in that image: the candidate's ray at the depth where its box has
+    the metric side ``proposal_size_m``, projected, with that side at that distance.
+    ``geometry``: the candidates' ``_geometry`` where already computed. Returns (view, box (4,)
+    raw px) pairs.
+
+    Two cameras of a headset see a hand from a few centimetres apart, so its disparity is
+    about baseline / hand size (half a box at 0.1 m / 0.2 m) whatever its depth: a metric size
+    off by 20 % moves the proposal by a tenth of its box, which the verifier's box refines."""
+    if options.propose_from is None:
+        return []
+    geometry = geometry or _geometry(cands, cameras, transforms, options)
+    rays = geometry.rays
+    lo, hi = options.depth_m
+    out: list[tuple[int, np.ndarray]] = []
+    for a, ra in enumerate(rays):
+        if ra is None:
+            continue
+        src = np.flatnonzero(ra.ok & (np.asarray(cands[a].score) >= options.propose_from))
+        src = src[: options.max_proposals]
+        if not len(src):
+            continue
+        depth = np.clip(options.proposal_size_m / np.maximum(ra.angle[src], 1e-9), lo, hi)
+        points = ra.origin + depth[:, None] * ra.direction[src]  # (S, 3) rig frame
+        for b in range(len(rays)):
+            if b == a:
+                continue
+            cost = geometry.cost(a, b)
+            lone = np.ones(len(src), bool) if cost is None else ~np.isfinite(cost[src]).any(1)
+            if lone.any():
+                out += [
+                    (b, box) for box in _boxes_at(points[lone], cameras[b], transforms[b], options)
+                ]
+    return out
+
+
+def _boxes_at(
+    points: np.ndarray, camera: FisheyeCamera, t_rig_cam: np.ndarray, options: StereoOptions
+) -> list[np.ndarray]:
+    """The square boxes (raw px) of hands of metric side ``options.proposal_size_m`` centred at
+    rig-frame ``points`` (S, 3), for those whose centre falls in ``camera``'s image."""
+    t = np.asarray(t_rig_cam, np.float64)
+    local = (points - t[:3, 3]) @ t[:3, :3]
+    px, ok = camera.project(local)
+    ok &= camera.in_image(px) & camera.in_lens(px)
+    if not ok.any():
+        return []
+    px, local = px[ok], local[ok]
+    half_px = np.array([0.5, 0.0])
+    rays, valid = camera.unproject(np.concatenate([px - half_px, px + half_px]))
+    n = len(px)
+    per_px = np.arccos(np.clip(np.sum(rays[:n] * rays[n:], 1), -1.0, 1.0))  # rad a pixel
+    side = options.proposal_size_m / np.linalg.norm(local, axis=1) / np.maximum(per_px, 1e-9)
+    boxes = np.concatenate([px - 0.5 * side[:, None], px + 0.5 * side[:, None]], 1)
+    return [box for box, v in zip(boxes, valid[:n] & valid[n:], strict=True) if v]
+
+
 def raw_candidates(
     maps: np.ndarray, to_raw: np.ndarray, floor: float, contract: DetectorContract | None = None
 ) -> list[Candidates]:
@@ -283,6 +400,8 @@ def decode_views(
     contract: DetectorContract | None = None,
     floor: float | None = None,
     refine: Callable[[list[Candidates]], list[Candidates]] | None = None,
+    propose: Callable[[list[Candidates], list[tuple[int, np.ndarray]]], list[Candidates]]
+    | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """One frame's hands: maps (K, 5, G, G) of its K views, ``to_raw`` (K, 2, 3) canvas -> raw
     affines, the views' cameras and T_rig_cam (4, 4); ``options`` None: each view alone.
@@ -290,7 +409,9 @@ def decode_views(
     Candidates down to ``floor`` (default: the lower of ``threshold`` and ``options.floor``)
     are mapped to raw pixels, refined (``refine``: the hand verifier's step,
     ``detector/verify.py``; None: none), fused across views, and each view's hands assigned
-    (``decode.assign_sides``) at ``threshold``. Returns (scores (K, 2), boxes (K, 2, 4) raw
+    (``decode.assign_sides``) at ``threshold``. ``propose``: the hand verifier's look at the
+    boxes :func:`proposals` gives (candidates, [(view, box)]) -> candidates, after ``refine``
+    and before the fusion (None: no proposals). Returns (scores (K, 2), boxes (K, 2, 4) raw
     pixels, squared about their centres), slot = side.
     """
     if floor is None:
@@ -299,5 +420,11 @@ def decode_views(
     if refine is not None:
         raw = refine(raw)
     if options is not None and len(raw) > 1:
-        raw, _ = fuse_views(raw, cameras, transforms, options)
+        geometry = _geometry(raw, cameras, transforms, options)
+        if propose is not None and options.propose_from is not None:
+            grown = propose(raw, proposals(raw, cameras, transforms, options, geometry))
+            if any(c is not old for c, old in zip(grown, raw, strict=True)):  # a view gained one
+                geometry = _geometry(grown, cameras, transforms, options)
+            raw = grown
+        raw, _ = fuse_views(raw, cameras, transforms, options, geometry)
     return stack_hands([assign_sides(c, threshold) for c in raw])

@@ -24,7 +24,13 @@ from pathlib import Path
 import numpy as np
 
 from direg3d.contract import VERIFIER_FORMAT_VERSION, VerifierContract
-from direg3d.detector.decode import Candidates, distinct, logit, sigmoid
+from direg3d.detector.decode import (
+    Candidates,
+    box_cover,
+    distinct,
+    logit,
+    sigmoid,
+)
 from direg3d.detector.patches import cut_patch, patch_affine, refined_boxes
 
 LOGIT_CLIP = 8.0
@@ -43,6 +49,11 @@ class VerifierOptions:
     floor: the least detector score of a candidate it looks at (the runtime decodes down to
     it; an evaluation that decodes lower for its precision-recall curve leaves the rest as the
     detector scored them, so both see the same detections).
+    proposal_prior: the detector score a box proposed from another camera
+    (``stereo.proposals``) is combined with as if the detector had given it; proposal_keep: the
+    least combined score of a proposed box that becomes a candidate; proposal_cover: the share
+    of it that may lie inside a candidate of that camera (at least ``floor``'s score): more, and
+    something else is there (the other hand over the one sought, or that hand boxed already).
     """
 
     score_weight: float = 0.5
@@ -51,6 +62,9 @@ class VerifierOptions:
     max_per_view: int = 4
     floor: float = 0.2
     flip: bool = False
+    proposal_prior: float = 0.5
+    proposal_keep: float = 0.6
+    proposal_cover: float = 0.5
 
     def __post_init__(self) -> None:
         if not 0 <= self.score_weight <= 1:
@@ -64,6 +78,10 @@ class VerifierOptions:
             raise ValueError(f"max_per_view: expected a whole number >= 1, got {m!r}")
         if not 0 < self.floor < 1:
             raise ValueError(f"floor: expected in (0, 1), got {self.floor!r}")
+        for name in ("proposal_prior", "proposal_keep", "proposal_cover"):
+            value = getattr(self, name)
+            if not 0 < value < 1:
+                raise ValueError(f"{name}: expected in (0, 1), got {value!r}")
 
 
 def verifier_session(path: Path, threads: int = 2):
@@ -158,6 +176,44 @@ class HandVerifier:
             score[v][i], p_left[v][i], box[v][i] = s1[m], p1[m], moved[m]
         return [_suppress(replace(c, score=s, p_left=p, box=b))
                 for c, s, p, b in zip(cands, score, p_left, box, strict=True)]  # fmt: skip
+
+    def propose(
+        self,
+        images: Sequence[np.ndarray],
+        turns: Sequence[int],
+        cands: Sequence[Candidates],
+        proposed: Sequence[tuple[int, np.ndarray]],
+    ) -> list[Candidates]:
+        """A frame's refined candidates per view plus the boxes ``proposed`` from another camera
+        (``stereo.proposals``: (view, box raw px)) that the verifier sees a hand in: each is
+        looked at (one run for all), scored as a candidate of detector score
+        ``proposal_prior`` (its side the verifier's alone) and, at ``proposal_keep`` or more,
+        added to its view at the verifier's box, unless more than ``proposal_cover`` of the
+        proposed or the verifier's box lies inside one of the view's candidates (of ``floor``'s
+        score or more)."""
+        if not proposed:
+            return list(cands)
+        o = self.options
+        views = [v for v, _ in proposed]
+        out, moved = self.look(
+            [images[v] for v in views],
+            [turns[v] for v in views],
+            np.stack([b for _, b in proposed]),
+        )
+        w = o.score_weight
+        score = sigmoid((1 - w) * logit(o.proposal_prior, LOGIT_CLIP) + w * out[:, 0])
+        p_left = sigmoid(np.clip(out[:, 1], -LOGIT_CLIP, LOGIT_CLIP))
+        cands = list(cands)
+        for v, s, p, b, asked in zip(views, score, p_left, moved, proposed, strict=True):
+            c = cands[v]
+            there = c.box[np.asarray(c.score) >= o.floor]
+            covered = len(there) and max(box_cover(x, there).max() for x in (asked[1], b))
+            if s < o.proposal_keep or covered > o.proposal_cover:
+                continue
+            cands[v] = _suppress(
+                Candidates(np.append(c.score, s), np.append(c.p_left, p), np.vstack([c.box, b]))
+            )
+        return cands
 
 
 def _suppress(c: Candidates) -> Candidates:

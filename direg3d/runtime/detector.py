@@ -257,20 +257,24 @@ class HandDetector:
         for i, k in enumerate(ks):
             fill_canvas(images[k], self._turns[k], self.contract.canvas_size, self._batch[i, 0])
         maps = self.session.run(None, {"frames": self._batch[: len(ks)]})[0]
-        refine = None
+        refine = propose = None
         check = self.side_check if check_sides else None
+        views = [images[k] for k in ks]
+        turns = [self._turns[k] for k in ks]
         if self.verifier is not None or check is not None:
             known = known or {}
             refine = partial(
                 refine_candidates,
                 self.verifier,
                 check,
-                [images[k] for k in ks],
-                [self._turns[k] for k in ks],
+                views,
+                turns,
                 [self._cameras[k] for k in ks],
                 self._rotations[ks],
                 known=[known.get(k, ()) for k in ks],
             )
+        if self.verifier is not None:
+            propose = partial(self.verifier.propose, views, turns)
         scores, boxes = decode_views(
             maps,
             self._to_raw[ks],
@@ -281,6 +285,7 @@ class HandDetector:
             self.contract,
             self._floor,
             refine=refine,
+            propose=propose,
         )
         out = []
         for i, k in enumerate(ks):
