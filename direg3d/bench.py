@@ -344,6 +344,7 @@ def bench_model(model: str, cfg: BenchConfig) -> dict:
                 "path": str(detector.verifier.path),
                 "size_bytes": detector.verifier.path.stat().st_size,
                 "worst_case_candidates": sum(len(c) for c in worst),
+                "worst_case_proposals": len(proposed),
                 "worst_case_in_end_to_end": scene.noise,
             },
             "side_check": None

@@ -290,13 +290,17 @@ def detector_lines(a: argparse.Namespace) -> list[str]:
         ]
         worst = bench["stages_ms"].get("verifier_worst_case")
         if worst:
+            proposals = (bench["detector"].get("verifier") or {}).get("worst_case_proposals")
+            looked = "four candidates a camera" + (
+                f" and {proposals} boxes the cameras propose to each other" if proposals else ""
+            )
             how = (
                 "timed beside each frame (the frames' own candidates are in the figures above)"
                 if rendered
                 else "included in the detector stage and the end-to-end figure"
             )
             lines[-1] += (
-                f" The verifier's worst case (four candidates a camera), {how}: p50 "
+                f" The verifier's worst case ({looked}), {how}: p50 "
                 f"{worst['p50']:.2f} / p99 {worst['p99']:.2f} ms."
             )
         check = bench["stages_ms"].get("side_check_worst_case")
