@@ -24,13 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from direg3d.contract import VERIFIER_FORMAT_VERSION, VerifierContract
-from direg3d.detector.decode import (
-    Candidates,
-    box_cover,
-    distinct,
-    logit,
-    sigmoid,
-)
+from direg3d.detector.decode import Candidates, box_cover, distinct, logit, sigmoid
 from direg3d.detector.patches import cut_patch, patch_affine, refined_boxes
 
 LOGIT_CLIP = 8.0
@@ -207,7 +201,7 @@ class HandVerifier:
         for v, s, p, b, asked in zip(views, score, p_left, moved, proposed, strict=True):
             c = cands[v]
             there = c.box[np.asarray(c.score) >= o.floor]
-            covered = len(there) and max(box_cover(x, there).max() for x in (asked[1], b))
+            covered = max(box_cover(x, there).max() for x in (asked[1], b)) if len(there) else 0.0
             if s < o.proposal_keep or covered > o.proposal_cover:
                 continue
             cands[v] = _suppress(
