@@ -160,16 +160,26 @@ class HandVerifier:
         score = [np.array(c.score, np.float64) for c in cands]
         p_left = [np.array(c.p_left, np.float64) for c in cands]
         box = [np.array(c.box, np.float64) for c in cands]
-        s0 = np.array([score[v][i] for v, i in which])
-        p0 = np.array([p_left[v][i] for v, i in which])
-        w = o.score_weight
-        s1 = sigmoid((1 - w) * logit(s0, LOGIT_CLIP) + w * out[:, 0])
-        side = o.detector_side_weight * logit(p0, LOGIT_CLIP) + out[:, 1]
-        p1 = sigmoid(np.clip(side, -LOGIT_CLIP, LOGIT_CLIP))
+        s1, p1 = self._combine(
+            np.array([score[v][i] for v, i in which]),
+            np.array([p_left[v][i] for v, i in which]),
+            out,
+        )
         for m, (v, i) in enumerate(which):
             score[v][i], p_left[v][i], box[v][i] = s1[m], p1[m], moved[m]
         return [_suppress(replace(c, score=s, p_left=p, box=b))
                 for c, s, p, b in zip(cands, score, p_left, box, strict=True)]  # fmt: skip
+
+    def _combine(
+        self, score: np.ndarray, p_left: np.ndarray, out: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Detector scores and left-hand probabilities (M,) with the verifier's outputs (M, 5)
+        -> the combined scores and left-hand probabilities (module docstring)."""
+        o = self.options
+        w = o.score_weight
+        s = sigmoid((1 - w) * logit(score, LOGIT_CLIP) + w * out[:, 0])
+        side = o.detector_side_weight * logit(p_left, LOGIT_CLIP) + out[:, 1]
+        return s, sigmoid(np.clip(side, -LOGIT_CLIP, LOGIT_CLIP))
 
     def propose(
         self,
@@ -194,9 +204,8 @@ class HandVerifier:
             [turns[v] for v in views],
             np.stack([b for _, b in proposed]),
         )
-        w = o.score_weight
-        score = sigmoid((1 - w) * logit(o.proposal_prior, LOGIT_CLIP) + w * out[:, 0])
-        p_left = sigmoid(np.clip(out[:, 1], -LOGIT_CLIP, LOGIT_CLIP))
+        n = len(proposed)  # the detector's side in doubt: the verifier's alone
+        score, p_left = self._combine(np.full(n, o.proposal_prior), np.full(n, 0.5), out)
         cands = list(cands)
         for v, s, p, b, asked in zip(views, score, p_left, moved, proposed, strict=True):
             c = cands[v]
