@@ -14,7 +14,7 @@ from direg3d.handmodel import HandModel  # noqa: E402
 from direg3d.synth.cli import SynthCommand, run  # noqa: E402
 from direg3d.synth.dataset import SynthDataset  # noqa: E402
 from direg3d.synth.raster import edge_bend_px  # noqa: E402
-from direg3d.synth.render import Lighting, Skin, render_view  # noqa: E402
+from direg3d.synth.render import Lighting, Skin, _unit_noise, render_view  # noqa: E402
 from direg3d.synth.scene import RIG_MIRROR  # noqa: E402
 
 
@@ -175,6 +175,26 @@ def test_left_hand_render_is_mirror_of_mirrored_scene():
         np.mean((a.hand_id >= 0) == (mirror_image(b.hand_id.astype(np.uint8) + 1, cam.cx) > 0))
         > 0.998
     )
+
+
+def test_unit_noise_is_the_stream_of_four_uniform_bytes():
+    # the fast draw gives exactly the bytes (and leaves exactly the state) of the plain uint8
+    # draw, also where the generator holds half of a 64-bit draw (after an odd uint32 count),
+    # so data sets made before it are made again unchanged
+    for shape in ((480, 640), (3, 5), (1, 1)):
+        for held in (0, 1):
+            a, b = np.random.default_rng(7), np.random.default_rng(7)
+            a.integers(0, 2**32, held, dtype=np.uint32)
+            b.integers(0, 2**32, held, dtype=np.uint32)
+            ref = a.integers(0, 256, (4, *shape), dtype=np.uint8).sum(0, dtype=np.uint16)
+            noise = _unit_noise(b, *shape)
+            assert noise.dtype == np.float32 and noise.shape == shape
+            assert np.array_equal(noise, ref.astype(np.float32) - 510.0)
+            assert a.integers(0, 2**32, 3, dtype=np.uint32).tolist() == b.integers(
+                0, 2**32, 3, dtype=np.uint32
+            ).tolist()
+    big = _unit_noise(np.random.default_rng(1), 480, 640)
+    assert abs(big.mean()) < 1.0 and abs(big.var() / (4 * (256**2 - 1) / 12) - 1) < 0.01
 
 
 def test_deterministic_by_seed(tmp_path):

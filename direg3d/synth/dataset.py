@@ -52,7 +52,7 @@ from pathlib import Path
 import numpy as np
 
 from direg3d.detector.frames import DETECTOR_SIZE, detector_view, quarter_turns
-from direg3d.geometry import Rig, mirror_points
+from direg3d.geometry import Rig, default_rig, mirror_points
 from direg3d.geometry.mirror import mirror_transform
 from direg3d.geometry.stereo import stereo_extrinsics, stereo_vectors
 from direg3d.geometry.views import prepare_views, warp_crops
@@ -98,6 +98,8 @@ class SynthConfig:
     detector: DetectorSimulation = field(default_factory=DetectorSimulation)
     scene: SceneOptions = field(default_factory=SceneOptions)
     rigs: tuple[Rig, ...] = ()  # fixed rigs (from files) instead of the distribution
+    #: the rig that ``rig_distribution`` varies (made once: a camera builds its lens tables)
+    base_rig: Rig = field(default_factory=default_rig)
 
 
 @dataclass(eq=False)
@@ -181,7 +183,7 @@ def make_frame(
     """
     srng = rng if scene_rng is None else scene_rng
     rig = config.rigs[srng.integers(len(config.rigs))] if config.rigs else None
-    scene = sample_scene(srng, model, rig, config.rig_distribution, config.scene)
+    scene = sample_scene(srng, model, rig, config.rig_distribution, config.scene, config.base_rig)
     views = render_scene(scene, model, rng, texture=texture)
     cams = [rc.camera for rc in scene.rig]
     crops: list[dict] = []

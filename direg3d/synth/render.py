@@ -326,6 +326,19 @@ def _outward_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     return normals if volume >= 0 else -normals
 
 
+def _unit_noise(rng: np.random.Generator, h: int, w: int) -> np.ndarray:
+    """(h, w) float32 sensor noise: per pixel the sum of four uniform random bytes, centred
+    (Irwin-Hall: a Gaussian within 3.5 SD, of variance 4 x (256^2 - 1) / 12).
+
+    The bytes are those of ``rng.integers(0, 256, (4, h, w), dtype=np.uint8)``, which takes
+    each 32-bit draw's bytes low first, drawn as 32-bit values: the same stream (a test pins
+    it), 0.75 against 1.1-1.5 ms for a 640x480 view on the 2-core AVX2 AMD EPYC, where
+    ``rng.standard_normal`` takes 3.1 ms."""
+    words = rng.integers(0, 2**32, h * w, dtype=np.uint32, endpoint=False)
+    planes = words.astype("<u4", copy=False).view(np.uint8).reshape(4, h, w)
+    return planes.sum(0, dtype=np.uint16).astype(np.float32) - np.float32(510.0)
+
+
 def _sensor(
     camera: FisheyeCamera, radiance: np.ndarray, lighting: Lighting, rng: np.random.Generator
 ) -> np.ndarray:
@@ -347,16 +360,11 @@ def _sensor(
         img = cv2.filter2D(img, -1, kernel / kernel.sum())
     img = cv2.GaussianBlur(img, (3, 3), 0.6)  # optics
     # shot noise variance grows with the signal, read noise is constant
-    # unit noise: the sum of four uniform random bytes, centred (Irwin-Hall: a Gaussian within
-    # 3.5 SD, its variance 4 x (256^2 - 1) / 12 folded into the scale), 2-3x cheaper than
-    # rng.standard_normal for the same frame
-    unit = np.float32(12.0 / (4 * (256**2 - 1)))
+    unit = np.float32(12.0 / (4 * (256**2 - 1)))  # the variance of _unit_noise, folded in
     var = cv2.max(img, 0.0) * np.float32(lighting.shot_noise**2 * unit) + np.float32(
         lighting.read_noise**2 * unit
     )
-    noise = rng.integers(0, 256, (4, h, w), dtype=np.uint8).sum(0, dtype=np.uint16)
-    noise = noise.astype(np.float32) - np.float32(510.0)
-    img = img + cv2.sqrt(var) * noise
+    img = img + cv2.sqrt(var) * _unit_noise(rng, h, w)
     # floored at 1e-9, not 0: OpenCV's pow takes a slow path on zeros (5x slower on a dark frame)
     # and 1e-9 ** (1 / 2.4) is still 0 grey levels
     img = cv2.pow(np.clip(img, np.float32(1e-9), np.float32(1.0)), 1.0 / lighting.gamma)

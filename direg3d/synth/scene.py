@@ -180,12 +180,14 @@ def sample_scene(
     rig: Rig | None = None,
     rig_distribution: RigDistribution | None = None,
     options: SceneOptions | None = None,
+    base_rig: Rig | None = None,
 ) -> Scene:
-    """One scene. ``rig`` fixes the rig (rig files from the command line); otherwise the default
-    rig varied by ``rig_distribution``."""
+    """One scene. ``rig`` fixes the rig (rig files from the command line); otherwise
+    ``base_rig`` (None: the default rig) varied by ``rig_distribution``."""
     options = options or SceneOptions()
     if rig is None:
-        rig = (rig_distribution or RigDistribution()).sample(rng, default_rig())
+        base_rig = base_rig or default_rig()
+        rig = (rig_distribution or RigDistribution()).sample(rng, base_rig)
     sampler = PoseSampler(model, int(rng.integers(2**62)))
     n = int(rng.choice(3, p=options.hand_count_p))
     sides = ["right", "left"] if n == 2 else [("right", "left")[rng.integers(2)]] * n
