@@ -190,9 +190,10 @@ def test_unit_noise_is_the_stream_of_four_uniform_bytes():
             noise = _unit_noise(b, *shape)
             assert noise.dtype == np.float32 and noise.shape == shape
             assert np.array_equal(noise, ref.astype(np.float32) - 510.0)
-            assert a.integers(0, 2**32, 3, dtype=np.uint32).tolist() == b.integers(
-                0, 2**32, 3, dtype=np.uint32
-            ).tolist()
+            assert (
+                a.integers(0, 2**32, 3, dtype=np.uint32).tolist()
+                == b.integers(0, 2**32, 3, dtype=np.uint32).tolist()
+            )
     big = _unit_noise(np.random.default_rng(1), 480, 640)
     assert abs(big.mean()) < 1.0 and abs(big.var() / (4 * (256**2 - 1) / 12) - 1) < 0.01
 
