@@ -186,7 +186,7 @@ def sample_scene(
     ``base_rig`` (None: the default rig) varied by ``rig_distribution``."""
     options = options or SceneOptions()
     if rig is None:
-        base_rig = base_rig or default_rig()
+        base_rig = default_rig() if base_rig is None else base_rig
         rig = (rig_distribution or RigDistribution()).sample(rng, base_rig)
     sampler = PoseSampler(model, int(rng.integers(2**62)))
     n = int(rng.choice(3, p=options.hand_count_p))
