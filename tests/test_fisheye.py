@@ -127,6 +127,23 @@ def test_monotonic_limit_caps_valid_angle():
     assert cam.valid_theta < math.radians(58)
 
 
+def test_monotonic_limit_is_the_first_sample_below_the_least_slope():
+    # the in-place evaluation gives exactly the definition: the sample before the first of
+    # 20,001 angles in [0, pi] where d theta_d / d theta < MIN_SLOPE (pi where there is none)
+    from direg3d.geometry.fisheye import MIN_SLOPE, _distort_theta_derivative
+
+    theta = np.linspace(0.0, math.pi, 20001)
+    rng = np.random.default_rng(3)
+    capped = 0
+    for _ in range(300):
+        k = rng.normal(0, [0.05, 0.02, 0.005, 0.001]) * rng.choice([0.1, 1.0, 5.0, 20.0])
+        bad = np.flatnonzero(_distort_theta_derivative(theta, k) < MIN_SLOPE)
+        want = math.pi if bad.size == 0 else float(theta[max(bad[0] - 1, 0)])
+        assert monotonic_theta_limit(k) == want
+        capped += bad.size > 0
+    assert 50 < capped < 250  # both kinds of lens were drawn
+
+
 @pytest.mark.parametrize(
     "kwargs, match",
     [

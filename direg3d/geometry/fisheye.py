@@ -78,12 +78,30 @@ def monotonic_theta_limit(k: np.ndarray | tuple[float, ...]) -> float:
         The limit in radians.
     """
     k = np.asarray(k, dtype=np.float64)
-    theta = np.linspace(0.0, math.pi, 20001)
-    deriv = _distort_theta_derivative(theta, k)
-    bad = np.nonzero(deriv < MIN_SLOPE)[0]
-    if bad.size == 0:
+    # _distort_theta_derivative on _LIMIT_THETA, in place: the same operations in the same order
+    # (bit-identical), without a temporary per step (a camera is built per synthetic frame)
+    t2 = _LIMIT_THETA_SQ
+    deriv = t2 * 9.0
+    deriv *= k[3]
+    deriv += 7.0 * k[2]
+    deriv *= t2
+    deriv += 5.0 * k[1]
+    deriv *= t2
+    deriv += 3.0 * k[0]
+    deriv *= t2
+    deriv += 1.0
+    below = deriv < MIN_SLOPE
+    first = int(np.argmax(below))
+    if not below[first]:
         return math.pi
-    return float(theta[max(bad[0] - 1, 0)])
+    return float(_LIMIT_THETA[max(first - 1, 0)])
+
+
+#: the angles (rad) :func:`monotonic_theta_limit` samples, and their squares (read-only)
+_LIMIT_THETA = np.linspace(0.0, math.pi, 20001)
+_LIMIT_THETA_SQ = _LIMIT_THETA * _LIMIT_THETA
+_LIMIT_THETA.flags.writeable = False
+_LIMIT_THETA_SQ.flags.writeable = False
 
 
 def project_points_kannala_brandt(
