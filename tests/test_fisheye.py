@@ -130,14 +130,16 @@ def test_monotonic_limit_caps_valid_angle():
 def test_monotonic_limit_is_the_first_sample_below_the_least_slope():
     # the in-place evaluation gives exactly the definition: the sample before the first of
     # 20,001 angles in [0, pi] where d theta_d / d theta < MIN_SLOPE (pi where there is none)
-    from direg3d.geometry.fisheye import MIN_SLOPE, _distort_theta_derivative
+    from direg3d.geometry.fisheye import MIN_SLOPE
 
     theta = np.linspace(0.0, math.pi, 20001)
+    t2 = theta * theta
     rng = np.random.default_rng(3)
     capped = 0
     for _ in range(300):
         k = rng.normal(0, [0.05, 0.02, 0.005, 0.001]) * rng.choice([0.1, 1.0, 5.0, 20.0])
-        bad = np.flatnonzero(_distort_theta_derivative(theta, k) < MIN_SLOPE)
+        slope = 1.0 + t2 * (3.0 * k[0] + t2 * (5.0 * k[1] + t2 * (7.0 * k[2] + t2 * 9.0 * k[3])))
+        bad = np.flatnonzero(slope < MIN_SLOPE)
         want = math.pi if bad.size == 0 else float(theta[max(bad[0] - 1, 0)])
         assert monotonic_theta_limit(k) == want
         capped += bad.size > 0
