@@ -370,13 +370,10 @@ def _boxes_at(
     if not ok.any():
         return []
     px, local = px[ok], local[ok]
-    half_px = np.array([0.5, 0.0])
-    rays, valid = camera.unproject(np.concatenate([px - half_px, px + half_px]))
-    n = len(px)
-    per_px = np.arccos(np.clip(np.sum(rays[:n] * rays[n:], 1), -1.0, 1.0))  # rad a pixel
-    side = options.proposal_size_m / np.linalg.norm(local, axis=1) / np.maximum(per_px, 1e-9)
+    pixel = _rays(camera, t, np.concatenate([px - 0.5, px + 0.5], 1))  # a 1-px box at each
+    side = options.proposal_size_m / np.linalg.norm(local, axis=1) / np.maximum(pixel.angle, 1e-9)
     boxes = np.concatenate([px - 0.5 * side[:, None], px + 0.5 * side[:, None]], 1)
-    return [box for box, v in zip(boxes, valid[:n] & valid[n:], strict=True) if v]
+    return [box for box, v in zip(boxes, pixel.ok, strict=True) if v]
 
 
 def raw_candidates(
