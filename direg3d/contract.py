@@ -165,10 +165,6 @@ def detector_format_problem(made: str | None) -> str | None:
 #: the detector canvas sides a network and its data may have: multiples of the network's
 #: coarsest stride (32), small enough for a frame-rate pass (``DetectorContract.canvas_size``)
 CANVAS_SIZES = range(96, 513, 32)
-#: the strides a detector's maps may have (``DetectorContract.stride``)
-MAP_STRIDES = (4, 8)
-#: the unit of a detector map's log box size, in cells (16 canvas pixels at stride 4)
-SIZE_UNIT_CELLS = 4.0
 
 
 def check_canvas_size(size, name: str = "canvas_size") -> int:
@@ -192,10 +188,7 @@ class DetectorContract:
     size_unit_px); boxes are squares of ``box_padding`` x the hand's visible extent.
 
     ``canvas_size`` is the exported network's own (any of :data:`CANVAS_SIZES`: a larger canvas
-    sees small hands at more pixels for more time). ``stride`` is 4, or 8 for a network whose
-    stem reads a canvas of twice the side at stride 4 (:data:`MAP_STRIDES`: its maps have the
-    cells of a canvas of half that side, at the pixels of this one); ``size_unit_px`` is
-    :data:`SIZE_UNIT_CELLS` cells. The rest is fixed.
+    sees small hands at more pixels for more time); the rest is fixed.
 
     Format ``direg3d-detector-1`` (one centre heatmap per side at stride 8) is refused: its maps
     mean something else, and its network cannot be converted (retrain).
@@ -210,13 +203,6 @@ class DetectorContract:
     sides: tuple[str, ...] = ("right", "left")
     max_batch: int = 2  # one canvas per camera (the graph itself takes any N)
 
-    @classmethod
-    def of_network(cls, canvas_size: int, stride: int) -> DetectorContract:
-        """The contract of a network of canvas side ``canvas_size`` whose maps are at ``stride``."""
-        if stride not in MAP_STRIDES:
-            raise ValueError(f"stride: expected one of {MAP_STRIDES}, got {stride!r}")
-        return cls(canvas_size=canvas_size, stride=stride, size_unit_px=SIZE_UNIT_CELLS * stride)
-
     @property
     def grid(self) -> int:
         return self.canvas_size // self.stride
@@ -230,8 +216,8 @@ class DetectorContract:
 
     def check_session(self, session, source: str) -> None:
         """Refuse a graph whose input or output differs from the contract (named)."""
-        known = self.stride in MAP_STRIDES
-        if not known or self != DetectorContract.of_network(self.canvas_size, self.stride):
+        ours = DetectorContract(format_version=self.format_version, canvas_size=self.canvas_size)
+        if self != ours or self.format_version != DETECTOR_FORMAT_VERSION:
             raise ValueError(f"{source}: detector contract {self} is not this direg3d's")
         check_canvas_size(self.canvas_size, f"{source}: its detector contract's canvas_size")
         ins, outs = session.get_inputs(), session.get_outputs()

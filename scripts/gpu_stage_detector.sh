@@ -12,8 +12,6 @@
 #       TRAIN_MINUTES=0.1 BATCH=8 WIDTHS="4 8 8 8 8" WORKERS=2 scripts/gpu_stage_detector.sh
 #   SIZE=192 (any multiple of 32) trains on canvases of that side instead of 160; INIT a
 #   checkpoint of another side is fine (the network is convolutions)
-#   STEM_STRIDE=4 with SIZE=320: the 6x6 stride-4 stem on canvases of twice the side
-#   (direg3d-train-detector --stem-stride 4; an INIT of stem stride 2 is spread onto it)
 #
 # NET=verifier trains the hand verifier instead (detector/verify.py): the frames are made with
 # --verifier-patches (about the shipped detector's candidates), direg3d-train-verifier trains,
@@ -38,7 +36,6 @@ TRAIN_MINUTES=${TRAIN_MINUTES:-6}
 STEPS=${STEPS:-1000000}           # an upper bound: the schedule follows TRAIN_MINUTES
 INIT=${INIT:-}                    # a checkpoint of these widths to start from
 SIZE=${SIZE:-160}                 # the detector canvas' side (--detector-size; a multiple of 32)
-STEM_STRIDE=${STEM_STRIDE:-2}     # the detector's stem stride (2, or 4 on a canvas of twice the side)
 if [ "$NET" = verifier ]; then
     SEED=${SEED:-2641}
     EMPTY_SEED=${EMPTY_SEED:-2642}
@@ -54,7 +51,7 @@ else
     BATCH=${BATCH:-256}
     LR=${LR:-6e-3}
     WIDTHS=${WIDTHS:-16 32 64 128 48}
-    NET_FLAGS="--stem-stride $STEM_STRIDE"
+    NET_FLAGS=
     STORE="--detector-frames --detector-size $SIZE"
     TRAINER=direg3d.detector.train
 fi

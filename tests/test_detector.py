@@ -95,12 +95,12 @@ def test_transform_boxes_is_the_box_of_the_mapped_corners():
 
 
 # ------------------------------------------------------------------------ targets and decoding
-def _maps_for(boxes, sides, side_logit=8.0, size=160, stride=4):
+def _maps_for(boxes, sides, side_logit=8.0):
     """Maps whose decoding is exactly these canvas boxes: +8 heat logits at the centre cells,
     the side channel +-``side_logit`` around them (+ left)."""
     b = np.asarray(boxes, float)[None]
     s = np.asarray(sides, np.int8)[None]
-    heat, _, reg, mask = target_maps(b, s, np.ones_like(s, bool), size, stride)
+    heat, _, reg, mask = target_maps(b, s, np.ones_like(s, bool))
     logits = np.where(heat == 1, 8.0, -8.0).astype(np.float32)
     side = np.where(reg[:, :1] > 0.5, side_logit, -side_logit) * mask
     return np.concatenate([logits, side, reg[:, 1:]], 1).astype(np.float32)
@@ -114,24 +114,6 @@ def test_decode_inverts_the_targets():
     # the same hands the other way round: the slots follow the side channel
     scores, got = decode(_maps_for(boxes, [1, 0]), 0.5)
     assert np.allclose(got[0], boxes[::-1], atol=1e-4)
-
-
-def test_stride_8_maps_of_a_canvas_twice_the_side_are_the_stride_4_maps():
-    """A canvas of side 2S at stride 8 has the cells of side S at stride 4: boxes 2b + 0.5 (pixel
-    centres at integers) give the same targets, and decoding with its contract inverts them."""
-    boxes = np.array([[[40.0, 30.0, 70.0, 60.0], [100.0, 90.0, 140.0, 130.0]]])
-    side, req = np.array([[0, 1]], np.int8), np.array([[True, False]])
-    coarse = target_maps(boxes, side, req, 160, 4)
-    fine = target_maps(2 * boxes + 0.5, side, req, 320, 8)
-    for a, b in zip(coarse, fine, strict=True):
-        np.testing.assert_allclose(a, b, atol=1e-6)
-    contract = DetectorContract.of_network(320, 8)
-    assert (contract.size_unit_px, contract.grid) == (32.0, 40)
-    two = 2 * boxes[0] + 0.5
-    scores, got = decode(_maps_for(two, [0, 1], size=320, stride=8), 0.5, contract)
-    assert (scores > 0.99).all() and np.allclose(got[0], two, atol=1e-4)
-    with pytest.raises(ValueError, match="stride: expected one of"):
-        DetectorContract.of_network(320, 6)
 
 
 def test_decode_keeps_one_box_of_one_hand_and_drops_low_scores():
@@ -272,39 +254,6 @@ def test_merges_compute_the_concatenated_1x1_blocks_in_training_and_out_of_it():
             torch.testing.assert_close(net(x), reference(x), atol=1e-5, rtol=1e-5)
 
 
-def test_a_fine_stem_computes_the_coarse_stem_on_the_2x2_average():
-    """A stride-4 stem made from a stride-2 one (``fine_stem``, ``load_from``) gives on a canvas
-    of twice the side what the stride-2 network gives on its 2x2 average, in and out of
-    training; other stems are refused by name."""
-    torch = pytest.importorskip("torch")
-    from direg3d.detector.network import HandDetectorNet
-
-    torch.manual_seed(1)
-    coarse = HandDetectorNet((4, 6, 8, 10, 5), 128)
-    for m in coarse.modules():
-        if isinstance(m, torch.nn.BatchNorm2d):
-            m.running_mean.uniform_(-0.5, 0.5)
-            m.running_var.uniform_(0.5, 2.0)
-    fine = HandDetectorNet((4, 6, 8, 10, 5), 256, stem_stride=4)
-    fine.load_from(coarse)
-    assert fine.stride == 8 and fine.contract().size_unit_px == 32.0
-    x = torch.randint(0, 256, (2, 1, 256, 256)).float()
-    for training in (False, True):
-        coarse.train(training)
-        fine.train(training)
-        with torch.no_grad():
-            want = coarse(torch.nn.functional.avg_pool2d(x, 2))
-            torch.testing.assert_close(fine(x), want, atol=1e-4, rtol=1e-4)
-    with pytest.raises(ValueError, match="stride 4 cannot start one of stride 2"):
-        HandDetectorNet((4, 6, 8, 10, 5), 128).load_from(fine)
-    with pytest.raises(ValueError, match="widths"):
-        HandDetectorNet((4, 6, 8, 10, 6), 256, stem_stride=4).load_from(coarse)
-    with pytest.raises(ValueError, match="multiple of 64"):
-        HandDetectorNet((4, 6, 8, 10, 5), 160, stem_stride=4)
-    with pytest.raises(ValueError, match="stem_stride"):
-        HandDetectorNet((4, 6, 8, 10, 5), 128, stem_stride=3)
-
-
 def test_training_writes_a_loadable_checkpoint_and_its_log(small_detector):
     from direg3d.detector.train import load_detector
 
@@ -362,20 +311,6 @@ def test_a_detector_of_another_canvas_size_trains_exports_and_runs(small_detecto
               rc.camera.height), interpolation=cv2.INTER_AREA) for k, rc in enumerate(rig)]  # fmt: skip
     found, maps = det.detect(frames)
     assert maps.shape == (2, 5, 32, 32) and len(found) <= 4
-
-    # a stride-4 stem on the same canvas, started from the 160 one: maps at stride 8
-    cfg = replace(cfg, out=tmp_path / "run8", stem_stride=4)
-    assert train(cfg)["canvas_size"] == 128
-    net8 = load_detector(tmp_path / "run8" / "detector.pt")[0]
-    assert (net8.stem_stride, net8.stride) == (4, 8)
-    rep = export_detector(tmp_path / "run8" / "detector.pt", tmp_path / "onnx8", False,
-                          tmp_path / "d", tmp_path / "d", threshold_data=tmp_path / "d")  # fmt: skip
-    assert rep["fp32_vs_torch_max_abs"] < 1e-3 and "fp32" in rep["test"]
-    contract = detector_session(tmp_path / "onnx8" / "detector_fp32.onnx", 1)[1]
-    assert (contract.stride, contract.size_unit_px, contract.grid) == (8, 32.0, 16)
-    det = HandDetector(tmp_path / "onnx8" / "detector_fp32.onnx", rig, threshold=0.05)
-    found, maps = det.detect(frames)
-    assert maps.shape == (2, 5, 16, 16) and len(found) <= 4
 
 
 def test_augment_flips_the_frames_part_of_the_canvas_and_swaps_the_sides():

@@ -3,8 +3,8 @@
 Per image, the hand heatmap's local maxima (3x3) that reach the threshold are the candidates,
 best first; a candidate whose box overlaps a better one's at IoU >= ``SAME_HAND_IOU`` is the same
 hand and is dropped; at most two remain (a user has one hand of each side). A candidate's centre
-is its cell's centre plus the predicted offset, its square side ``size_unit_px x exp(size
-channel)`` (``DetectorContract``), both on the canvas; its probability of being a left hand is read at its cell.
+is its cell's centre plus the predicted offset, its square side ``SIZE_UNIT_PX x exp(size
+channel)``, both on the canvas; its probability of being a left hand is read at its cell.
 
 Sides: one hand takes its likelier side. Two hands are one right and one left: of the two ways
 to assign them, the one with the larger score-weighted log-likelihood of the side channel is

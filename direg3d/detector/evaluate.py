@@ -15,7 +15,6 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from direg3d.contract import DetectorContract
 from direg3d.detector.frames import dataset_canvases, invert_affine, quarter_turns
 from direg3d.detector.metrics import detection_report, match
 from direg3d.detector.stereo import StereoOptions, decode_views
@@ -67,15 +66,13 @@ def decode_dataset(
     verifier: HandVerifier | None = None,
     side_check: HandSideCheck | None = None,
     affine: np.ndarray | None = None,
-    contract: DetectorContract | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Maps (F x K, 5, G, G) of every canvas of a ``SynthDataset`` (frame-major) -> (scores
     (F x K, 2), boxes (F x K, 2, 4) raw pixels), decoded frame by frame as the runtime does
     (``stereo.decode_views``, with each frame's stored cameras and T_rig_cam, and ``verifier``'s
     refinement, then ``side_check``'s, on the frame's raw images where given), every candidate
     down to ``floor`` kept (threshold them after). ``affine`` (F, K, 2, 3): raw -> canvas of the
-    canvases the maps are of (None: the stored ones', ``frames.dataset_canvases``); ``contract``:
-    the detector's (None: the default one)."""
+    canvases the maps are of (None: the stored ones', ``frames.dataset_canvases``)."""
     if affine is None:
         affine = np.asarray(data["frame_detector_affine"])  # (F, K, 2, 3)
     f_n, k_n = affine.shape[:2]
@@ -104,9 +101,8 @@ def decode_dataset(
             if verifier is not None:
                 propose = partial(verifier.propose, images, turns)
         scores[f], boxes[f] = decode_views(
-            maps[f], to_raw, cams, t_rig_cam[f], floor, stereo, contract,
-            refine=refine, propose=propose,
-        )  # fmt: skip
+            maps[f], to_raw, cams, t_rig_cam[f], floor, stereo, refine=refine, propose=propose
+        )
     return scores.reshape(-1, 2), boxes.reshape(-1, 2, 4)
 
 
@@ -142,7 +138,7 @@ def evaluate_detector(
     maps = detector_maps(session, canvas)
     affine = frame_affine.reshape(-1, 2, 3)
     stereo = stereo or StereoOptions()
-    decode = partial(decode_dataset, maps, data, affine=frame_affine, contract=contract)
+    decode = partial(decode_dataset, maps, data, affine=frame_affine)
     scores, boxes = decode(stereo, verifier=verifier, side_check=side_check)
     rep = {"model": str(path), **detection_report(scores, boxes, labels, threshold)}
     if verifier is not None:

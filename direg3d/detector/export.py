@@ -20,7 +20,7 @@ import onnx
 import torch
 
 from direg3d.calibration.readers import FeedReader
-from direg3d.contract import DETECTOR_FORMAT_VERSION
+from direg3d.contract import DETECTOR_FORMAT_VERSION, DetectorContract
 from direg3d.detector.frames import dataset_canvases
 from direg3d.detector.metrics import choose_threshold, detection_report, scores_by_threshold
 from direg3d.detector.targets import image_labels
@@ -88,12 +88,12 @@ def export_graph(
 
 
 def export_fp32(net: torch.nn.Module, path: Path, extra: dict) -> Path:
-    c = net.contract()
+    c = DetectorContract(canvas_size=net.canvas_size)
     example = torch.zeros(2, 1, c.canvas_size, c.canvas_size, dtype=torch.uint8)
     meta = {
         "format_version": DETECTOR_FORMAT_VERSION,
         "contract": c.to_json(),
-        "network": f"HandDetectorNet widths {list(net.widths)} stem stride {net.stem_stride}",
+        "network": f"HandDetectorNet widths {list(net.widths)}",
         **extra,
     }
     return export_graph(net, example, ("frames", "maps"), path, meta)
@@ -157,7 +157,7 @@ def export_detector(
         held = SynthDataset(threshold_data)
         c, aff = dataset_canvases(held, size)
         maps = predict(net, np.asarray(c[:]).reshape(-1, size, size))
-        decoded = decode_dataset(maps, held, StereoOptions(), affine=aff, contract=net.contract())
+        decoded = decode_dataset(maps, held, StereoOptions(), affine=aff)
         by = scores_by_threshold(*decoded, image_labels(held))
     threshold = choose_threshold(by) if by else 0.5
     meta = {"threshold": str(threshold), "threshold_choice": json.dumps(by)}
@@ -197,8 +197,6 @@ def export_detector(
         report["test"] = {}
         for key, name in report["files"].items():
             maps = detector_maps(make_session(out / name, threads), c)
-            decoded = decode_dataset(
-                maps, test, StereoOptions(), affine=aff, contract=net.contract()
-            )
+            decoded = decode_dataset(maps, test, StereoOptions(), affine=aff)
             report["test"][key] = detection_report(*decoded, labels, threshold)
     return report

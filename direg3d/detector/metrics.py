@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import numpy as np
 
-from direg3d.contract import DetectorContract
 from direg3d.detector.decode import box_iou, decode
 from direg3d.detector.frames import invert_affine, transform_boxes
 from direg3d.detector.targets import ImageLabels
@@ -123,16 +122,10 @@ def detections_to_arrays(detections, cameras: list[str]) -> tuple[np.ndarray, np
     return scores, boxes
 
 
-def decode_raw(
-    maps: np.ndarray,
-    affine: np.ndarray,
-    threshold: float = 0.05,
-    contract: DetectorContract | None = None,
-):
-    """Decode maps (N, 5, G, G) of a network of ``contract`` (None: the default one) and take
-    the boxes back to raw pixels through the canvases' affines (N, 2, 3): (scores (N, 2),
-    boxes (N, 2, 4))."""
-    scores, boxes = decode(maps, threshold, contract)
+def decode_raw(maps: np.ndarray, affine: np.ndarray, threshold: float = 0.05):
+    """Decode maps (N, 5, G, G) and take the boxes back to raw pixels through the canvases'
+    affines (N, 2, 3): (scores (N, 2), boxes (N, 2, 4))."""
+    scores, boxes = decode(maps, threshold)
     raw = np.full_like(boxes, np.nan)
     for i in range(len(boxes)):
         ok = scores[i] > 0
@@ -141,15 +134,9 @@ def decode_raw(
     return scores, raw
 
 
-def report_on(
-    maps: np.ndarray,
-    affine: np.ndarray,
-    labels: ImageLabels,
-    threshold: float,
-    contract: DetectorContract | None = None,
-) -> dict:
+def report_on(maps: np.ndarray, affine: np.ndarray, labels: ImageLabels, threshold: float) -> dict:
     """:func:`detection_report` of maps decoded at a low threshold (for AP)."""
-    scores, raw = decode_raw(maps, affine, contract=contract)
+    scores, raw = decode_raw(maps, affine)
     return detection_report(scores, raw, labels, threshold)
 
 

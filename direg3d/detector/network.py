@@ -2,26 +2,18 @@
 default, any multiple of 32).
 
 Input: (N, 1, S, S) uint8 canvases (``detector/frames.py``), scaled to [0, 1] inside the graph.
-Output: (N, 5, S / 4, S / 4) float32 maps at stride 4 (S / 8 at stride 8 with ``stem_stride`` 4):
+Output: (N, 5, S / 4, S / 4) float32 maps at stride 4:
 
 * channel 0: logit of "a hand's centre is in this cell", whichever its side (so a hand whose
   side is in doubt still scores as a hand: its score is not split between two heatmaps);
 * channel 1: logit of "the hand centred here is a left hand" (read at the peak);
 * channels 2, 3: the centre's offset from the cell's centre, in cells (x, y);
-* channel 4: log(box side / ``DetectorContract.size_unit_px``), the square box in canvas pixels.
+* channel 4: log(box side / ``SIZE_UNIT_PX``), the square box in canvas pixels.
 
 Backbone: strided 3x3 conv-BN-ReLU stages to stride 32; the stride-32 features are added to the
 stride-16 ones, those merged with stride 8's, and those with stride 4's (a small FPN), then one
 3x3 conv and 1x1 heads at stride 4, where a 10-pixel hand spans more than two cells. About 57 M
 multiply-adds per canvas at the default widths.
-
-``stem_stride=4``: the stem is a 6x6 convolution at stride 4 (padding 2) on a canvas of twice the
-side, so every layer after it, the maps' cells and the cost (the stem's 4x more taps: 2 M more
-multiply-adds at the default widths) are those of the half-side canvas, while the stem reads
-every pixel of the larger one: the detail of small hands that the half-side canvas averages
-away. The maps are then at stride 8 of its canvas. :func:`fine_stem` turns a 3x3 stride-2 stem
-into the 6x6 stride-4 one that computes exactly the same on the larger canvas averaged 2x2 (a
-network of half the canvas side to start from).
 """
 
 from __future__ import annotations
@@ -38,17 +30,6 @@ NUM_MAP_CHANNELS = _C.map_channels
 #: the heatmap logit's initial bias: sigmoid(-4.6) = 0.01, the prior of a centre in a cell
 HEAT_PRIOR_BIAS = -4.6
 DEFAULT_WIDTHS = (12, 24, 48, 96, 32)
-#: the stem's strides: 2 (3x3 convolution), 4 (6x6 on a canvas of twice the side)
-STEM_STRIDES = (2, 4)
-
-
-def fine_stem(weight: torch.Tensor) -> torch.Tensor:
-    """A 3x3 stride-2 stem's weight (C, 1, 3, 3) -> the 6x6 stride-4 one (C, 1, 6, 6) that gives
-    the same output on a canvas of twice the side as the 3x3 gives on its 2x2 average: each tap
-    spread over the 2x2 pixels that made its pixel, at a quarter of its weight."""
-    if weight.ndim != 4 or tuple(weight.shape[1:]) != (1, 3, 3):
-        raise ValueError(f"weight: expected (C, 1, 3, 3), got {tuple(weight.shape)}")
-    return weight.repeat_interleave(2, 2).repeat_interleave(2, 3) * 0.25
 
 
 def _cbr(cin: int, cout: int, stride: int = 1, k: int = 3) -> nn.Sequential:
@@ -62,36 +43,20 @@ def _cbr(cin: int, cout: int, stride: int = 1, k: int = 3) -> nn.Sequential:
 class HandDetectorNet(nn.Module):
     """``widths``: channels at strides 2, 4, 8 and 16 (stride 32 keeps the last), and of the
     stride-4 head. ``canvas_size``: the canvas side it is trained and exported for (the
-    convolutions take any multiple of 32, of 64 with ``stem_stride`` 4; the export fixes it).
-    ``stem_stride``: 2, or 4 (the module's note)."""
+    convolutions take any multiple of 32; the export fixes it)."""
 
     def __init__(
         self,
         widths: tuple[int, int, int, int, int] = DEFAULT_WIDTHS,
         canvas_size: int = _C.canvas_size,
-        stem_stride: int = 2,
     ) -> None:
         super().__init__()
         if len(widths) != 5 or any(int(w) < 1 for w in widths):
             raise ValueError(f"widths: expected 5 channel counts >= 1, got {widths!r}")
-        if stem_stride not in STEM_STRIDES:
-            raise ValueError(f"stem_stride: expected one of {STEM_STRIDES}, got {stem_stride!r}")
         self.canvas_size = check_canvas_size(canvas_size)
-        if canvas_size % (16 * stem_stride):
-            raise ValueError(
-                f"canvas_size: a stem of stride {stem_stride} needs a multiple of "
-                f"{16 * stem_stride}, got {canvas_size}"
-            )
         a, b, c, d, e = (int(w) for w in widths)
         self.widths = (a, b, c, d, e)
-        self.stem_stride = stem_stride
-        self.stride = STRIDE * stem_stride // 2
-        if stem_stride == 2:
-            self.stem = _cbr(1, a, 2)
-        else:
-            self.stem = nn.Sequential(
-                nn.Conv2d(1, a, 6, 4, 2, bias=False), nn.BatchNorm2d(a), nn.ReLU(inplace=True)
-            )
+        self.stem = _cbr(1, a, 2)
         self.stage4 = nn.Sequential(_cbr(a, b, 2), _cbr(b, b))
         self.stage8 = nn.Sequential(_cbr(b, c, 2), _cbr(c, c))
         self.stage16 = nn.Sequential(_cbr(c, d, 2), _cbr(d, d))
@@ -107,30 +72,7 @@ class HandDetectorNet(nn.Module):
 
     def arch(self) -> dict:
         """What a checkpoint stores to build this network again."""
-        return {
-            "widths": list(self.widths),
-            "canvas_size": self.canvas_size,
-            "stem_stride": self.stem_stride,
-        }
-
-    def contract(self) -> DetectorContract:
-        """What this network's export takes and gives."""
-        return DetectorContract.of_network(self.canvas_size, self.stride)
-
-    def load_from(self, other: HandDetectorNet) -> None:
-        """Take ``other``'s weights (same widths; any canvas side): a stem of stride 2 becomes
-        this network's stride-4 one by :func:`fine_stem`."""
-        if other.widths != self.widths:
-            raise ValueError(f"init: a detector of widths {other.widths}, expected {self.widths}")
-        state = dict(other.state_dict())
-        if other.stem_stride != self.stem_stride:
-            if (other.stem_stride, self.stem_stride) != (2, 4):
-                raise ValueError(
-                    f"init: a stem of stride {other.stem_stride} cannot start one of stride "
-                    f"{self.stem_stride}"
-                )
-            state["stem.0.weight"] = fine_stem(state["stem.0.weight"])
-        self.load_state_dict(state)
+        return {"widths": list(self.widths), "canvas_size": self.canvas_size}
 
     def forward(self, canvas: torch.Tensor) -> torch.Tensor:
         x = canvas.float() * (1.0 / 255.0)

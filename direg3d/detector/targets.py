@@ -21,7 +21,7 @@ from direg3d.contract import DetectorContract
 from direg3d.detector.frames import DETECTOR_SIZE, transform_boxes
 
 _C = DetectorContract()
-STRIDE, NUM_MAP_CHANNELS = _C.stride, _C.map_channels
+STRIDE, SIZE_UNIT_PX, NUM_MAP_CHANNELS = _C.stride, _C.size_unit_px, _C.map_channels
 GT_MIN_AREA_SHARE = 120 / (640 * 480)
 BOX_PADDING = _C.box_padding
 SIDE_NAMES = ("right", "left")  # heatmap channel = side index (the data sets' hand_side)
@@ -149,14 +149,9 @@ def concat_labels(parts: list[ImageLabels]) -> ImageLabels:
 
 
 def target_maps(
-    boxes: np.ndarray,
-    side: np.ndarray,
-    required: np.ndarray,
-    size: int = DETECTOR_SIZE,
-    stride: int = STRIDE,
+    boxes: np.ndarray, side: np.ndarray, required: np.ndarray, size: int = DETECTOR_SIZE
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Training targets of B images from their canvas labels (B, 2, 4), (B, 2), (B, 2), for a
-    network of canvas side ``size`` whose maps are at ``stride`` (``DetectorContract``).
+    """Training targets of B images from their canvas labels (B, 2, 4), (B, 2), (B, 2).
 
     Returns ``heat`` (B, 1, G, G) float32 (a Gaussian per required hand of either side, 1 at its
     centre cell), ``heat_weight`` (B, 1, G, G) float32 (0 over ignored hands: no loss there),
@@ -166,15 +161,14 @@ def target_maps(
     and box are read from the peak's cell), a cell claimed by two hands going to the nearer
     centre.
     """
-    unit = DetectorContract.of_network(size, stride).size_unit_px
-    g = size // stride
+    g = size // STRIDE
     b_n = boxes.shape[0]
     heat = np.zeros((b_n, 1, g, g), np.float32)
     weight = np.ones((b_n, 1, g, g), np.float32)
     reg = np.zeros((b_n, NUM_MAP_CHANNELS - 1, g, g), np.float32)
     mask = np.zeros((b_n, 1, g, g), np.float32)
     near = np.full((g, g), np.inf)
-    cell = (np.arange(g) + 0.5) * stride - 0.5  # cell centres, canvas pixels
+    cell = (np.arange(g) + 0.5) * STRIDE - 0.5  # cell centres, canvas pixels
     grid = np.arange(g)
     for i in range(b_n):
         near[:] = np.inf
@@ -184,15 +178,15 @@ def target_maps(
                 continue
             x0, y0, x1, y1 = boxes[i, j]
             if not required[i, j]:
-                c0 = np.clip(np.floor([x0, y0]) // stride, 0, g - 1).astype(int)
-                c1 = np.clip(np.ceil([x1, y1]) // stride, 0, g - 1).astype(int)
+                c0 = np.clip(np.floor([x0, y0]) // STRIDE, 0, g - 1).astype(int)
+                c1 = np.clip(np.ceil([x1, y1]) // STRIDE, 0, g - 1).astype(int)
                 weight[i, 0, c0[1] : c1[1] + 1, c0[0] : c1[0] + 1] = 0
                 continue
             cx, cy = 0.5 * (x0 + x1), 0.5 * (y0 + y1)
             side_px = max(x1 - x0, 1.0)
-            ix = int(np.clip((cx + 0.5) // stride, 0, g - 1))
-            iy = int(np.clip((cy + 0.5) // stride, 0, g - 1))
-            sigma = max(0.5, 0.12 * side_px / stride)
+            ix = int(np.clip((cx + 0.5) // STRIDE, 0, g - 1))
+            iy = int(np.clip((cy + 0.5) // STRIDE, 0, g - 1))
+            sigma = max(0.5, 0.12 * side_px / STRIDE)
             gx = np.exp(-0.5 * ((grid - ix) / sigma) ** 2)
             gy = np.exp(-0.5 * ((grid - iy) / sigma) ** 2)
             heat[i, 0] = np.maximum(heat[i, 0], np.outer(gy, gx))
@@ -204,8 +198,8 @@ def target_maps(
                         continue
                     near[yy, xx] = d
                     reg[i, 0, yy, xx] = float(s)
-                    reg[i, 1, yy, xx] = (cx - cell[xx]) / stride
-                    reg[i, 2, yy, xx] = (cy - cell[yy]) / stride
-                    reg[i, 3, yy, xx] = np.log(side_px / unit)
+                    reg[i, 1, yy, xx] = (cx - cell[xx]) / STRIDE
+                    reg[i, 2, yy, xx] = (cy - cell[yy]) / STRIDE
+                    reg[i, 3, yy, xx] = np.log(side_px / SIZE_UNIT_PX)
                     mask[i, 0, yy, xx] = 1.0
     return heat, weight, reg, mask

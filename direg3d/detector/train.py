@@ -23,7 +23,7 @@ from tqdm import tqdm
 from direg3d.contract import DETECTOR_FORMAT_VERSION, detector_format_problem
 from direg3d.detector.frames import DETECTOR_SIZE, transform_boxes
 from direg3d.detector.metrics import choose_threshold, decode_raw, report_on, scores_by_threshold
-from direg3d.detector.network import DEFAULT_WIDTHS, STEM_STRIDES, HandDetectorNet
+from direg3d.detector.network import DEFAULT_WIDTHS, HandDetectorNet
 from direg3d.detector.targets import ImageLabels, concat_labels, image_labels, target_maps
 from direg3d.detector.trainer import (
     check_run_options,
@@ -57,8 +57,6 @@ class DetectorTrainConfig:
     size_weight: float = 5.0
     side_weight: float = 1.0
     widths: tuple[int, int, int, int, int] = DEFAULT_WIDTHS
-    # 2: a 3x3 stem; 4: a 6x6 stem on canvases of twice the side (``detector/network.py``)
-    stem_stride: int = 2
     val_share: float = 0.03
     val_every: int = 500
     threshold: float = 0.5
@@ -73,10 +71,6 @@ class DetectorTrainConfig:
     def __post_init__(self) -> None:
         check_run_options(self)
         check_widths(self.widths, 5)
-        if self.stem_stride not in STEM_STRIDES:
-            raise ValueError(
-                f"stem_stride: expected one of {STEM_STRIDES}, got {self.stem_stride!r}"
-            )
 
 
 @dataclass
@@ -208,11 +202,7 @@ def load_detector(path: Path) -> tuple[HandDetectorNet, dict]:
     why = detector_format_problem(ck.get("format_version", "direg3d-detector-1"))
     if why:
         raise ValueError(f"detector checkpoint {path}: made for other maps ({why})")
-    net = HandDetectorNet(
-        tuple(ck["widths"]),
-        int(ck.get("canvas_size", DETECTOR_SIZE)),
-        int(ck.get("stem_stride", 2)),
-    )
+    net = HandDetectorNet(tuple(ck["widths"]), int(ck.get("canvas_size", DETECTOR_SIZE)))
     net.load_state_dict(ck["state_dict"])
     return net.eval(), json.loads(ck.get("extra", "{}"))
 
@@ -228,10 +218,11 @@ def train(cfg: DetectorTrainConfig) -> dict:
     train_idx, val_idx = held_out_split(rng, data.labels.frame, cfg.val_share)
     val_labels = data.labels.take(val_idx)
     size = int(data.canvas.shape[-1])
-    net = HandDetectorNet(cfg.widths, size, cfg.stem_stride)
-    contract = net.contract()
+    net = HandDetectorNet(cfg.widths, size)
     if init is not None:  # convolutions: the weights of one canvas size serve another
-        net.load_from(init)
+        if init.widths != net.widths:
+            raise ValueError(f"init: a detector of widths {init.widths}, expected {net.widths}")
+        net.load_state_dict(init.state_dict())
     device, bf16 = training_device(cfg)
     net.to(device)
     gen = torch.Generator(device=device).manual_seed(cfg.seed)
@@ -246,17 +237,17 @@ def train(cfg: DetectorTrainConfig) -> dict:
             rng, torch.from_numpy(data.canvas[idx]).to(device), lab.boxes_canvas[idx],
             lab.side[idx], lab.required[idx], data.content_width[idx], gen,
         )  # fmt: skip
-        targets = target_maps(boxes, side, req, size, net.stride)
+        targets = target_maps(boxes, side, req, size)
         with torch.autocast(device.type, dtype=torch.bfloat16, enabled=bf16):
             maps = net(x)
         return detector_loss(maps, targets, cfg.offset_weight, cfg.size_weight, cfg.side_weight)
 
     def validate(step):
         maps_v = predict(net, data.canvas[val_idx])
-        val = report_on(maps_v, data.affine[val_idx], val_labels, cfg.threshold, contract)
+        val = report_on(maps_v, data.affine[val_idx], val_labels, cfg.threshold)
         # the operating threshold is chosen on held-out images, never on a test set
         val["by_threshold"] = scores_by_threshold(
-            *decode_raw(maps_v, data.affine[val_idx], contract=contract), val_labels
+            *decode_raw(maps_v, data.affine[val_idx]), val_labels
         )
         val["threshold_chosen"] = choose_threshold(val["by_threshold"])
         tqdm.write(
@@ -279,13 +270,6 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--offset-weight", type=float, default=d["offset_weight"].default)
     p.add_argument("--size-weight", type=float, default=d["size_weight"].default)
     p.add_argument("--side-weight", type=float, default=d["side_weight"].default)
-    p.add_argument(
-        "--stem-stride",
-        type=int,
-        default=d["stem_stride"].default,
-        choices=STEM_STRIDES,
-        help="4: a 6x6 stem reading canvases of twice the side (--init a stride-2 detector)",
-    )
     run_main(p, argv, DetectorTrainConfig, train)
 
 

@@ -24,7 +24,7 @@ import onnx
 import torch
 
 from direg3d.calibration.readers import FeedReader
-from direg3d.contract import VERIFIER_FORMAT_VERSION, DetectorContract, VerifierContract
+from direg3d.contract import VERIFIER_FORMAT_VERSION, VerifierContract
 from direg3d.detector.export import DETECTOR_QUANTIZATION, conv_macs, export_graph
 from direg3d.detector.frames import dataset_canvases
 from direg3d.detector.metrics import choose_threshold, scores_by_threshold
@@ -58,15 +58,15 @@ class PatchReader(FeedReader):
 
 def _detector_maps(
     detector: Path, data: SynthDataset, threads: int
-) -> tuple[np.ndarray, np.ndarray, DetectorContract]:
-    """(maps (F x K, 5, G, G), affine (F, K, 2, 3) raw -> canvas, the detector's contract) of
-    the detector ``detector`` on every frame of ``data``."""
+) -> tuple[np.ndarray, np.ndarray]:
+    """(maps (F x K, 5, G, G), affine (F, K, 2, 3) raw -> canvas) of the detector ``detector``
+    on every frame of ``data``."""
     from direg3d.detector.evaluate import detector_maps
     from direg3d.runtime.detector import detector_session
 
     session, contract = detector_session(detector, threads)
     canvas, affine = dataset_canvases(data, contract.canvas_size)
-    return detector_maps(session, canvas), affine, contract
+    return detector_maps(session, canvas), affine
 
 
 def choose_options(
@@ -80,7 +80,7 @@ def choose_options(
     from direg3d.detector.stereo import StereoOptions
     from direg3d.detector.targets import image_labels
 
-    maps, affine, contract = _detector_maps(detector, data, threads)
+    maps, affine = _detector_maps(detector, data, threads)
     labels = image_labels(data)
     grid, best = [], None
     verifier = HandVerifier(path, threads)  # one session, each combination in turn
@@ -88,9 +88,7 @@ def choose_options(
         opts = VerifierOptions(score_weight=score_w, detector_side_weight=side_w)
         verifier.options = opts
         by = scores_by_threshold(
-            *decode_dataset(
-                maps, data, StereoOptions(), verifier=verifier, affine=affine, contract=contract
-            ),
+            *decode_dataset(maps, data, StereoOptions(), verifier=verifier, affine=affine),
             labels,
             VERIFIER_THRESHOLDS,
         )
